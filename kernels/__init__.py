@@ -1,0 +1,1 @@
+"""OpenCL C sources of lscem, shipped as package data (see kernels/README in docs)."""
