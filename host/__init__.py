@@ -1,3 +1,32 @@
-"""lscem: online volume rendering of confocal slice stacks in OpenCL."""
+"""lscem: online volume rendering of confocal slice stacks in OpenCL.
+
+The scripting API in brief::
+
+    import lscem
+    vol = lscem.Volume(stack, spacing=(3.0, 0.5, 0.5))     # (z, y, x), µm
+    r = lscem.Renderer()                                    # PoCL CPU device
+    frame = r.render(vol, lscem.View(rotate=(30, 20, 0), size=(512, 512)), mode="mip")
+    frame.image, frame.kernel_ms, frame.msamples_per_s
+
+See README.md for conventions (axes, angles, step) and the command line.
+"""
 
 __version__ = "0.1.0"
+
+from .params import PARAMS, PRESETS, MODES  # noqa: E402
+from .view import View, ray_geometry, rotation_matrix  # noqa: E402
+from .volume import Volume, VolumeError  # noqa: E402
+from .transfer import TransferFunction  # noqa: E402
+from .render import Renderer, Frame, RenderError  # noqa: E402
+
+
+def phantom(*args, **kwargs):
+    """The built-in LSCEM-like phantom; see :func:`lscem.phantom.phantom`."""
+    from .phantom import phantom as _p
+
+    return _p(*args, **kwargs)
+
+
+__all__ = ["View", "Volume", "VolumeError", "TransferFunction", "Renderer", "Frame",
+           "RenderError", "PARAMS", "PRESETS", "MODES", "phantom", "ray_geometry",
+           "rotation_matrix"]

@@ -1,0 +1,198 @@
+"""The one table of kernel build parameters.
+
+Every compile-time parameter of the OpenCL kernels is declared here exactly once, with
+its default, a help text and its constraints.  From this table lscem
+
+* validates a configuration before building (:func:`validate`),
+* renders the ``-D`` options handed to the OpenCL compiler (:func:`build_options`),
+* renders the parameter table of the documentation (:func:`markdown_table`).
+
+The kernels re-check every parameter with ``#error`` (``kernels/include/params.h``),
+so a build driven by something else than this module (a vendor SDK's command line,
+say) still fails loudly on a bad value.  No constant is written both here and in a
+kernel: the kernels only ever see the values through ``-D``.
+
+Presets name the configurations that matter: the PoCL CPU emulation build used by the
+tests and benchmarks, and the FPGA builds (an Intel Stratix 10 board, an AMD-Xilinx
+Alveo U280) whose numbers feed the performance model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Mapping
+
+__all__ = [
+    "Param",
+    "PARAMS",
+    "PRESETS",
+    "VOXEL_TYPES",
+    "MODES",
+    "LAYOUTS",
+    "ParamError",
+    "resolve",
+    "validate",
+    "build_options",
+    "markdown_table",
+]
+
+
+class ParamError(ValueError):
+    """A build parameter has a value outside its constraints."""
+
+
+#: Voxel data types by name, with their size in bytes.  A choice parameter reaches the
+#: kernel as a flag, ``-DVOXEL_TYPE_UINT16`` for example, so no numeric code is shared
+#: between host and kernel.
+VOXEL_TYPES = {"uint8": 1, "uint16": 2, "float32": 4}
+
+#: Compositing modes.
+MODES = ("mip", "minip", "average", "nearest", "alpha")
+
+#: Volume layouts.
+LAYOUTS = ("linear", "cubic")
+
+
+def _pow2(v: int) -> bool:
+    return v > 0 and (v & (v - 1)) == 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Param:
+    """One build parameter: its ``-D`` name, default, help and constraint."""
+
+    name: str
+    default: Any
+    help: str
+    check: Callable[[Any], bool]
+    constraint: str
+    choices: tuple[str, ...] | None = None
+
+    def to_define(self, value: Any) -> str:
+        """The ``-D`` option for ``value``: ``-DNAME=value``, or ``-DNAME_CHOICE`` for a
+        choice parameter."""
+        if self.choices is not None:
+            return f"-D{self.name}_{value.upper()}"
+        return f"-D{self.name}={int(value)}"
+
+
+PARAMS: dict[str, Param] = {
+    p.name: p
+    for p in [
+        Param(
+            "VOXEL_TYPE", "uint16",
+            "Voxel data type of the volume buffer.",
+            lambda v: v in VOXEL_TYPES, "one of " + ", ".join(VOXEL_TYPES),
+            choices=tuple(VOXEL_TYPES),
+        ),
+        Param(
+            "LAYOUT", "cubic",
+            "Volume layout: `linear` (plain z,y,x array, eight reads per sample) or "
+            "`cubic` (cubic-bricked: each cell stores its 2x2x2 neighbourhood, one wide "
+            "read per sample).",
+            lambda v: v in LAYOUTS, "one of " + ", ".join(LAYOUTS),
+            choices=LAYOUTS,
+        ),
+        Param(
+            "BRICK", 8,
+            "Edge of a brick in cells (cubic layout). Cells of a brick are contiguous; "
+            "addressing uses shifts and masks.",
+            lambda v: isinstance(v, int) and _pow2(v) and v <= 64,
+            "power of two, 1..64",
+        ),
+        Param(
+            "MODE", "mip",
+            "Compositing mode compiled into the pipeline.",
+            lambda v: v in MODES, "one of " + ", ".join(MODES),
+            choices=MODES,
+        ),
+        Param(
+            "TF_SIZE", 256,
+            "Entries of the 1-D RGBA transfer function (alpha mode).",
+            lambda v: isinstance(v, int) and 2 <= v <= 4096, "2..4096",
+        ),
+        Param(
+            "NUM_CU", 2,
+            "Compute units of each single work-item pipeline stage (replicas; each "
+            "takes a slab of the rays). On PoCL: the number of work-items launched.",
+            lambda v: isinstance(v, int) and 1 <= v <= 64, "1..64",
+        ),
+        Param(
+            "CHANNEL_DEPTH", 64,
+            "Declared FIFO depth of each inter-stage channel on FPGA targets "
+            "(emulated channels hold a whole tile instead).",
+            lambda v: isinstance(v, int) and _pow2(v) and v <= 8192,
+            "power of two, 1..8192",
+        ),
+        Param(
+            "WG_X", 16,
+            "NDRange work-group width in pixels.",
+            lambda v: isinstance(v, int) and 1 <= v <= 256, "1..256",
+        ),
+        Param(
+            "WG_Y", 4,
+            "NDRange work-group height in pixels.",
+            lambda v: isinstance(v, int) and 1 <= v <= 256, "1..256",
+        ),
+        Param(
+            "COUNT_ACCESS", 0,
+            "Instrumented build: count words read per buffer (1) or not (0).",
+            lambda v: v in (0, 1), "0 or 1",
+        ),
+    ]
+}
+
+#: Named presets. Each is a partial mapping over :data:`PARAMS`; missing names keep
+#: their default.
+PRESETS: dict[str, dict[str, Any]] = {
+    "pocl": {"BRICK": 8, "NUM_CU": 2, "CHANNEL_DEPTH": 64},
+    "pocl-small-brick": {"BRICK": 4, "NUM_CU": 2},
+    "pocl-large-brick": {"BRICK": 16, "NUM_CU": 2},
+    "pocl-unbricked": {"BRICK": 1, "NUM_CU": 2},
+    "stratix10": {"BRICK": 16, "NUM_CU": 4, "CHANNEL_DEPTH": 512},
+    "alveo-u280": {"BRICK": 8, "NUM_CU": 4, "CHANNEL_DEPTH": 256},
+}
+
+
+def resolve(preset: str | None = None, **overrides: Any) -> dict[str, Any]:
+    """Full parameter dict: defaults, then ``preset``, then ``overrides``; validated."""
+    values = {name: p.default for name, p in PARAMS.items()}
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ParamError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+        values.update(PRESETS[preset])
+    for name, v in overrides.items():
+        if name not in PARAMS:
+            raise ParamError(f"unknown build parameter {name!r}; known: {', '.join(PARAMS)}")
+        values[name] = v
+    validate(values)
+    return values
+
+
+def validate(values: Mapping[str, Any]) -> None:
+    """Raise :class:`ParamError` naming the first parameter that breaks its constraint."""
+    for name, v in values.items():
+        p = PARAMS.get(name)
+        if p is None:
+            raise ParamError(f"unknown build parameter {name!r}")
+        if not p.check(v):
+            raise ParamError(f"build parameter {name}={v!r} is invalid: must be {p.constraint}")
+
+
+def build_options(values: Mapping[str, Any]) -> list[str]:
+    """The ``-D NAME=value`` options for a validated parameter dict."""
+    validate(values)
+    return [PARAMS[name].to_define(v) for name, v in sorted(values.items())]
+
+
+def markdown_table() -> str:
+    """The documentation table of all build parameters."""
+    rows = ["| parameter | default | constraint | meaning |", "|---|---|---|---|"]
+    for p in PARAMS.values():
+        rows.append(f"| `{p.name}` | `{p.default}` | {p.constraint} | {p.help} |")
+    rows.append("")
+    rows.append("| preset | values |")
+    rows.append("|---|---|")
+    for name, vals in PRESETS.items():
+        rows.append(f"| `{name}` | " + ", ".join(f"{k}={v}" for k, v in vals.items()) + " |")
+    return "\n".join(rows)

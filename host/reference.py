@@ -1,0 +1,177 @@
+"""Independent float64 NumPy/SciPy reference of the ray caster.
+
+Written from the conventions in :mod:`lscem.view` without using its code: the rotation
+comes from ``scipy.spatial.transform.Rotation``, samples are interpolated by
+``scipy.ndimage.map_coordinates(order=1)`` in float64, and compositing is a plain
+front-to-back loop.  Tests and benchmarks validate the kernels against it.
+
+Which samples a ray takes is decided the way the kernels specify it, in float32: the
+ray's sample-0 position ``p00 + px*du + py*dv`` and the bounds ``(lo - p) / d`` are
+evaluated in float32 arithmetic (NumPy float32, no fused multiply-add), so that a sample
+lying within rounding of the volume's faces is in or out for both alike.  The values are
+then taken at the float64 positions ``P + n * D``.  :func:`reference_render` also returns
+how many rays decide differently in float64 (``ambiguous``), a sanity figure.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial.transform import Rotation
+
+__all__ = ["reference_geometry", "reference_render", "reference_finish"]
+
+
+def reference_geometry(view, shape_zyx, spacing_zyx):
+    """(p00, du, dv, dstep, dt) in index space (x, y, z order), float64."""
+    nz, ny, nx = shape_zyx
+    sp = np.array(spacing_zyx[::-1], dtype=np.float64)
+    n = np.array([nx, ny, nz], dtype=np.float64)
+    rot = Rotation.from_euler("xyz", view.rotate, degrees=True).as_matrix()  # Rz Ry Rx
+    ex, ey, ez = rot.T[:, 0], rot.T[:, 1], rot.T[:, 2]
+    w, h = view.size
+    pitch = max((nx - 1) * sp[0] / max(w - 1, 1), (ny - 1) * sp[1] / max(h - 1, 1)) / view.zoom
+    centre = (n - 1) / 2 * sp                      # µm, origin at voxel (0,0,0)
+    # plane through voxel (0,0,0) perpendicular to ez: points x with x . ez = 0
+    dir_idx = ez / sp
+    dt = view.step / np.max(np.abs(dir_idx))
+    s0 = np.array([-(w - 1) / 2 * pitch + view.pan[0], -(h - 1) / 2 * pitch + view.pan[1]])
+    q = centre + s0[0] * ex + s0[1] * ey           # on the plane through the centre
+    q = q - (q @ ez) * ez                          # moved along ez onto the plane x.ez = 0
+    p00 = q / sp
+    du, dv = ex * pitch / sp, ey * pitch / sp
+    dstep = dir_idx * dt
+    for v in (du, dv, dstep):
+        v[np.abs(v) < 1e-12] = 0.0
+    return p00, du, dv, dstep, float(dt)
+
+
+def _ranges(p, d, bounds, dtype):
+    """Sample index range per ray, arithmetic in ``dtype``."""
+    p = p.astype(dtype)
+    nmin = np.full(p.shape[:-1], -np.inf, dtype)
+    nmax = np.full(p.shape[:-1], np.inf, dtype)
+    for a, (lo, hi, lopen) in enumerate(bounds):
+        da = dtype(d[a])
+        pa = p[..., a]
+        lo, hi = dtype(lo), dtype(hi)
+        if da != 0:
+            x = (lo - pa) / da
+            y = (hi - pa) / da
+            if da > 0:
+                nmin = np.maximum(nmin, np.floor(x) + 1 if lopen else np.ceil(x))
+                nmax = np.minimum(nmax, np.floor(y))
+            else:
+                nmax = np.minimum(nmax, np.ceil(x) - 1 if lopen else np.floor(x))
+                nmin = np.maximum(nmin, np.ceil(y))
+        else:
+            inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
+            nmin = np.where(inside, nmin, np.inf)
+            nmax = np.where(inside, nmax, -np.inf)
+    cnt = nmax - nmin + 1
+    ok = np.isfinite(cnt) & (cnt > 0)
+    return np.where(ok, nmin, 0).astype(np.int64), np.where(ok, cnt, 0).astype(np.int64)
+
+
+def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert=None,
+                     tf_size=256, z_offset=0, global_nz=None, geometry=None):
+    """Render ``stack`` (z, y, x) in float64; returns (partial (H, W, 4), info dict).
+
+    ``stack`` may be one part of a larger volume: its first slice has global index
+    ``z_offset`` and the whole volume has ``global_nz`` slices (the geometry is that of
+    the whole).  The partial form is that of kernels/include/composite.h.
+
+    ``geometry`` = (p00, du, dv, dstep, dt) overrides :func:`reference_geometry`, so that
+    a test can hand both sides bit-identical float32 ray parameters (after checking
+    separately that the two geometries agree).
+    """
+    vol = np.asarray(stack, dtype=np.float64)
+    nzl, ny, nx = vol.shape
+    gnz = global_nz if global_nz is not None else z_offset + nzl
+    if geometry is None:
+        geometry = reference_geometry(view, (gnz, ny, nx), spacing)
+    p00, du, dv, dstep, dt = (np.asarray(g, np.float64) if i < 4 else float(g)
+                              for i, g in enumerate(geometry))
+    w, h = view.size
+    f32 = np.float32
+    px = np.arange(w, dtype=f32)[None, :, None]
+    py = np.arange(h, dtype=f32)[:, None, None]
+    p32 = (p00.astype(f32) + px * du.astype(f32)) + py * dv.astype(f32)   # kernel order
+    bounds = [(0.0, nx - 1.0, 0), (0.0, ny - 1.0, 0),
+              (float(z_offset), float(z_offset + nzl - 1), 1 if z_offset > 0 else 0)]
+    n0, cnt = _ranges(p32, dstep.astype(f32), bounds, f32)
+    n0_64, cnt_64 = _ranges(p32.astype(np.float64), dstep, bounds, np.float64)
+    ambiguous = int(np.count_nonzero((n0 != n0_64) | (cnt != cnt_64)))
+    p = p32.astype(np.float64)
+    out = np.zeros((h, w, 4))
+    if mode == "mip":
+        out[..., 0] = -np.inf
+    elif mode == "minip":
+        out[..., 0] = np.inf
+    elif mode == "nearest":
+        out[..., 1] = np.inf
+    if mode == "alpha":
+        size = tf_size
+        u_rows = np.linspace(0, 1, size)
+        src = np.linspace(0, 1, tf.table.shape[0])
+        table = np.stack([np.interp(u_rows, src, tf.table[:, c]) for c in range(4)], axis=1)
+        table[:, 3] = 1 - (1 - table[:, 3]) ** (dt / tf.unit)
+    done = np.zeros((h, w), bool)
+    for i in range(int(cnt.max(initial=0))):
+        act = (cnt > i) & ~done
+        if not act.any():
+            break
+        n = (n0 + i)[act]
+        pos = p[act] + n[:, None] * dstep[None, :]
+        coords = np.stack([pos[:, 2] - z_offset, pos[:, 1], pos[:, 0]])
+        coords[0] = np.clip(coords[0], 0, nzl - 1)
+        coords[1] = np.clip(coords[1], 0, ny - 1)
+        coords[2] = np.clip(coords[2], 0, nx - 1)
+        v = ndimage.map_coordinates(vol, coords, order=1, mode="nearest")
+        o = out[act]
+        if mode == "mip":
+            o[:, 0] = np.maximum(o[:, 0], v)
+            o[:, 1] += 1
+        elif mode == "minip":
+            o[:, 0] = np.minimum(o[:, 0], v)
+            o[:, 1] += 1
+        elif mode == "average":
+            o[:, 0] += v
+            o[:, 1] += 1
+        elif mode == "nearest":
+            hit = v >= threshold
+            o[hit, 0] = v[hit]
+            o[hit, 1] = n[hit] * dt
+            o[hit, 2] = 1
+            d = done[act]
+            d[hit] = True
+            done[act] = d
+        elif mode == "alpha":
+            u = np.clip((v - tf.lo) / (tf.hi - tf.lo), 0, 1) * (size - 1)
+            k = np.minimum(u.astype(np.int64), size - 2)
+            f = (u - k)[:, None]
+            c = table[k] + f * (table[k + 1] - table[k])
+            wgt = (1 - o[:, 3]) * c[:, 3]
+            o[:, :3] += wgt[:, None] * c[:, :3]
+            o[:, 3] += wgt
+            if ert is not None:
+                d = done[act]
+                d |= o[:, 3] >= ert
+                done[act] = d
+        out[act] = o
+    return out, {"ambiguous": ambiguous, "samples": int(cnt.sum()), "dt": dt,
+                 "n0": n0, "count": cnt}
+
+
+def reference_finish(mode, partial):
+    """Display image from a reference partial image (as :func:`lscem.render.finish`)."""
+    p = partial
+    if mode in ("mip", "minip"):
+        return np.where(p[..., 1] > 0, p[..., 0], 0.0)
+    if mode == "average":
+        return np.where(p[..., 1] > 0, p[..., 0] / np.maximum(p[..., 1], 1), 0.0)
+    if mode == "nearest":
+        return np.where(p[..., 2] > 0, p[..., 0], 0.0)
+    return p

@@ -1,0 +1,362 @@
+"""Full ray casting: the pipeline and NDRange variants behind one API.
+
+>>> import lscem
+>>> vol = lscem.Volume(lscem.phantom((40, 256, 256)), spacing=(3.0, 0.5, 0.5))
+>>> r = lscem.Renderer()                           # PoCL CPU device, NDRange, cubic
+>>> frame = r.render(vol, lscem.View(rotate=(30, 20, 0), size=(256, 256)), mode="mip")
+>>> frame.image.shape
+(256, 256)
+
+``Frame.partial`` holds the kernel's output in the partial form of composite.h (what
+compositing across slabs and MPI ranks takes); ``Frame.image`` is the finished picture.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+import pyopencl as cl
+
+from . import params as _params
+from .layout import CubicBricked, cubic_from_stack
+from .runtime import EmulatedChannel, Runtime
+from .transfer import TransferFunction
+from .view import RayGeometry, View, ray_geometry
+from .volume import Volume
+
+__all__ = ["Renderer", "Frame", "RenderError", "VARIANTS", "ERT_DEFAULT", "finish"]
+
+VARIANTS = ("ndrange", "pipeline")
+
+#: Early ray termination opacity: what is left after it (< 1/512) is below one 8-bit step.
+ERT_DEFAULT = 1.0 - 1.0 / 512
+
+#: Elements of the emulated sample channel per compute unit and tile (bounds its memory).
+SAMPLE_BUDGET = 1 << 21
+
+_RAY_T = 32      # sizeof(ray_t) in raycast_pipeline.cl: float4 + 4 ints
+_PIXEL_T = 32    # sizeof(pixel_t): float4 + 4 ints
+
+
+class RenderError(ValueError):
+    """A render request is invalid."""
+
+
+@dataclasses.dataclass
+class Frame:
+    """One rendered image and how it was made."""
+
+    mode: str
+    partial: np.ndarray          #: (H, W, 4) float32, partial form (composite.h)
+    image: np.ndarray            #: (H, W) float32, or (H, W, 4) premultiplied RGBA (alpha)
+    depth: np.ndarray | None     #: nearest: depth in µm along the ray (NaN: no hit)
+    kernel_ms: float             #: device time from profiling events, transfers apart
+    samples: int                 #: samples inside the volume (before early termination)
+    geometry: RayGeometry
+    view: View
+    variant: str
+    layout: str
+    params: dict
+
+    @property
+    def msamples_per_s(self) -> float:
+        return self.samples / (self.kernel_ms * 1e3) if self.kernel_ms > 0 else math.inf
+
+
+def finish(mode: str, partial: np.ndarray):
+    """The display image (and depth map) from a partial image."""
+    p = partial
+    if mode in ("mip", "minip"):
+        img = np.where(p[..., 1] > 0, p[..., 0], 0.0).astype(np.float32)
+        return img, None
+    if mode == "average":
+        with np.errstate(invalid="ignore", divide="ignore"):
+            img = np.where(p[..., 1] > 0, p[..., 0] / np.maximum(p[..., 1], 1), 0.0)
+        return img.astype(np.float32), None
+    if mode == "nearest":
+        hit = p[..., 2] > 0
+        return (np.where(hit, p[..., 0], 0.0).astype(np.float32),
+                np.where(hit, p[..., 1], np.nan).astype(np.float32))
+    return p.copy(), None
+
+
+class _DeviceVolume:
+    """A volume's buffer on one device in one layout, kept in step with its slices."""
+
+    def __init__(self, rt: Runtime, vol: Volume, layout: str, brick: int):
+        self.layout, self.brick = layout, brick
+        ny, nx = vol.shape[1:]
+        cap = vol.capacity
+        if layout == "cubic":
+            nbytes = CubicBricked.nbytes_for((cap, ny, nx), vol.dtype, brick)
+        else:
+            nbytes = cap * ny * nx * vol.dtype.itemsize
+        rt.check_alloc(nbytes, f"the {layout} volume buffer of {cap}x{ny}x{nx} {vol.dtype}")
+        self.buffer = cl.Buffer(rt.context, cl.mem_flags.READ_ONLY, size=max(nbytes, 16))
+        self.nbytes = nbytes
+        self.host: CubicBricked | None = None
+        self.nz = 0
+        self.version = -1
+        self.update(rt, vol)
+
+    def update(self, rt: Runtime, vol: Volume) -> None:
+        if vol.version == self.version and vol.nz == self.nz:
+            return
+        with vol.lock:
+            data, nz, version = vol.data, vol.nz, vol.version
+            if self.layout == "cubic":
+                if self.host is None or nz < self.nz:
+                    if nz >= 2 and vol.capacity == nz:
+                        self.host = cubic_from_stack(data, self.brick)
+                        cl.enqueue_copy(rt.queue, self.buffer, self.host.cells)
+                    else:
+                        self.host = CubicBricked(data.shape[1:], vol.capacity, vol.dtype, self.brick)
+                        self._append(rt, data[:nz])
+                else:
+                    self._append(rt, data[self.nz:nz])
+            else:
+                row = data.shape[1] * data.shape[2] * data.itemsize
+                lo = 0 if nz < self.nz else self.nz
+                if nz > lo:
+                    cl.enqueue_copy(rt.queue, self.buffer, np.ascontiguousarray(data[lo:nz]),
+                                    dst_offset=lo * row)
+            self.nz, self.version = nz, version
+        rt.queue.finish()
+
+    def _append(self, rt: Runtime, slices: np.ndarray) -> None:
+        touched = []
+        for s in slices:
+            k = self.host.append(s)
+            if k is not None:
+                touched.append(k)
+        item = 8 * self.host.dtype.itemsize
+        flat = self.host.flat()
+        for bz in sorted({k // self.brick for k in touched}):
+            a, b = self.host.brick_layer_range(bz * self.brick)
+            cl.enqueue_copy(rt.queue, self.buffer, flat[a:b], dst_offset=a * item)
+
+
+class Renderer:
+    """Ray casting of :class:`Volume` objects on one OpenCL device.
+
+    Parameters
+    ----------
+    device : str, optional
+        Device choice (see :mod:`lscem.runtime`); default the PoCL CPU device.
+    variant : {"ndrange", "pipeline"}
+        NDRange (one work-item per pixel) or the single work-item pipeline with
+        replicated compute units and emulated channels.
+    layout : {"cubic", "linear"}
+        Volume layout on the device.
+    preset : str
+        Build-parameter preset (:data:`lscem.params.PRESETS`).
+    runtime : Runtime, optional
+        Share a context and program cache with other renderers.
+    **build : parameter overrides, e.g. ``BRICK=16``.
+    """
+
+    def __init__(self, device: str | None = None, *, variant: str = "ndrange",
+                 layout: str = "cubic", preset: str = "pocl", runtime: Runtime | None = None,
+                 **build: Any):
+        if variant not in VARIANTS:
+            raise RenderError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
+        if layout not in _params.LAYOUTS:
+            raise RenderError(f"unknown layout {layout!r}; choose from {', '.join(_params.LAYOUTS)}")
+        for k in ("MODE", "VOXEL_TYPE", "LAYOUT"):
+            if k in build:
+                raise RenderError(f"{k} is chosen per render (mode=, the volume's dtype, layout=)")
+        self.rt = runtime or Runtime(device)
+        self.variant, self.layout, self.preset = variant, layout, preset
+        self.base_params = _params.resolve(preset, LAYOUT=layout, **build)
+        self._volumes: dict[int, tuple[Any, _DeviceVolume]] = {}
+        self._channels: dict[tuple, dict[str, EmulatedChannel]] = {}
+        self._thresholds: dict[tuple, float] = {}
+
+    @property
+    def device_info(self):
+        return self.rt.info
+
+    # ------------------------------------------------------------------ helpers
+    def params_for(self, mode: str, dtype) -> dict:
+        dt = np.dtype(dtype).name
+        return _params.resolve(self.preset, **{**self.base_params, "MODE": mode, "VOXEL_TYPE": dt})
+
+    def device_volume(self, vol: Volume) -> _DeviceVolume:
+        key = id(vol)
+        entry = self._volumes.get(key)
+        if entry is None or entry[0] is not vol:
+            dv = _DeviceVolume(self.rt, vol, self.layout, self.base_params["BRICK"])
+            self._volumes[key] = (vol, dv)
+            return dv
+        dv = entry[1]
+        dv.update(self.rt, vol)
+        return dv
+
+    def default_threshold(self, vol: Volume) -> float:
+        """Nearest-point threshold when none is given: Otsu's threshold of the volume."""
+        key = (id(vol), vol.version)
+        if key not in self._thresholds:
+            from skimage.filters import threshold_otsu
+
+            d = vol.data
+            step = max(1, int(round((d.size / 2e6) ** (1 / 3))))
+            sub = d[::step, ::step, ::step].astype(np.float32)
+            self._thresholds[key] = float(threshold_otsu(sub)) if np.ptp(sub) > 0 else float(sub.max())
+        return self._thresholds[key]
+
+    @staticmethod
+    def default_tf(vol: Volume) -> TransferFunction:
+        """A hot ramp over the 50th to 99.9th percentile of the data."""
+        d = vol.data
+        step = max(1, int(round((d.size / 2e6) ** (1 / 3))))
+        sub = d[::step, ::step, ::step]
+        lo, hi = np.percentile(sub, [50.0, 99.9])
+        if hi <= lo:
+            lo, hi = float(sub.min()), float(sub.max()) + 1.0
+        return TransferFunction.ramp(lo, hi, opacity=0.1, unit=min(vol.spacing))
+
+    # ------------------------------------------------------------------ render
+    def render(self, vol: Volume, view: View, mode: str = "mip", *, threshold: float | None = None,
+               tf: TransferFunction | None = None, ert: float = ERT_DEFAULT) -> Frame:
+        """Render ``vol`` with ``view`` in ``mode``; see :class:`Frame`.
+
+        Parameters
+        ----------
+        threshold : float, optional
+            Nearest-point threshold (data units); default Otsu's.
+        tf : TransferFunction, optional
+            Alpha mode's transfer function; default :meth:`default_tf`.
+        ert : float
+            Alpha mode's early-termination opacity (> 1 disables it).
+        """
+        if not isinstance(vol, Volume):
+            raise RenderError(f"render takes a lscem.Volume, got {type(vol).__name__}")
+        if not isinstance(view, View):
+            raise RenderError(f"render takes a lscem.View, got {type(view).__name__}")
+        if mode not in _params.MODES:
+            raise RenderError(f"unknown mode {mode!r}; choose from {', '.join(_params.MODES)}")
+        if vol.nz < 2:
+            raise RenderError(f"volume holds {vol.nz} slice(s); rendering needs 2 or more")
+        geom = ray_geometry(view, vol.global_shape, vol.spacing)
+        values = self.params_for(mode, vol.dtype)
+        cp = np.zeros(4, np.float32)
+        tf_table = np.zeros((values["TF_SIZE"], 4), np.float32)
+        if mode == "nearest":
+            cp[2] = self.default_threshold(vol) if threshold is None else float(threshold)
+        if mode == "alpha":
+            tf = tf or self.default_tf(vol)
+            tf_table = tf.kernel_table(values["TF_SIZE"], geom.dt)
+            cp[0], cp[1], cp[3] = tf.lo, tf.scale, ert
+        dv = self.device_volume(vol)
+        w, h = view.size
+        z_lo, z_hi = float(vol.z_offset), float(vol.z_offset + vol.nz - 1)
+        lo_open = 1 if vol.z_offset > 0 else 0
+        g4 = geom.as_float4()
+        ny, nx = vol.shape[1:]
+        vd = np.array([nx, ny, vol.nz, vol.z_offset], np.int32)
+        nb = np.array([0, 0], np.int32)
+        if self.layout == "cubic":
+            nb[:] = dv.host.nb[2], dv.host.nb[1]
+        img = np.array([w, h, lo_open, 0], np.int32)
+        zr = np.array([z_lo, z_hi, geom.dt, 0.0], np.float32)
+        ctx, queue = self.rt.context, self.rt.queue
+        mf = cl.mem_flags
+        tf_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tf_table)
+        out = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 16)
+        common = dict(vd=vd, nb=nb, img=img, zr=zr, cp=cp, tf=tf_buf, out=out, **g4)
+        if self.variant == "ndrange":
+            ms = self._run_ndrange(values, dv, common, w, h)
+        else:
+            ms = self._run_pipeline(values, dv, common, w, h, geom)
+        partial = np.empty((h, w, 4), np.float32)
+        cl.enqueue_copy(queue, partial, out).wait()
+        image, depth = finish(mode, partial)
+        samples = int(sample_counts(geom, z_lo, z_hi, lo_open).sum())
+        return Frame(mode=mode, partial=partial, image=image, depth=depth, kernel_ms=ms,
+                     samples=samples, geometry=geom, view=view, variant=self.variant,
+                     layout=self.layout, params=values)
+
+    def _run_ndrange(self, values, dv, c, w, h) -> float:
+        wx, wy = values["WG_X"], values["WG_Y"]
+        gs = (-(-w // wx) * wx, -(-h // wy) * wy)
+        knl = self.rt.kernel("raycast_ndrange.cl", values, "raycast")
+        ev = knl(self.rt.queue, gs, (wx, wy), dv.buffer, c["vd"], c["nb"], c["p00"], c["du"],
+                 c["dv"], c["dstep"], c["img"], c["zr"], c["cp"], c["tf"], c["out"])
+        ev.wait()
+        return (ev.profile.end - ev.profile.start) * 1e-6
+
+    def _channels_for(self, num_cu: int, tile: int, max_samples: int) -> dict[str, EmulatedChannel]:
+        per_cu = -(-tile // num_cu)
+        key = (num_cu, per_cu, max_samples)
+        ch = self._channels.get(key)
+        if ch is None:
+            self._channels.clear()
+            ch = {
+                "rays": EmulatedChannel(self.rt, "rays", _RAY_T, per_cu, num_cu),
+                "meta": EmulatedChannel(self.rt, "meta", _RAY_T, per_cu, num_cu),
+                "samples": EmulatedChannel(self.rt, "samples", 4, per_cu * max_samples, num_cu),
+                "pixels": EmulatedChannel(self.rt, "pixels", _PIXEL_T, per_cu, num_cu),
+            }
+            self._channels[key] = ch
+        return ch
+
+    def _run_pipeline(self, values, dv, c, w, h, geom: RayGeometry) -> float:
+        ncu = values["NUM_CU"]
+        nrays = w * h
+        ms = geom.max_samples
+        tile = max(ncu, min(nrays, ncu * max(1, SAMPLE_BUDGET // ms)))
+        tile = -(-tile // ncu) * ncu
+        ch = self._channels_for(ncu, tile, ms)
+        q = self.rt.queue
+        for x in ch.values():
+            x.reset(q)
+        gs, ls = (ncu,), (1,)
+        events = []
+        k_setup, k_sample, k_comp, k_write = (
+            self.rt.kernel("raycast_pipeline.cl", values, n)
+            for n in ("ray_setup", "sample_fetch", "composite", "write_out"))
+        for begin in range(0, nrays, tile):
+            count = np.int32(min(tile, nrays - begin))
+            b = np.int32(begin)
+            events.append(k_setup(q, gs, ls, c["vd"], c["p00"], c["du"], c["dv"], c["dstep"],
+                                  c["img"], c["zr"], b, count, *ch["rays"].writer_args()))
+            k_sample(q, gs, ls, dv.buffer, c["vd"], c["nb"], c["dstep"], b, count,
+                     *ch["rays"].reader_args(), *ch["meta"].writer_args(),
+                     *ch["samples"].writer_args())
+            k_comp(q, gs, ls, c["zr"], c["cp"], c["tf"], b, count, *ch["meta"].reader_args(),
+                   *ch["samples"].reader_args(), *ch["pixels"].writer_args())
+            events.append(k_write(q, gs, ls, c["out"], b, count, *ch["pixels"].reader_args()))
+        events[-1].wait()
+        for name in ("rays", "meta", "pixels"):
+            ch[name].check(q, nrays)
+        ch["samples"].check(q)
+        return (events[-1].profile.end - events[0].profile.start) * 1e-6
+
+
+def sample_counts(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int) -> np.ndarray:
+    """Samples per ray inside [0,nx-1] x [0,ny-1] x [z_lo, z_hi] (float64 model), (H, W)."""
+    p = geom.origins()
+    nmin = np.full(p.shape[:2], -np.inf)
+    nmax = np.full(p.shape[:2], np.inf)
+    nx, ny, _ = geom.dims
+    bounds = [(0.0, nx - 1.0, 0), (0.0, ny - 1.0, 0), (z_lo, z_hi, lo_open)]
+    for a, (lo, hi, lopen) in enumerate(bounds):
+        d = geom.dstep[a]
+        pa = p[..., a]
+        if d > 0:
+            x, y = (lo - pa) / d, (hi - pa) / d
+            nmin = np.maximum(nmin, np.floor(x) + 1 if lopen else np.ceil(x))
+            nmax = np.minimum(nmax, np.floor(y))
+        elif d < 0:
+            x, y = (lo - pa) / d, (hi - pa) / d
+            nmax = np.minimum(nmax, np.ceil(x) - 1 if lopen else np.floor(x))
+            nmin = np.maximum(nmin, np.ceil(y))
+        else:
+            inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
+            nmin = np.where(inside, nmin, np.inf)
+            nmax = np.where(inside, nmax, -np.inf)
+    cnt = nmax - nmin + 1
+    return np.where(np.isfinite(cnt) & (cnt > 0), cnt, 0).astype(np.int64)

@@ -1,0 +1,246 @@
+"""OpenCL runtime: device choice, program build and cache, emulated-channel checks.
+
+Device choice, the pyopencl way:
+
+1. an explicit ``device`` argument (``--device`` on the command line): ``"P:D"``
+   (platform and device index, as in ``PYOPENCL_CTX``) or a case-insensitive substring
+   of ``"platform name / device name"``;
+2. else the ``PYOPENCL_CTX`` environment variable, handed to pyopencl;
+3. else the PoCL CPU device.  Two PoCL builds can be installed at once (the
+   ``pocl-binary-distribution`` wheel, PoCL 3.0, and Debian's ``pocl-opencl-icd``,
+   PoCL 3.1); the highest PoCL version wins, ties going to the first platform listed,
+   so the choice is deterministic.  :func:`describe` says which was taken.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+import threading
+from pathlib import Path
+
+import numpy as np
+import pyopencl as cl
+
+from . import params as _params
+
+__all__ = [
+    "NoDeviceError",
+    "ChannelError",
+    "DeviceInfo",
+    "list_devices",
+    "select_device",
+    "Runtime",
+    "kernel_dir",
+]
+
+_POCL_HELP = (
+    "no OpenCL device found. lscem needs an OpenCL platform: for a CPU device without "
+    "root, `pip install pocl-binary-distribution` (PoCL from PyPI); or, on Debian/Ubuntu, "
+    "`apt-get install pocl-opencl-icd`. `lscem devices` lists what is visible."
+)
+
+
+class NoDeviceError(RuntimeError):
+    """No usable OpenCL platform or device."""
+
+
+class ChannelError(RuntimeError):
+    """An emulated channel's producer and consumer counts disagree, or it overflowed."""
+
+
+def kernel_dir() -> Path:
+    """Folder holding the ``.cl`` files (installed package data, or the source tree)."""
+    try:
+        from importlib.resources import files
+
+        d = Path(str(files("lscem.kernels")))
+        if (d / "include" / "target.h").is_file():
+            return d
+    except (ImportError, ModuleNotFoundError, TypeError):
+        pass
+    d = Path(__file__).resolve().parent.parent / "kernels"
+    if (d / "include" / "target.h").is_file():
+        return d
+    raise FileNotFoundError("lscem kernels not found: the package is incomplete")
+
+
+def _platforms():
+    try:
+        return cl.get_platforms()
+    except cl.Error as e:  # PLATFORM_NOT_FOUND_KHR and friends
+        raise NoDeviceError(f"{_POCL_HELP} (pyopencl said: {e})") from None
+
+
+def _pocl_version(platform) -> tuple[int, ...] | None:
+    m = re.search(r"PoCL (\d+)\.(\d+)", platform.version) or re.search(
+        r"pocl (\d+)\.(\d+)", platform.version, re.I)
+    if "Portable Computing Language" not in platform.name and not m:
+        return None
+    return tuple(int(g) for g in m.groups()) if m else (0, 0)
+
+
+@dataclasses.dataclass(frozen=True)
+class DeviceInfo:
+    """What a record or a user needs to know about the device that ran a kernel."""
+
+    platform: str
+    platform_version: str
+    device: str
+    device_version: str
+    driver_version: str
+    compute_units: int
+    global_mem: int
+    max_alloc: int
+    index: str
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def __str__(self) -> str:
+        return f"{self.device} [{self.platform_version}] (platform:device {self.index})"
+
+
+def _info(pi: int, di: int, p, d) -> DeviceInfo:
+    return DeviceInfo(platform=p.name, platform_version=p.version, device=d.name,
+                      device_version=d.version, driver_version=d.driver_version,
+                      compute_units=d.max_compute_units, global_mem=d.global_mem_size,
+                      max_alloc=d.max_mem_alloc_size, index=f"{pi}:{di}")
+
+
+def list_devices() -> list[tuple[DeviceInfo, object]]:
+    """All (info, device) pairs, in platform order."""
+    out = []
+    for pi, p in enumerate(_platforms()):
+        try:
+            devs = p.get_devices()
+        except cl.Error:
+            continue
+        for di, d in enumerate(devs):
+            out.append((_info(pi, di, p, d), d))
+    return out
+
+
+def select_device(spec: str | None = None):
+    """The device to use, by the rules in the module docstring; returns (info, device)."""
+    devs = list_devices()
+    if not devs:
+        raise NoDeviceError(_POCL_HELP)
+    if spec is None:
+        spec = os.environ.get("PYOPENCL_CTX") or None
+    if spec is not None:
+        spec = spec.strip()
+        m = re.fullmatch(r"(\d+)(?::(\d+))?", spec)
+        if m:
+            pi, di = int(m.group(1)), int(m.group(2) or 0)
+            for info, d in devs:
+                if info.index == f"{pi}:{di}":
+                    return info, d
+            raise NoDeviceError(f"no OpenCL device {pi}:{di}; visible: "
+                                + "; ".join(f"{i.index} {i.platform} / {i.device}" for i, _ in devs))
+        for info, d in devs:
+            if spec.lower() in f"{info.platform} / {info.device}".lower():
+                return info, d
+        raise NoDeviceError(f"no OpenCL device matches {spec!r}; visible: "
+                            + "; ".join(f"{i.index} {i.platform} / {i.device}" for i, _ in devs))
+    pocl = []
+    for order, (info, d) in enumerate(devs):
+        v = _pocl_version(d.platform)
+        if v is not None and d.type & cl.device_type.CPU:
+            pocl.append((v, -order, info, d))
+    if pocl:
+        pocl.sort(key=lambda t: (t[0], t[1]), reverse=True)
+        return pocl[0][2], pocl[0][3]
+    return devs[0]
+
+
+class Runtime:
+    """A context and in-order profiling queue on one device, with a program cache.
+
+    Programs are cached per (file, build options); PoCL adds its own on-disk cache of
+    the compiled code.
+    """
+
+    def __init__(self, device: str | None = None):
+        self.info, self.device = select_device(device)
+        self.context = cl.Context([self.device])
+        self.queue = cl.CommandQueue(
+            self.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
+        self._programs: dict[tuple, cl.Program] = {}
+        self._kernels: dict[tuple, cl.Kernel] = {}
+        self._lock = threading.Lock()
+
+    def program(self, filename: str, values: dict) -> cl.Program:
+        """Build (or fetch from the cache) ``kernels/filename`` with parameter ``values``."""
+        opts = tuple(_params.build_options(values))
+        key = (filename, opts)
+        with self._lock:
+            prg = self._programs.get(key)
+            if prg is None:
+                kd = kernel_dir()
+                src = (kd / filename).read_text()
+                prg = cl.Program(self.context, src).build(
+                    options=list(opts) + ["-I", str(kd / "include")])
+                self._programs[key] = prg
+            return prg
+
+    def kernel(self, filename: str, values: dict, name: str) -> cl.Kernel:
+        """The kernel ``name`` of :meth:`program` (cached: one object per build and name)."""
+        key = (filename, tuple(_params.build_options(values)), name)
+        k = self._kernels.get(key)
+        if k is None:
+            k = self._kernels[key] = cl.Kernel(self.program(filename, values), name)
+        return k
+
+    def check_alloc(self, nbytes: int, what: str) -> None:
+        """Raise MemoryError naming ``what`` if a buffer of nbytes cannot fit the device."""
+        d = self.device
+        if nbytes > d.max_mem_alloc_size or nbytes > d.global_mem_size:
+            raise MemoryError(
+                f"{what} needs {nbytes / 2**20:.1f} MiB, more than the device "
+                f"{d.name!r} allows ({d.max_mem_alloc_size / 2**20:.0f} MiB per buffer, "
+                f"{d.global_mem_size / 2**20:.0f} MiB in all); use a smaller stack, the "
+                f"linear layout (1/8 the memory) or the MPI renderer")
+
+
+class EmulatedChannel:
+    """Buffers of one emulated channel: data segments per compute unit and the counts of
+    its two ends (see kernels/include/target.h)."""
+
+    def __init__(self, rt: Runtime, name: str, itemsize: int, capacity: int, num_cu: int):
+        self.name, self.capacity, self.num_cu = name, int(capacity), num_cu
+        mf = cl.mem_flags
+        self.data = cl.Buffer(rt.context, mf.READ_WRITE, size=max(itemsize * self.capacity * num_cu, 4))
+        self.wcount = cl.Buffer(rt.context, mf.READ_WRITE, size=8 * num_cu)
+        self.rcount = cl.Buffer(rt.context, mf.READ_WRITE, size=8 * num_cu)
+
+    def writer_args(self):
+        return [self.data, self.wcount, np.uint32(self.capacity)]
+
+    def reader_args(self):
+        return [self.data, self.rcount, np.uint32(self.capacity)]
+
+    def reset(self, queue):
+        z = np.zeros(2 * self.num_cu, np.uint32)
+        cl.enqueue_copy(queue, self.wcount, z)
+        cl.enqueue_copy(queue, self.rcount, z)
+
+    def check(self, queue, expected_total: int | None = None) -> int:
+        """Check counts after a frame; return the total moved.  Raises ChannelError."""
+        w = np.empty(2 * self.num_cu, np.uint32)
+        r = np.empty(2 * self.num_cu, np.uint32)
+        cl.enqueue_copy(queue, w, self.wcount)
+        cl.enqueue_copy(queue, r, self.rcount).wait()
+        n = self.num_cu
+        if w[n:].max(initial=0) > self.capacity:
+            raise ChannelError(f"channel {self.name!r} overflowed: a tile wrote "
+                               f"{int(w[n:].max())} elements, capacity {self.capacity}")
+        if not np.array_equal(w[:n], r[:n]):
+            raise ChannelError(f"channel {self.name!r}: producers wrote {w[:n].tolist()} "
+                               f"elements per compute unit, consumers read {r[:n].tolist()}")
+        total = int(w[:n].sum())
+        if expected_total is not None and total != expected_total:
+            raise ChannelError(f"channel {self.name!r} moved {total} elements, expected "
+                               f"{expected_total}")
+        return total

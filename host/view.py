@@ -1,0 +1,202 @@
+"""Views and the ray geometry they give.
+
+Conventions
+-----------
+Volumes are NumPy arrays indexed ``(z, y, x)``; slice 0 is the tissue surface and z
+grows with depth.  Voxel spacing is ``(z, y, x)`` in micrometres.  Voxel centres sit at
+integer indices; the rendered box is the hull of the voxel centres, ``[0, n-1]`` along
+each axis, so every sample has all eight trilinear corners.
+
+The camera is a parallel projection.  With no rotation it looks along +z (from the
+surface into the tissue); image column = +x, image row = +y, so the axis-aligned MIP of
+a stack is ``stack.max(axis=0)``.  ``rotate=(ax, ay, az)`` in degrees turns the volume
+about its centre, first about the screen's x axis by ax, then about its y axis by ay,
+then about its z (viewing) axis by az, each counter-clockwise when looking from the
+positive axis towards the origin (right-hand rule): ``R = Rz(az) @ Ry(ay) @ Rx(ax)``, and
+a volume point q appears at screen position ``R @ (q - centre)``.
+
+Zoom 1 fits the volume's x-y extent into the image: the pixel pitch (µm) is
+``max((nx-1) sx / (W-1), (ny-1) sy / (H-1))``, so an image of the stack's own size puts
+pixel centres on voxel centres.  ``pan`` shifts the image centre, in µm on the screen.
+
+Samples.  ``step`` is in voxels, as a max-norm in index space: one step advances no
+index by more than ``step`` (for the unrotated view, one slice per step).  Along each
+ray, sample ``n`` lies at distance ``n * dt`` (µm) from the plane through voxel (0, 0, 0)
+perpendicular to the view direction.  The sample grid is therefore global: a part of the
+volume, or the newest slab of an accumulating one, samples exactly where a render of the
+whole volume does.  Nearest-point depth is reported as ``n * dt``: for the unrotated
+view, the depth below slice 0 in µm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["View", "RayGeometry", "ViewError", "rotation_matrix", "ray_geometry"]
+
+
+class ViewError(ValueError):
+    """A view parameter is invalid."""
+
+
+def rotation_matrix(rotate: Sequence[float]) -> np.ndarray:
+    """``Rz(az) @ Ry(ay) @ Rx(ax)`` for ``rotate = (ax, ay, az)`` in degrees (xyz order)."""
+    ax, ay, az = (math.radians(float(a)) for a in rotate)
+    cx, sx_, cy, sy_, cz, sz_ = (math.cos(ax), math.sin(ax), math.cos(ay), math.sin(ay),
+                                 math.cos(az), math.sin(az))
+    rx = np.array([[1, 0, 0], [0, cx, -sx_], [0, sx_, cx]])
+    ry = np.array([[cy, 0, sy_], [0, 1, 0], [-sy_, 0, cy]])
+    rz = np.array([[cz, -sz_, 0], [sz_, cz, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+@dataclasses.dataclass(frozen=True)
+class View:
+    """A parallel-projection view.
+
+    Parameters
+    ----------
+    rotate : (float, float, float)
+        Rotation of the volume in degrees about the screen's x, y and z axes, applied in
+        that order (see the module documentation).
+    size : (int, int)
+        Image width and height in pixels.
+    zoom : float
+        Magnification; 1 fits the volume's x-y extent into the image.
+    pan : (float, float)
+        Shift of the image centre on the screen, in µm (x right, y down).
+    step : float
+        Sample spacing along the ray in voxels (max-norm in index space).
+    """
+
+    rotate: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    size: tuple[int, int] = (512, 512)
+    zoom: float = 1.0
+    pan: tuple[float, float] = (0.0, 0.0)
+    step: float = 1.0
+
+    def __post_init__(self):
+        rot = tuple(float(a) for a in self.rotate)
+        if len(rot) != 3 or not all(math.isfinite(a) for a in rot):
+            raise ViewError(f"rotate must be three finite angles in degrees, got {self.rotate!r}")
+        size = tuple(self.size)
+        if len(size) != 2 or not all(isinstance(s, (int, np.integer)) for s in size):
+            raise ViewError(f"size must be (width, height) in pixels, got {self.size!r}")
+        if min(size) < 1:
+            raise ViewError(f"image size must be at least 1x1 pixels, got {size[0]}x{size[1]}")
+        if max(size) > 16384:
+            raise ViewError(f"image size {size[0]}x{size[1]} exceeds 16384 pixels per side")
+        if not (math.isfinite(self.zoom) and self.zoom > 0):
+            raise ViewError(f"zoom must be a positive finite number, got {self.zoom!r}")
+        pan = tuple(float(p) for p in self.pan)
+        if len(pan) != 2 or not all(math.isfinite(p) for p in pan):
+            raise ViewError(f"pan must be two finite offsets in µm, got {self.pan!r}")
+        if not (math.isfinite(self.step) and self.step > 0):
+            raise ViewError(f"step must be a positive number of voxels, got {self.step!r}")
+        object.__setattr__(self, "rotate", rot)
+        object.__setattr__(self, "size", (int(size[0]), int(size[1])))
+        object.__setattr__(self, "pan", pan)
+        object.__setattr__(self, "zoom", float(self.zoom))
+        object.__setattr__(self, "step", float(self.step))
+
+    def replace(self, **changes) -> "View":
+        """A copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclasses.dataclass(frozen=True)
+class RayGeometry:
+    """Ray parameters of a view over a volume, in index space (x, y, z order), float64.
+
+    Sample ``n`` of pixel ``(px, py)`` is at ``p00 + px*du + py*dv + n*dstep``.
+    """
+
+    p00: np.ndarray
+    du: np.ndarray
+    dv: np.ndarray
+    dstep: np.ndarray
+    dt: float            #: µm between samples along the ray
+    pixel: float         #: µm per pixel
+    direction: np.ndarray  #: unit view direction in µm space (x, y, z)
+    dims: tuple[int, int, int]  #: (nx, ny, nz)
+    width: int
+    height: int
+
+    @property
+    def max_samples(self) -> int:
+        """Upper bound of the samples on any ray (plus one for rounding)."""
+        best = math.inf
+        for a in range(3):
+            d = abs(self.dstep[a])
+            if d > 1e-12:
+                best = min(best, (self.dims[a] - 1) / d)
+        return int(math.floor(best)) + 2
+
+    def origins(self) -> np.ndarray:
+        """Sample-0 positions of all rays, shape (height, width, 3), float64."""
+        px = np.arange(self.width, dtype=np.float64)
+        py = np.arange(self.height, dtype=np.float64)
+        return (self.p00 + px[None, :, None] * self.du + py[:, None, None] * self.dv)
+
+    def as_float4(self) -> dict[str, np.ndarray]:
+        """p00, du, dv, dstep as float32 4-vectors for the kernels."""
+        out = {}
+        for name in ("p00", "du", "dv", "dstep"):
+            v = np.zeros(4, np.float32)
+            v[:3] = getattr(self, name)
+            out[name] = v
+        return out
+
+
+def ray_geometry(view: View, shape_zyx: Sequence[int], spacing_zyx: Sequence[float]) -> RayGeometry:
+    """The ray parameters of ``view`` over a volume of ``shape_zyx`` and ``spacing_zyx``.
+
+    Raises
+    ------
+    ViewError
+        If the spacing is not three positive finite numbers or the shape is not 3-D.
+    """
+    if len(shape_zyx) != 3:
+        raise ViewError(f"volume shape must be (z, y, x), got {tuple(shape_zyx)!r}")
+    sp = np.asarray([float(s) for s in spacing_zyx][::-1]) if len(spacing_zyx) == 3 else None
+    if sp is None or not np.all(np.isfinite(sp)) or np.any(sp <= 0):
+        raise ViewError(f"spacing must be three positive finite numbers (z, y, x) in µm, "
+                        f"got {tuple(spacing_zyx)!r}")
+    nz, ny, nx = (int(n) for n in shape_zyx)
+    n = np.array([nx, ny, nz], dtype=np.float64)
+    w, h = view.size
+    r = rotation_matrix(view.rotate)
+    rt = r.T
+    ex, ey, ez = rt[:, 0], rt[:, 1], rt[:, 2]       # screen axes in volume µm space
+    ext_x = (nx - 1) * sp[0]
+    ext_y = (ny - 1) * sp[1]
+    pix = max(ext_x / max(w - 1, 1), ext_y / max(h - 1, 1))
+    if pix <= 0:
+        pix = float(min(sp[0], sp[1]))
+    pix /= view.zoom
+    centre_idx = (n - 1) / 2
+    # Distance along the view direction from the volume centre to the plane through
+    # voxel (0,0,0): sample n sits at tau0 + n*dt.
+    q0 = -centre_idx * sp
+    tau0 = float(q0 @ ez)
+    d_idx = ez / sp                                   # index units per µm
+    dom = float(np.max(np.abs(d_idx)))
+    dt = view.step / dom
+    sx0 = (-(w - 1) / 2) * pix + view.pan[0]
+    sy0 = (-(h - 1) / 2) * pix + view.pan[1]
+    p00 = centre_idx + (sx0 * ex + sy0 * ey + tau0 * ez) / sp
+    du = ex * pix / sp
+    dv = ey * pix / sp
+    dstep = d_idx * dt
+
+    def snap(v):
+        v = v.copy()
+        v[np.abs(v) < 1e-12] = 0.0
+        return v
+
+    return RayGeometry(p00=p00, du=snap(du), dv=snap(dv), dstep=snap(dstep), dt=dt, pixel=pix,
+                       direction=ez, dims=(nx, ny, nz), width=w, height=h)

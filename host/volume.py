@@ -1,0 +1,161 @@
+"""The volume: a (possibly growing) stack of slices with its voxel spacing."""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["Volume", "VolumeError", "SUPPORTED_DTYPES", "check_spacing"]
+
+#: dtypes the kernels read.
+SUPPORTED_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.float32))
+
+
+class VolumeError(ValueError):
+    """The array or spacing cannot be rendered."""
+
+
+def check_spacing(spacing) -> tuple[float, float, float]:
+    """Spacing as three positive finite floats (z, y, x) in µm, else VolumeError."""
+    try:
+        sp = tuple(float(s) for s in spacing)
+    except (TypeError, ValueError):
+        raise VolumeError(f"spacing must be three numbers (z, y, x) in µm, got {spacing!r}") from None
+    if len(sp) != 3 or not all(math.isfinite(s) and s > 0 for s in sp):
+        raise VolumeError(f"spacing must be three positive finite numbers (z, y, x) in µm, "
+                          f"got {spacing!r}")
+    return sp
+
+
+def _check_array(a: np.ndarray, what: str) -> None:
+    if a.size == 0:
+        raise VolumeError(f"{what} is empty (shape {a.shape})")
+    if a.dtype not in SUPPORTED_DTYPES:
+        raise VolumeError(f"{what} has dtype {a.dtype}; supported: uint8, uint16 (12-bit data "
+                          f"in 16 bits is fine), float32. Convert with .astype(...)")
+    if a.dtype.kind == "f":
+        bad = ~np.isfinite(a)
+        if bad.any():
+            raise VolumeError(f"{what} holds {int(bad.sum())} NaN or Inf values; "
+                              f"replace them (numpy.nan_to_num) before rendering")
+
+
+class Volume:
+    """A stack of slices ``(z, y, x)`` with voxel spacing ``(z, y, x)`` in µm.
+
+    A volume is either complete (``Volume(array, spacing)``) or grows slice by slice
+    (``Volume.growing((ny, nx), nz_max, dtype, spacing)`` then :meth:`append`), as in
+    acquisition.  Renderers keep device copies in step with :attr:`nz` and update only
+    what changed.
+
+    A single plane (a 2-D array or ``nz == 1``) is rendered as a slab one spacing thick:
+    the plane is repeated once, which the trilinear fetch needs.
+
+    Parameters
+    ----------
+    data : array_like
+        uint8, uint16 or float32, 2-D ``(y, x)`` or 3-D ``(z, y, x)``; y and x at least 2.
+    spacing : (float, float, float)
+        Voxel size (z, y, x) in µm.
+    z_offset : int
+        Global index of the first slice, when this volume is one part of a larger one
+        (MPI ranks); ``global_nz`` is then the whole volume's slice count.
+    """
+
+    def __init__(self, data, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
+                 z_offset: int = 0, global_nz: int | None = None):
+        a = np.asarray(data)
+        if a.ndim == 2:
+            a = a[None]
+        if a.ndim != 3:
+            raise VolumeError(f"volume must be a 2-D slice or a 3-D (z, y, x) stack, got "
+                              f"{a.ndim}-D array of shape {a.shape}")
+        _check_array(a, "volume")
+        if a.shape[1] < 2 or a.shape[2] < 2:
+            raise VolumeError(f"volume needs at least 2 voxels along y and x, got shape {a.shape}")
+        self.spacing = check_spacing(spacing)
+        self.single_plane = a.shape[0] == 1
+        if self.single_plane:
+            a = np.concatenate([a, a])
+        self._data = np.ascontiguousarray(a)
+        self.nz = a.shape[0]
+        self.z_offset = int(z_offset)
+        self._global_nz = global_nz
+        self.lock = threading.RLock()
+        self.version = 0
+
+    @classmethod
+    def growing(cls, shape_yx, nz_max: int, dtype, spacing) -> "Volume":
+        """An empty volume of capacity ``nz_max`` slices, to be filled by :meth:`append`."""
+        ny, nx = (int(s) for s in shape_yx)
+        if nz_max < 2:
+            raise VolumeError(f"a growing volume needs room for at least 2 slices, got {nz_max}")
+        probe = np.zeros((1, max(ny, 1), max(nx, 1)), dtype=dtype)
+        _check_array(probe, "volume")
+        if ny < 2 or nx < 2:
+            raise VolumeError(f"slices need at least 2 voxels along y and x, got ({ny}, {nx})")
+        v = cls.__new__(cls)
+        v.spacing = check_spacing(spacing)
+        v.single_plane = False
+        v._data = np.zeros((nz_max, ny, nx), dtype=dtype)
+        v.nz = 0
+        v.z_offset = 0
+        v._global_nz = None
+        v.lock = threading.RLock()
+        v.version = 0
+        return v
+
+    def append(self, slice_yx) -> int:
+        """Append the next slice (copied); return its index."""
+        s = np.asarray(slice_yx)
+        with self.lock:
+            if s.shape != self._data.shape[1:]:
+                raise VolumeError(f"slice {self.nz} has shape {s.shape}, the volume's slices "
+                                  f"are {self._data.shape[1:]}")
+            if s.dtype != self._data.dtype:
+                raise VolumeError(f"slice {self.nz} has dtype {s.dtype}, the volume's is "
+                                  f"{self._data.dtype}")
+            _check_array(s, f"slice {self.nz}")
+            if self.nz >= self._data.shape[0]:
+                raise VolumeError(f"volume is full ({self._data.shape[0]} slices)")
+            self._data[self.nz] = s
+            self.nz += 1
+            self.version += 1
+            return self.nz - 1
+
+    @property
+    def data(self) -> np.ndarray:
+        """The slices acquired so far, (nz, ny, nx) (a view; do not write)."""
+        return self._data[: self.nz]
+
+    @property
+    def capacity(self) -> int:
+        return self._data.shape[0]
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.nz,) + self._data.shape[1:]
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self._data.dtype
+
+    @property
+    def global_nz(self) -> int:
+        return self._global_nz if self._global_nz is not None else self.z_offset + self.nz
+
+    @property
+    def global_shape(self) -> tuple[int, int, int]:
+        return (self.global_nz,) + self._data.shape[1:]
+
+    @property
+    def nbytes(self) -> int:
+        return self.data.nbytes
+
+    def __repr__(self) -> str:
+        return (f"Volume(shape={self.shape}, dtype={self.dtype}, spacing={self.spacing}"
+                + (f", z_offset={self.z_offset}, global_nz={self.global_nz}" if self.z_offset or self._global_nz else "")
+                + ")")

@@ -1,0 +1,63 @@
+/*
+ * params.h -- re-checks every build parameter that host/params.py declares.
+ *
+ * The Python table is the single declaration (default, help, constraint) and renders the
+ * -D options; this header repeats only the constraints, so a build driven by a vendor
+ * SDK's command line fails here, with the parameter's name, rather than deep inside a
+ * kernel.  No default is given here on purpose: a missing -D is an error.
+ */
+#ifndef LSCEM_PARAMS_H
+#define LSCEM_PARAMS_H
+
+/* VOXEL_TYPE: exactly one of the flags. */
+#if defined(VOXEL_TYPE_UINT8) + defined(VOXEL_TYPE_UINT16) + defined(VOXEL_TYPE_FLOAT32) != 1
+#error "exactly one of -DVOXEL_TYPE_UINT8, -DVOXEL_TYPE_UINT16, -DVOXEL_TYPE_FLOAT32 is required"
+#endif
+
+/* LAYOUT */
+#if defined(LAYOUT_LINEAR) + defined(LAYOUT_CUBIC) != 1
+#error "exactly one of -DLAYOUT_LINEAR, -DLAYOUT_CUBIC is required"
+#endif
+
+/* MODE */
+#if defined(MODE_MIP) + defined(MODE_MINIP) + defined(MODE_AVERAGE) + defined(MODE_NEAREST) + defined(MODE_ALPHA) != 1
+#error "exactly one of -DMODE_MIP, -DMODE_MINIP, -DMODE_AVERAGE, -DMODE_NEAREST, -DMODE_ALPHA is required"
+#endif
+
+#ifndef BRICK
+#error "BRICK (cells per brick edge) is required"
+#elif BRICK < 1 || BRICK > 64 || (BRICK & (BRICK - 1)) != 0
+#error "BRICK must be a power of two in 1..64"
+#endif
+
+#ifndef TF_SIZE
+#error "TF_SIZE (transfer function entries) is required"
+#elif TF_SIZE < 2 || TF_SIZE > 4096
+#error "TF_SIZE must be in 2..4096"
+#endif
+
+#ifndef NUM_CU
+#error "NUM_CU (compute units per pipeline stage) is required"
+#elif NUM_CU < 1 || NUM_CU > 64
+#error "NUM_CU must be in 1..64"
+#endif
+
+#ifndef CHANNEL_DEPTH
+#error "CHANNEL_DEPTH is required"
+#elif CHANNEL_DEPTH < 1 || CHANNEL_DEPTH > 8192 || (CHANNEL_DEPTH & (CHANNEL_DEPTH - 1)) != 0
+#error "CHANNEL_DEPTH must be a power of two in 1..8192"
+#endif
+
+#if !defined(WG_X) || !defined(WG_Y)
+#error "WG_X and WG_Y (NDRange work-group shape) are required"
+#elif WG_X < 1 || WG_X > 256 || WG_Y < 1 || WG_Y > 256
+#error "WG_X and WG_Y must be in 1..256"
+#endif
+
+#ifndef COUNT_ACCESS
+#error "COUNT_ACCESS (0 or 1) is required"
+#elif COUNT_ACCESS != 0 && COUNT_ACCESS != 1
+#error "COUNT_ACCESS must be 0 or 1"
+#endif
+
+#endif /* LSCEM_PARAMS_H */
