@@ -1,0 +1,43 @@
+"""Shared fixtures: one OpenCL runtime (PoCL CPU device) for the whole session."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from lscem.runtime import Runtime
+
+
+@pytest.fixture(scope="session")
+def runtime():
+    """The default device (PoCL CPU unless PYOPENCL_CTX says otherwise)."""
+    return Runtime()
+
+
+def shared_data_dir() -> Path:
+    env = os.environ.get("LSCEM_SHARED_DATA")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def smooth_volume(shape, dtype, seed=0):
+    """A smooth random volume (gradients small enough that float32 position rounding
+    stays far below the tolerances), scaled to the dtype's usual range."""
+    rng = np.random.default_rng(seed)
+    a = ndimage.gaussian_filter(rng.random(shape), 1.5)
+    a = (a - a.min()) / (a.max() - a.min())
+    dtype = np.dtype(dtype)
+    if dtype == np.uint8:
+        return (a * 255).round().astype(np.uint8)
+    if dtype == np.uint16:
+        return (a * 4095).round().astype(np.uint16)
+    return a.astype(np.float32)
+
+
+def value_range(dtype) -> float:
+    return {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 4095.0}.get(np.dtype(dtype), 1.0)

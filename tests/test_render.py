@@ -1,0 +1,155 @@
+"""The ray caster against independent references.
+
+Tolerances.  Both sides sample the same float32 ray parameters (their float64 origin is
+checked separately against an independent geometry); the kernel marches by repeated
+float32 addition and interpolates in float32, the reference interpolates in float64 at
+the exact positions with scipy.ndimage.map_coordinates(order=1).  On the smooth test
+volumes the difference stays below 1e-5 of the value range per sample; the tests allow
+2e-5 of the range (12-bit data: 0.08 of a grey level).  Alpha: 1e-5 absolute in opacity
+and premultiplied colour.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import lscem
+from lscem.reference import reference_finish, reference_geometry, reference_render
+from lscem.render import Renderer
+
+from conftest import smooth_volume, value_range
+
+SPACING = (2.0, 0.7, 0.5)
+VIEWS = [(0, 0, 0), (30, 20, 0), (-50, 10, 70), (180, 0, 0), (90, 0, 0), (0, -90, 0)]
+VARIANTS = [("ndrange", "cubic"), ("pipeline", "cubic"), ("ndrange", "linear"),
+            ("pipeline", "linear")]
+
+
+@pytest.fixture(scope="module")
+def renderers(runtime):
+    return {vl: Renderer(variant=vl[0], layout=vl[1], runtime=runtime) for vl in VARIANTS}
+
+
+def _kw(mode, dtype):
+    rng = value_range(dtype)
+    if mode == "nearest":
+        return {"threshold": 0.6 * rng}
+    if mode == "alpha":
+        return {"tf": lscem.TransferFunction.ramp(0.25 * rng, 0.95 * rng, opacity=0.2),
+                "ert": 0.99}
+    return {}
+
+
+
+
+@pytest.mark.parametrize("rot", VIEWS)
+def test_geometry_matches_independent_derivation(rot):
+    view = lscem.View(rotate=rot, size=(40, 30), zoom=0.8, pan=(1.5, -2.0), step=0.7)
+    g = lscem.ray_geometry(view, (20, 33, 47), SPACING)
+    p00, du, dv, dstep, dt = reference_geometry(view, (20, 33, 47), SPACING)
+    for a, b in [(g.p00, p00), (g.du, du), (g.dv, dv), (g.dstep, dstep)]:
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+    assert g.dt == pytest.approx(dt, rel=1e-12)
+    # step is a max-norm in index space
+    assert np.max(np.abs(g.dstep)) == pytest.approx(0.7, rel=1e-12)
+
+
+@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: "-".join(v))
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
+def test_axis_aligned_mip_equals_numpy_max(renderers, variant, dtype):
+    rng = np.random.default_rng(1)
+    hi = 255 if dtype == np.uint8 else 4095
+    stack = rng.integers(0, hi + 1, (13, 29, 37)).astype(dtype)
+    if dtype == np.float32:
+        stack = rng.random((13, 29, 37)).astype(np.float32)
+    # anisotropic: z much coarser, still one slice per step for the axis view
+    vol = lscem.Volume(stack, spacing=(3.0, 0.5, 0.5))
+    f = renderers[variant].render(vol, lscem.View(size=(37, 29)), "mip")
+    np.testing.assert_array_equal(f.image, stack.max(axis=0).astype(np.float32))
+    np.testing.assert_array_equal(f.partial[..., 1], 13)
+    fmin = renderers[variant].render(vol, lscem.View(size=(37, 29)), "minip")
+    np.testing.assert_array_equal(fmin.image, stack.min(axis=0).astype(np.float32))
+    # looking from below (rotate 180 about x) mirrors rows
+    fb = renderers[variant].render(vol, lscem.View(size=(37, 29), rotate=(180, 0, 0)), "mip")
+    np.testing.assert_array_equal(fb.image, stack.max(axis=0)[::-1].astype(np.float32))
+
+
+@pytest.mark.parametrize("mode", ["mip", "minip", "average", "nearest", "alpha"])
+@pytest.mark.parametrize("rot", VIEWS)
+def test_ndrange_matches_reference(renderers, mode, rot):
+    dtype = np.uint16
+    stack = smooth_volume((20, 33, 47), dtype)
+    vol = lscem.Volume(stack, spacing=SPACING)
+    view = lscem.View(rotate=rot, size=(40, 30), zoom=0.8, step=0.8)
+    kw = _kw(mode, dtype)
+    f = renderers[("ndrange", "cubic")].render(vol, view, mode, **kw)
+    g = f.geometry
+    ref, info = reference_render(stack, SPACING, view, mode,
+                                 geometry=(g.p00, g.du, g.dv, g.dstep, g.dt), **kw)
+    assert f.samples == info["samples"] > 0
+    if mode == "alpha":
+        np.testing.assert_allclose(f.partial, ref, rtol=0, atol=1e-5)
+        assert ref[..., 3].max() > 0.3          # the test sees real opacity
+        return
+    tol = 2e-5 * value_range(dtype)
+    np.testing.assert_allclose(f.image, reference_finish(mode, ref), rtol=0, atol=tol)
+    if mode in ("mip", "minip", "average"):
+        np.testing.assert_array_equal(f.partial[..., 1], ref[..., 1])
+    if mode == "nearest":
+        np.testing.assert_array_equal(f.partial[..., 2], ref[..., 2])
+        hit = ref[..., 2] > 0
+        assert 0 < hit.sum() < hit.size
+        np.testing.assert_allclose(f.depth[hit], ref[..., 1][hit], rtol=1e-6)
+        assert np.isnan(f.depth[~hit]).all()
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
+@pytest.mark.parametrize("mode", ["mip", "average", "nearest", "alpha"])
+def test_all_variants_agree(renderers, runtime, dtype, mode):
+    """Pipeline and NDRange, cubic and linear, every brick preset: the same image."""
+    stack = smooth_volume((18, 31, 26), dtype, seed=3)
+    vol = lscem.Volume(stack, spacing=(1.5, 0.6, 0.6))
+    view = lscem.View(rotate=(35, -25, 10), size=(29, 23), zoom=0.9)
+    kw = _kw(mode, dtype)
+    base = renderers[("ndrange", "cubic")].render(vol, view, mode, **kw).partial
+    others = [r.render(vol, view, mode, **kw).partial for r in renderers.values()]
+    for preset in ("pocl-small-brick", "pocl-large-brick", "pocl-unbricked"):
+        for variant in ("ndrange", "pipeline"):
+            r = Renderer(variant=variant, layout="cubic", preset=preset, runtime=runtime)
+            others.append(r.render(vol, view, mode, **kw).partial)
+    for o in others:
+        np.testing.assert_allclose(o, base, rtol=1e-6, atol=1e-6 * value_range(dtype))
+
+
+def test_single_plane_renders_as_thin_slab(renderers):
+    img = smooth_volume((1, 20, 24), np.uint16)[0]
+    vol = lscem.Volume(img, spacing=(1.0, 0.5, 0.5))
+    f = renderers[("ndrange", "cubic")].render(vol, lscem.View(size=(24, 20)), "mip")
+    np.testing.assert_array_equal(f.image, img.astype(np.float32))
+
+
+def test_pipeline_with_one_compute_unit_and_small_tiles(runtime, monkeypatch):
+    """Many tiles, one compute unit: channels reset and counts add up across tiles."""
+    import lscem.render as render_mod
+
+    monkeypatch.setattr(render_mod, "SAMPLE_BUDGET", 200)
+    stack = smooth_volume((12, 21, 19), np.uint16, seed=5)
+    vol = lscem.Volume(stack, spacing=(1.0, 1.0, 1.0))
+    view = lscem.View(rotate=(20, 30, 0), size=(19, 21))
+    a = Renderer(variant="pipeline", runtime=runtime, NUM_CU=1).render(vol, view, "average")
+    b = Renderer(variant="ndrange", runtime=runtime).render(vol, view, "average")
+    np.testing.assert_allclose(a.partial, b.partial, rtol=1e-6)
+
+
+def test_channel_overflow_is_caught(runtime, monkeypatch):
+    """An emulated channel too small for its stream raises, never writes out of bounds."""
+    from lscem.render import Renderer as R
+    from lscem.runtime import ChannelError
+    from lscem.view import RayGeometry
+
+    monkeypatch.setattr(RayGeometry, "max_samples", property(lambda self: 3))
+    stack = smooth_volume((12, 16, 16), np.uint16)
+    with pytest.raises(ChannelError, match="samples.*overflowed"):
+        R(variant="pipeline", runtime=runtime).render(
+            lscem.Volume(stack), lscem.View(size=(16, 16)), "mip")
