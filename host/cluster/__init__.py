@@ -1,0 +1,44 @@
+"""Sort-last parallel rendering over MPI: slab decomposition and image compositing.
+
+Each rank renders the z slab it owns (:mod:`lscem.cluster.decompose`) into a full-size
+partial image; :func:`composite` merges the partial images by binary swap
+(:mod:`lscem.cluster.compositing`). Nothing here needs OpenCL, and importing it does not
+import mpi4py (so it does not initialise MPI).
+"""
+
+from .compositing import (
+    ALIASES,
+    OPERATORS,
+    ClusterError,
+    CompositeStats,
+    Operator,
+    abort_on_error,
+    combine,
+    composite,
+    composite_reference,
+    empty_image,
+    finish_average,
+    get_operator,
+    plan_binary_swap,
+    simulate_composite,
+)
+from .decompose import slab_bounds, visibility_order
+
+__all__ = [
+    "ALIASES",
+    "OPERATORS",
+    "ClusterError",
+    "CompositeStats",
+    "Operator",
+    "abort_on_error",
+    "combine",
+    "composite",
+    "composite_reference",
+    "empty_image",
+    "finish_average",
+    "get_operator",
+    "plan_binary_swap",
+    "simulate_composite",
+    "slab_bounds",
+    "visibility_order",
+]

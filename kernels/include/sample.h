@@ -43,7 +43,9 @@ typedef float8 voxel8_t;
 
 #define BRICK_CELLS (BRICK * BRICK * BRICK)
 
-inline float lerp1(float a, float b, float t) { return a + t * (b - a); }
+/* Weights form: exact at both ends (t = 0 gives a, t = 1 gives b), unlike a + t*(b-a),
+ * so a sample on the buffer's upper face returns that face's voxel exactly. */
+inline float lerp1(float a, float b, float t) { return a * (1.0f - t) + b * t; }
 
 /* Trilinear interpolation of the eight corners c (corner index dz*4 + dy*2 + dx). */
 inline float trilinear8(float8 c, float fx, float fy, float fz)

@@ -1,0 +1,27 @@
+# Fresh-machine entry points (README): `make demo` and `make test`.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+
+.PHONY: setup demo test bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: setup.cfg pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $@
+
+# The main job on the built-in data.
+demo: setup
+	$(BIN)/lscem acquire --out lscem-out
+
+test: setup
+	$(BIN)/python -m pytest
+
+bench: setup
+	$(BIN)/lscem bench
+
+clean:
+	rm -rf $(VENV) lscem-out build *.egg-info

@@ -1,0 +1,258 @@
+"""The ``lscem`` command line.
+
+::
+
+    lscem devices
+    lscem render [STACK] -o out.png --mode mip --rotate 30,20,0 --size 512x512 [--json]
+    lscem acquire [...]            (see `lscem acquire --help`)
+    lscem bench [--full]           (see `lscem bench --help`)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from . import params as _params
+
+DEFAULT_OUT = Path("lscem-out")
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(t) for t in text.replace(" ", "").split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what} must be {n} comma-separated numbers, got {text!r}") from None
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"{what} must be {n} comma-separated finite numbers, got {text!r}")
+    return vals
+
+
+def _rotate(text):
+    return _floats(text, 3, "--rotate")
+
+
+def _pan(text):
+    return _floats(text, 2, "--pan")
+
+
+def _spacing(text):
+    from .io import parse_spacing
+
+    return parse_spacing(text)
+
+
+def _size(text):
+    from .io import parse_size
+
+    return parse_size(text)
+
+
+def _shape3(text: str) -> tuple[int, int, int]:
+    try:
+        parts = tuple(int(t) for t in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"shape must be ZxYxX, e.g. 40x1024x1024, got {text!r}") from None
+    if len(parts) != 3 or min(parts) < 2:
+        raise argparse.ArgumentTypeError(f"shape must be ZxYxX with each at least 2, got {text!r}")
+    return parts  # type: ignore[return-value]
+
+
+def add_view_args(p: argparse.ArgumentParser, *, size_default=(512, 512)) -> None:
+    g = p.add_argument_group("view")
+    g.add_argument("--rotate", type=_rotate, default=(0.0, 0.0, 0.0), metavar="AX,AY,AZ",
+                   help="rotation in degrees about the screen's x, then y, then z axis (default 0,0,0: look down +z)")
+    g.add_argument("--size", type=_size, default=size_default, metavar="WxH",
+                   help="image size in pixels (default %(default)s)")
+    g.add_argument("--zoom", type=float, default=1.0, help="magnification; 1 fits the x-y extent (default 1)")
+    g.add_argument("--pan", type=_pan, default=(0.0, 0.0), metavar="X,Y", help="image centre shift in µm")
+    g.add_argument("--step", type=float, default=1.0, help="sample step in voxels (default 1)")
+
+
+def add_render_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("rendering")
+    g.add_argument("--mode", choices=_params.MODES, default="mip", help="compositing mode (default mip)")
+    g.add_argument("--threshold", type=float, default=None,
+                   help="nearest-point threshold in data units (default: Otsu's threshold)")
+    g.add_argument("--variant", choices=("ndrange", "pipeline"), default="ndrange",
+                   help="kernel variant (default ndrange)")
+    g.add_argument("--layout", choices=_params.LAYOUTS, default="cubic", help="volume layout (default cubic)")
+    g.add_argument("--preset", choices=sorted(_params.PRESETS), default="pocl", help="build-parameter preset")
+    g.add_argument("--device", default=None,
+                   help="OpenCL device: 'P:D' indices or a name substring (default: PYOPENCL_CTX, else PoCL CPU)")
+
+
+def add_input_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("input")
+    g.add_argument("--spacing", type=_spacing, default=None, metavar="Z,Y,X",
+                   help="voxel size in µm (overrides the file's; needed when it has none)")
+    g.add_argument("--channel", type=int, default=None, help="channel of a multi-channel file (default 0)")
+    g.add_argument("--phantom-shape", type=_shape3, default=(40, 1024, 1024), metavar="ZxYxX",
+                   help="shape of the built-in phantom when no STACK is given (default 40x1024x1024)")
+    g.add_argument("--dtype", choices=("uint16", "uint8", "float32"), default="uint16",
+                   help="dtype of the built-in phantom (default uint16, 12-bit)")
+
+
+def load_input(args):
+    """(Volume, description dict) from STACK or the built-in phantom."""
+    from .volume import Volume
+
+    if args.stack is None:
+        from .phantom import PHANTOM_SPACING, phantom
+
+        data = phantom(tuple(args.phantom_shape), dtype=np.dtype(args.dtype))
+        sp = args.spacing or PHANTOM_SPACING
+        return Volume(data, sp), {"input": "phantom", "shape": list(data.shape),
+                                  "dtype": str(data.dtype), "spacing": list(sp)}
+    from .io import read_stack
+
+    st = read_stack(args.stack, channel=args.channel, spacing=args.spacing)
+    if st.spacing is None:
+        raise CliError(f"{args.stack}: the file records no (complete) voxel size; give "
+                       f"--spacing Z,Y,X in µm (known: {st.metadata.get('partial_spacing')})")
+    return Volume(st.data, st.spacing), {"input": str(args.stack), "shape": list(st.data.shape),
+                                         "dtype": str(st.data.dtype), "spacing": list(st.spacing)}
+
+
+def view_from_args(args):
+    from .view import View
+
+    return View(rotate=args.rotate, size=tuple(args.size), zoom=args.zoom, pan=args.pan, step=args.step)
+
+
+def cmd_devices(args) -> int:
+    from .runtime import list_devices, select_device
+
+    devs = list_devices()
+    default, _ = select_device(args.device) if devs else (None, None)
+    if not devs:
+        print("no OpenCL devices")
+        return 1
+    for info, _ in devs:
+        mark = "*" if default is not None and info.index == default.index else " "
+        print(f"{mark} {info.index}  {info.platform} [{info.platform_version}] / {info.device} "
+              f"({info.compute_units} CU, {info.global_mem >> 20} MiB)")
+    print("* = the device lscem uses by default (PYOPENCL_CTX or --device choose another)")
+    return 0
+
+
+def cmd_render(args) -> int:
+    from .io import write_png
+    from .render import Renderer
+
+    if args.repeat < 1:
+        raise CliError("--repeat must be at least 1")
+    vol, desc = load_input(args)
+    view = view_from_args(args)
+    r = Renderer(args.device, variant=args.variant, layout=args.layout, preset=args.preset)
+    frames = []
+    t0 = time.perf_counter()
+    for _ in range(args.repeat):
+        frames.append(r.render(vol, view, args.mode, threshold=args.threshold))
+    wall = time.perf_counter() - t0
+    f = frames[-1]
+    out = Path(args.output) if args.output else DEFAULT_OUT / f"render-{args.mode}.png"
+    write_png(out, f.image)
+    extra = {}
+    if f.depth is not None:
+        dpath = out.with_name(out.stem + "-depth.png")
+        d = np.where(np.isfinite(f.depth), f.depth, 0.0)
+        write_png(dpath, d, window=(0.0, float(np.nanmax(f.depth)) if np.isfinite(f.depth).any() else 1.0))
+        extra["depth_png"] = str(dpath)
+    ms = [x.kernel_ms for x in frames]
+    if args.json:
+        rec = {
+            "device": r.device_info.device, "platform": r.device_info.platform_version,
+            "mode": args.mode, "variant": args.variant, "layout": args.layout,
+            "image": list(view.size), "samples": f.samples,
+            "kernel_ms": {"median": statistics.median(ms), "min": min(ms), "max": max(ms),
+                          "all": ms},
+            "msamples_per_s": f.samples / (statistics.median(ms) * 1e3),
+            "repeat": args.repeat, "wall_s": wall, "output": str(out), **extra, **desc,
+            "view": {"rotate": list(view.rotate), "zoom": view.zoom, "pan": list(view.pan),
+                     "step": view.step},
+            "params": {k: v for k, v in f.params.items()},
+        }
+        print(json.dumps(rec))
+    else:
+        print(f"{desc['input']} {tuple(desc['shape'])} {desc['dtype']} -> {out} "
+              f"({args.mode}, {view.size[0]}x{view.size[1]}, {args.variant}/{args.layout}) on "
+              f"{r.device_info.device} [{r.device_info.platform_version}]: "
+              f"{statistics.median(ms):.1f} ms/frame, {f.samples / (statistics.median(ms) * 1e3):.0f} Msamples/s")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lscem", description="Online volume rendering of confocal slice stacks (OpenCL).")
+    p.add_argument("--version", action="version", version=f"lscem {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("devices", help="list OpenCL platforms and devices")
+    d.add_argument("--device", default=None, help="show which device this choice selects")
+    d.set_defaults(func=cmd_devices)
+
+    r = sub.add_parser("render", help="render a stack (or the built-in phantom) to PNG")
+    r.add_argument("stack", nargs="?", default=None, help="TIFF/OME-TIFF/LSM or .npy stack (default: built-in phantom)")
+    r.add_argument("-o", "--output", default=None, help=f"PNG to write (default {DEFAULT_OUT}/render-MODE.png)")
+    r.add_argument("--repeat", type=int, default=1, help="render N times (timings over all)")
+    r.add_argument("--json", action="store_true", help="print one JSON line: device, mode, size, samples, kernel ms, Msamples/s")
+    r.add_argument("--mpi", action="store_true", help="sort-last render over MPI ranks (run under mpiexec)")
+    add_input_args(r)
+    add_view_args(r)
+    add_render_args(r)
+    r.set_defaults(func=cmd_render)
+
+    _optional_commands(sub)
+    return p
+
+
+def _optional_commands(sub) -> None:
+    """Subcommands that live in their own modules."""
+    try:
+        from .session_cli import add_acquire_parser
+    except ImportError:
+        pass
+    else:
+        add_acquire_parser(sub)
+    try:
+        from .bench_cli import add_bench_parser
+    except ImportError:
+        pass
+    else:
+        add_bench_parser(sub)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .io import StackError
+    from .render import RenderError
+    from .runtime import NoDeviceError
+    from .view import ViewError
+    from .volume import VolumeError
+
+    try:
+        if getattr(args, "mpi", False):
+            from .cluster.cli import run_mpi
+
+            return run_mpi(args)
+        return args.func(args)
+    except (CliError, StackError, VolumeError, ViewError, RenderError, NoDeviceError, MemoryError) as e:
+        print(f"lscem: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
