@@ -1,0 +1,1 @@
+"""lscem's benchmark suite (installed as ``lscem.bench``; ``lscem bench`` runs it)."""
