@@ -92,8 +92,11 @@ class CubicBricked:
         pad[: self.ny - 1, : self.nx - 1] = layer
         self.cells[k // b, :, :, k % b] = pad.reshape(nby, b, nbx, b, 8).transpose(0, 2, 1, 3, 4)
 
-    def append(self, slice_yx: np.ndarray) -> int | None:
-        """Append the next slice; return the cell layer written (None for the first slice)."""
+    def append(self, slice_yx: np.ndarray) -> int:
+        """Append the next slice; return the cell layer written.
+
+        Slice k (k >= 1) completes cell layer k-1.  The first slice writes a provisional
+        cell layer 0 whose two planes are both slice 0."""
         s = np.asarray(slice_yx)
         if s.shape != (self.ny, self.nx):
             raise LayoutError(f"slice shape {s.shape} does not match the volume's "
@@ -102,8 +105,12 @@ class CubicBricked:
             raise LayoutError(f"slice dtype {s.dtype} does not match the volume's {self.dtype}")
         if self.nz >= self.nz_max:
             raise LayoutError(f"volume is full: it holds {self.nz_max} slices")
-        written = None
-        if self._last is not None:
+        if self._last is None:
+            # Provisional cell layer 0 with both planes = slice 0, so that the plane z = 0
+            # can be sampled before slice 1 arrives; slice 1 overwrites it.
+            written = 0
+            self._write_layer(0, _cell_layer(s, s))
+        else:
             written = self.nz - 1
             self._write_layer(written, _cell_layer(self._last, s))
         self._last = s.copy()

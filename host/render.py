@@ -129,14 +129,27 @@ class _DeviceVolume:
     def _append(self, rt: Runtime, slices: np.ndarray) -> None:
         touched = []
         for s in slices:
-            k = self.host.append(s)
-            if k is not None:
-                touched.append(k)
+            touched.append(self.host.append(s))
         item = 8 * self.host.dtype.itemsize
         flat = self.host.flat()
         for bz in sorted({k // self.brick for k in touched}):
             a, b = self.host.brick_layer_range(bz * self.brick)
             cl.enqueue_copy(rt.queue, self.buffer, flat[a:b], dst_offset=a * item)
+
+
+@dataclasses.dataclass
+class _Job:
+    """A validated render request with its fixed geometry and mode values."""
+
+    vol: Volume
+    view: View
+    mode: str
+    geometry: RayGeometry
+    values: dict
+    cp: np.ndarray
+    tf: Any
+    threshold: float | None
+    transfer: TransferFunction | None
 
 
 class Renderer:
@@ -232,59 +245,89 @@ class Renderer:
         ert : float
             Alpha mode's early-termination opacity (> 1 disables it).
         """
+        job = self.prepare(vol, view, mode, threshold=threshold, tf=tf, ert=ert)
+        if vol.nz < 2:
+            raise RenderError(f"volume holds {vol.nz} slice(s); rendering needs 2 or more")
+        w, h = view.size
+        out = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=w * h * 16)
+        z_lo, z_hi = float(vol.z_offset), float(vol.z_offset + vol.nz - 1)
+        lo_open = 1 if vol.z_offset > 0 else 0
+        ms = self.launch(job, z_lo, z_hi, lo_open, out)
+        partial = np.empty((h, w, 4), np.float32)
+        cl.enqueue_copy(self.rt.queue, partial, out).wait()
+        image, depth = finish(mode, partial)
+        samples = int(sample_counts(job.geometry, z_lo, z_hi, lo_open).sum())
+        return Frame(mode=mode, partial=partial, image=image, depth=depth, kernel_ms=ms,
+                     samples=samples, geometry=job.geometry, view=view, variant=self.variant,
+                     layout=self.layout, params=job.values)
+
+    def prepare(self, vol: Volume, view: View, mode: str, *, threshold=None, tf=None,
+                ert: float = ERT_DEFAULT) -> "_Job":
+        """Validate a request and fix everything a launch needs (geometry, mode values)."""
         if not isinstance(vol, Volume):
             raise RenderError(f"render takes a lscem.Volume, got {type(vol).__name__}")
         if not isinstance(view, View):
             raise RenderError(f"render takes a lscem.View, got {type(view).__name__}")
         if mode not in _params.MODES:
             raise RenderError(f"unknown mode {mode!r}; choose from {', '.join(_params.MODES)}")
-        if vol.nz < 2:
-            raise RenderError(f"volume holds {vol.nz} slice(s); rendering needs 2 or more")
-        geom = ray_geometry(view, vol.global_shape, vol.spacing)
+        gshape = vol.global_shape
+        geom = ray_geometry(view, (max(gshape[0], 2),) + gshape[1:], vol.spacing)
         values = self.params_for(mode, vol.dtype)
         cp = np.zeros(4, np.float32)
         tf_table = np.zeros((values["TF_SIZE"], 4), np.float32)
         if mode == "nearest":
-            cp[2] = self.default_threshold(vol) if threshold is None else float(threshold)
+            if threshold is None:
+                threshold = self.default_threshold(vol)
+            if not np.isfinite(threshold):
+                raise RenderError(f"nearest-point threshold must be finite, got {threshold}")
+            cp[2] = threshold
         if mode == "alpha":
             tf = tf or self.default_tf(vol)
+            if not isinstance(tf, TransferFunction):
+                raise RenderError(f"tf must be a lscem.TransferFunction, got {type(tf).__name__}")
             tf_table = tf.kernel_table(values["TF_SIZE"], geom.dt)
             cp[0], cp[1], cp[3] = tf.lo, tf.scale, ert
+        tf_buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                           hostbuf=tf_table)
+        return _Job(vol=vol, view=view, mode=mode, geometry=geom, values=values, cp=cp,
+                    tf=tf_buf, threshold=threshold, transfer=tf)
+
+    def launch(self, job: "_Job", z_lo: float, z_hi: float, lo_open: int, out,
+               prev=None, acc: int = 0, wait_for=None) -> float:
+        """Cast the rays of ``job`` through z in [z_lo, z_hi] (lower bound open if
+        ``lo_open``) into the device buffer ``out``; ``prev``/``acc`` accumulate onto a
+        previous partial image (see raycast_ndrange.cl).  Returns kernel milliseconds."""
+        vol = job.vol
         dv = self.device_volume(vol)
-        w, h = view.size
-        z_lo, z_hi = float(vol.z_offset), float(vol.z_offset + vol.nz - 1)
-        lo_open = 1 if vol.z_offset > 0 else 0
-        g4 = geom.as_float4()
+        w, h = job.view.size
+        g4 = job.geometry.as_float4()
         ny, nx = vol.shape[1:]
-        vd = np.array([nx, ny, vol.nz, vol.z_offset], np.int32)
+        vd = np.array([nx, ny, max(vol.nz, 2), vol.z_offset], np.int32)
         nb = np.array([0, 0], np.int32)
         if self.layout == "cubic":
             nb[:] = dv.host.nb[2], dv.host.nb[1]
         img = np.array([w, h, lo_open, 0], np.int32)
-        zr = np.array([z_lo, z_hi, geom.dt, 0.0], np.float32)
-        ctx, queue = self.rt.context, self.rt.queue
-        mf = cl.mem_flags
-        tf_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tf_table)
-        out = cl.Buffer(ctx, mf.WRITE_ONLY, size=w * h * 16)
-        common = dict(vd=vd, nb=nb, img=img, zr=zr, cp=cp, tf=tf_buf, out=out, **g4)
+        zr = np.array([z_lo, z_hi, job.geometry.dt, 0.0], np.float32)
+        if prev is None:
+            prev = self._dummy()
+        c = dict(vd=vd, nb=nb, img=img, zr=zr, cp=job.cp, tf=job.tf, out=out, prev=prev,
+                 acc=np.int32(acc), **g4)
         if self.variant == "ndrange":
-            ms = self._run_ndrange(values, dv, common, w, h)
-        else:
-            ms = self._run_pipeline(values, dv, common, w, h, geom)
-        partial = np.empty((h, w, 4), np.float32)
-        cl.enqueue_copy(queue, partial, out).wait()
-        image, depth = finish(mode, partial)
-        samples = int(sample_counts(geom, z_lo, z_hi, lo_open).sum())
-        return Frame(mode=mode, partial=partial, image=image, depth=depth, kernel_ms=ms,
-                     samples=samples, geometry=geom, view=view, variant=self.variant,
-                     layout=self.layout, params=values)
+            return self._run_ndrange(job.values, dv, c, w, h, wait_for)
+        return self._run_pipeline(job.values, dv, c, w, h, job.geometry, wait_for)
 
-    def _run_ndrange(self, values, dv, c, w, h) -> float:
+    def _dummy(self):
+        if not hasattr(self, "_dummy_buf"):
+            self._dummy_buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY, size=16)
+        return self._dummy_buf
+
+    def _run_ndrange(self, values, dv, c, w, h, wait_for=None) -> float:
         wx, wy = values["WG_X"], values["WG_Y"]
         gs = (-(-w // wx) * wx, -(-h // wy) * wy)
         knl = self.rt.kernel("raycast_ndrange.cl", values, "raycast")
         ev = knl(self.rt.queue, gs, (wx, wy), dv.buffer, c["vd"], c["nb"], c["p00"], c["du"],
-                 c["dv"], c["dstep"], c["img"], c["zr"], c["cp"], c["tf"], c["out"])
+                 c["dv"], c["dstep"], c["img"], c["zr"], c["cp"], c["tf"], c["prev"], c["acc"],
+                 c["out"], wait_for=wait_for)
         ev.wait()
         return (ev.profile.end - ev.profile.start) * 1e-6
 
@@ -303,7 +346,7 @@ class Renderer:
             self._channels[key] = ch
         return ch
 
-    def _run_pipeline(self, values, dv, c, w, h, geom: RayGeometry) -> float:
+    def _run_pipeline(self, values, dv, c, w, h, geom: RayGeometry, wait_for=None) -> float:
         ncu = values["NUM_CU"]
         nrays = w * h
         ms = geom.max_samples
@@ -322,11 +365,14 @@ class Renderer:
             count = np.int32(min(tile, nrays - begin))
             b = np.int32(begin)
             events.append(k_setup(q, gs, ls, c["vd"], c["p00"], c["du"], c["dv"], c["dstep"],
-                                  c["img"], c["zr"], b, count, *ch["rays"].writer_args()))
+                                  c["img"], c["zr"], c["cp"], c["prev"], c["acc"], b, count,
+                                  *ch["rays"].writer_args(),
+                                  wait_for=wait_for if begin == 0 else None))
             k_sample(q, gs, ls, dv.buffer, c["vd"], c["nb"], c["dstep"], b, count,
                      *ch["rays"].reader_args(), *ch["meta"].writer_args(),
                      *ch["samples"].writer_args())
-            k_comp(q, gs, ls, c["zr"], c["cp"], c["tf"], b, count, *ch["meta"].reader_args(),
+            k_comp(q, gs, ls, c["zr"], c["cp"], c["tf"], c["prev"], c["acc"], b, count,
+                   *ch["meta"].reader_args(),
                    *ch["samples"].reader_args(), *ch["pixels"].writer_args())
             events.append(k_write(q, gs, ls, c["out"], b, count, *ch["pixels"].reader_args()))
         events[-1].wait()

@@ -48,7 +48,9 @@ class Volume:
 
     A volume is either complete (``Volume(array, spacing)``) or grows slice by slice
     (``Volume.growing((ny, nx), nz_max, dtype, spacing)`` then :meth:`append`), as in
-    acquisition.  Renderers keep device copies in step with :attr:`nz` and update only
+    acquisition.  A growing volume is framed on its whole capacity: views are centred on
+    the box of ``nz_max`` slices, so the image does not move as slices arrive (a render
+    covers the slices present so far).  Renderers keep device copies in step with :attr:`nz` and update only
     what changed.
 
     A single plane (a 2-D array or ``nz == 1``) is rendered as a slab one spacing thick:
@@ -103,7 +105,7 @@ class Volume:
         v._data = np.zeros((nz_max, ny, nx), dtype=dtype)
         v.nz = 0
         v.z_offset = 0
-        v._global_nz = None
+        v._global_nz = int(nz_max)    # views are framed on the whole acquisition's box
         v.lock = threading.RLock()
         v.version = 0
         return v

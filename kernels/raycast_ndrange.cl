@@ -24,6 +24,9 @@
  *   p00, du, dv, dstep      ray geometry
  *   img = (width, height, lo_open, 0), zr = (z_lo, z_hi, dt in um, 0)
  *   cp, tf                  compositing parameters (composite.h)
+ *   prev, acc               accumulation: acc = 0 renders afresh (prev unread); 1
+ *                           continues each ray from prev (the slab lies behind the
+ *                           image so far); 2 composites the slab in front of prev
  *   out                     width * height float4, partial form
  */
 #include "target.h"
@@ -37,22 +40,35 @@ void raycast(VOLUME_ARG, const int4 vd, const int2 nb,
              const float4 p00, const float4 du, const float4 dv, const float4 dstep,
              const int4 img, const float4 zr, const float4 cp,
              __constant const float4* restrict tf,
+             __global const float4* restrict prev, const int acc,
              __global float4* restrict out)
 {
     const int px = (int)get_global_id(0), py = (int)get_global_id(1);
     if (px >= img.x || py >= img.y)
         return;
+    const size_t pix = (size_t)py * img.x + px;
     float4 p = ray_origin(p00, du, dv, px, py);
     int2 r = ray_samples(p, dstep, vd.x, vd.y, zr.x, zr.y, img.z);
     float4 pos = p + (float)r.x * dstep;
     pos.z -= (float)vd.w;                         /* into the buffer's frame */
     comp_t s;
-    comp_init(&s);
+    float4 before = (float4)(0.0f);
+    if (acc == 1) {
+        before = prev[pix];
+        comp_init_from(&s, before);
+        if (comp_is_final(before, cp))
+            r.y = 0;
+    } else {
+        comp_init(&s);
+    }
     for (int i = 0; i < r.y; i++) {
         float v = fetch_sample(vol, pos, vd, nb);
         if (comp_step(&s, v, r.x + i, zr.z, cp, tf))
             break;
         pos += dstep;
     }
-    out[(size_t)py * img.x + px] = comp_result(&s);
+    float4 res = comp_result(&s);
+    if (acc == 2)
+        res = comp_over(res, prev[pix]);
+    out[pix] = res;
 }

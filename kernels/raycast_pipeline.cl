@@ -27,6 +27,10 @@
  * launches each stage once for the whole image and the channels are on-chip FIFOs of
  * CHANNEL_DEPTH.
  *
+ * Accumulation (prev, acc as in raycast_ndrange.cl): ray_setup drops the samples of rays
+ * that prev already finalises (acc = 1), composite starts from or composites over prev;
+ * both read prev forwards, so the graph stays acyclic.
+ *
  * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, NUM_CU,
  * CHANNEL_DEPTH (and, checked but unused here, WG_X, WG_Y, COUNT_ACCESS).
  * Geometry and compositing arguments as in raycast_ndrange.cl.
@@ -69,7 +73,8 @@ inline int2 cu_share(uint cu, int begin, int count)
 
 TASK_KERNEL
 __kernel void ray_setup(const int4 vd, const float4 p00, const float4 du, const float4 dv,
-                        const float4 dstep, const int4 img, const float4 zr,
+                        const float4 dstep, const int4 img, const float4 zr, const float4 cp,
+                        __global const float4* restrict prev, const int acc,
                         const int ray_begin, const int ray_count
                         CHAN_OUT(ray_t, rays))
 {
@@ -85,7 +90,7 @@ __kernel void ray_setup(const int4 vd, const float4 p00, const float4 du, const 
         ray.pos = p + (float)ns.x * dstep;
         ray.pos.z -= (float)vd.w;
         ray.n0 = ns.x;
-        ray.count = ns.y;
+        ray.count = (acc == 1 && comp_is_final(prev[r], cp)) ? 0 : ns.y;
         ray.pixel = r;
         ray.pad = 0;
         CHAN_WRITE(rays, ray);
@@ -123,6 +128,7 @@ __kernel void sample_fetch(VOLUME_ARG, const int4 vd, const int2 nb, const float
 
 TASK_KERNEL
 __kernel void composite(const float4 zr, const float4 cp, __constant const float4* restrict tf,
+                        __global const float4* restrict prev, const int acc,
                         const int ray_begin, const int ray_count
                         CHAN_IN(ray_t, meta) CHAN_IN(float, samples)
                         CHAN_OUT(pixel_t, pixels))
@@ -136,7 +142,10 @@ __kernel void composite(const float4 zr, const float4 cp, __constant const float
         ray_t ray;
         CHAN_READ(meta, ray);
         comp_t s;
-        comp_init(&s);
+        if (acc == 1)
+            comp_init_from(&s, prev[ray.pixel]);
+        else
+            comp_init(&s);
         int done = 0;
         PIPELINE_LOOP
         for (int i = 0; i < ray.count; i++) {              /* COMPOSITE */
@@ -147,6 +156,8 @@ __kernel void composite(const float4 zr, const float4 cp, __constant const float
         }
         pixel_t px;
         px.value = comp_result(&s);
+        if (acc == 2)
+            px.value = comp_over(px.value, prev[ray.pixel]);
         px.pixel = ray.pixel;
         px.pad0 = px.pad1 = px.pad2 = 0;
         CHAN_WRITE(pixels, px);

@@ -29,7 +29,7 @@ def test_slice_by_slice_equals_whole_build(brick):
     whole = cubic_from_stack(stack, brick)
     grown = CubicBricked(stack.shape[1:], stack.shape[0], stack.dtype, brick)
     written = [grown.append(s) for s in stack]
-    assert written == [None] + list(range(stack.shape[0] - 1))
+    assert written == [0] + list(range(stack.shape[0] - 1))
     np.testing.assert_array_equal(grown.cells, whole.cells)
 
 

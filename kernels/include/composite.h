@@ -20,6 +20,13 @@
  * step length, a' = 1 - (1 - a)^(dt / unit).  Front-to-back: C += (1 - A) a' c,
  * A += (1 - A) a'.
  *
+ * Accumulation (a slab composited onto the image of the volume before it):
+ *   comp_init_from(&s, prev)      continue front-to-back from a partial pixel (the new
+ *                                 slab lies behind): the same operations, in the same
+ *                                 order, as one ray through the whole volume
+ *   comp_is_final(prev, cp)       nothing behind prev can change it: skip the slab
+ *   comp_over(front, back)        the slab in front of the image (looking from below)
+ *
  * cp = (lo, scale, threshold, ert) of the mode: lo and scale map values to the transfer
  * function, threshold is the nearest-point threshold, ert the early-termination opacity.
  */
@@ -43,6 +50,46 @@ inline void comp_init(comp_t* s)
     s->acc = (float4)(0.0f);
 #endif
     s->count = 0;
+}
+
+/* Continue a ray from a partial pixel prev (accumulation: the new slab lies behind). */
+inline void comp_init_from(comp_t* s, float4 prev)
+{
+    s->acc = prev;
+#if defined(MODE_MIP) || defined(MODE_MINIP) || defined(MODE_AVERAGE)
+    s->count = (int)prev.y;
+    s->acc.y = 0.0f;
+#else
+    s->count = 0;
+#endif
+}
+
+/* Nothing behind a partial pixel p can change it (first hit found, or opaque). */
+inline int comp_is_final(float4 p, float4 cp)
+{
+#if defined(MODE_NEAREST)
+    return p.z > 0.0f;
+#elif defined(MODE_ALPHA)
+    return p.w >= cp.w;
+#else
+    return 0;
+#endif
+}
+
+/* Partial pixel of `front` composited in front of `back` (accumulation from below). */
+inline float4 comp_over(float4 front, float4 back)
+{
+#if defined(MODE_MIP)
+    return (float4)(back.x > front.x ? back.x : front.x, front.y + back.y, 0.0f, 0.0f);
+#elif defined(MODE_MINIP)
+    return (float4)(back.x < front.x ? back.x : front.x, front.y + back.y, 0.0f, 0.0f);
+#elif defined(MODE_AVERAGE)
+    return (float4)(front.x + back.x, front.y + back.y, 0.0f, 0.0f);
+#elif defined(MODE_NEAREST)
+    return front.z > 0.0f ? front : back;
+#else
+    return front + (1.0f - front.w) * back;
+#endif
 }
 
 inline float4 tf_lookup(__constant const float4* restrict tf, float v, float4 cp)

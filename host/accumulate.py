@@ -1,0 +1,215 @@
+"""Accumulative rendering: composite only the newest slab onto the previous image.
+
+When slice k arrives, the samples between slice k-1 and slice k, z in (k-1, k], are
+the only ones a render of the k+1-slice volume has that the render of the k-slice
+volume had not (the sample grid is global, see :mod:`lscem.view`).  They are
+interpolated from those two slices alone (bilinear in plane, linear in z), so an update
+costs the same at depth 40 as at depth 1.
+
+For any parallel view whose direction has a non-zero z component, z changes
+monotonically along each ray, so the new slab lies entirely *behind* what is composited
+(looking into the tissue, dstep_z > 0) or entirely *in front* of it (looking from below,
+dstep_z < 0):
+
+* behind: each ray simply continues from the previous partial pixel, the same
+  compositing operations in the same order as one ray through the whole volume (the
+  sample positions differ in the last bits only: the slab's march starts at P + n0*D
+  rather than adding D n0 times); rays the previous image already finalises (first hit
+  found, opacity past early termination) are skipped;
+* in front: the slab is rendered on its own and composited *over* the previous image
+  (``comp_over`` in composite.h): max/min/sum/first-hit exactly, alpha up to float
+  rounding (and up to 1 - ert where early termination would have cut the full ray).
+
+A view with no z component (rays parallel to the slices) cannot accumulate: each update
+then re-renders the volume so far, and :attr:`Accumulator.exact` is False.
+
+Four framebuffers, as in the seed system: two on the device for compositing (read the
+previous image, write the next, swap) and two on the host for display (the display
+reads the last completed one while the next is produced; read-back runs on a queue of
+its own and never blocks compositing).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+
+import numpy as np
+import pyopencl as cl
+
+from .render import ERT_DEFAULT, Renderer, RenderError, finish
+from .view import View
+from .volume import Volume
+
+__all__ = ["Accumulator", "AccumUpdate"]
+
+
+@dataclasses.dataclass
+class AccumUpdate:
+    """What one :meth:`Accumulator.update` did."""
+
+    slices: list          #: slice indices absorbed by this update (empty: nothing new)
+    kernel_ms: float      #: device time of the composite (profiling events)
+    image: np.ndarray     #: finished display image after the update
+    partial: np.ndarray   #: partial form (composite.h)
+    nz: int               #: slices in the image
+    full_render: bool     #: True when the update re-rendered instead of accumulating
+
+
+class Accumulator:
+    """Online compositor over a growing :class:`Volume`.
+
+    Parameters
+    ----------
+    renderer : Renderer
+        Device, variant and layout to use.
+    volume : Volume
+        Usually a growing volume (:meth:`Volume.growing`) filled by acquisition.
+    view : View
+    mode : str
+        Any compositing mode.
+    threshold, tf, ert
+        Mode parameters, fixed for the whole accumulation.  When left out they are
+        computed from the slices present at the first update (Otsu's threshold, the
+        default transfer function) and then kept, so that every update uses the same.
+    """
+
+    def __init__(self, renderer: Renderer, volume: Volume, view: View, mode: str = "mip", *,
+                 threshold: float | None = None, tf=None, ert: float = ERT_DEFAULT):
+        if not isinstance(renderer, Renderer):
+            raise RenderError("Accumulator needs a lscem.Renderer")
+        self.renderer, self.volume, self.mode = renderer, volume, mode
+        self._kw = dict(threshold=threshold, tf=tf, ert=ert)
+        self._job = None
+        self.view = view
+        rt = renderer.rt
+        self._read_queue = cl.CommandQueue(rt.context, rt.device)
+        self._lock = threading.Lock()          # one update at a time
+        self._display_lock = threading.Lock()
+        self._fb = None
+        self._cur = 0                          # index of the framebuffer holding the image
+        self._readback = [None, None]          # events of the last read-back of each fb
+        self._host = None                      # two pinned display buffers
+        self._display = None                   # (image, nz) last completed display
+        self._pending = None                   # (event, host index, nz) read-back in flight
+        self.nz_done = 0
+        self.updates = 0
+        self._alloc(view)
+
+    # ------------------------------------------------------------------ set-up
+    def _alloc(self, view: View) -> None:
+        w, h = view.size
+        ctx = self.renderer.rt.context
+        self._fb = [cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=w * h * 16) for _ in range(2)]
+        self._host = [np.zeros((h, w, 4), np.float32) for _ in range(2)]
+        self._readback = [None, None]
+        self._pending = None
+        empty = np.zeros((h, w), np.float32) if self.mode != "alpha" else np.zeros((h, w, 4), np.float32)
+        self._display = (empty, 0)
+
+    @property
+    def exact(self) -> bool:
+        """Whether updates accumulate (the view has a z component) or re-render."""
+        if self._job is None:
+            from .view import ray_geometry
+
+            gshape = self.volume.global_shape
+            g = ray_geometry(self.view, (max(gshape[0], 2),) + gshape[1:], self.volume.spacing)
+            return g.dstep[2] != 0
+        return self._job.geometry.dstep[2] != 0
+
+    def _prepare(self) -> None:
+        if self._job is None:
+            self._job = self.renderer.prepare(self.volume, self.view, self.mode, **self._kw)
+            # keep what defaults resolved to, for view changes
+            self._kw["threshold"] = self._job.threshold
+            self._kw["tf"] = self._job.transfer
+
+    # ------------------------------------------------------------------ updates
+    def update(self) -> AccumUpdate:
+        """Composite every slice appended since the last update (one launch)."""
+        with self._lock:
+            nz = self.volume.nz
+            if nz == self.nz_done or nz == 0:
+                return self._result([], 0.0, False)
+            self._prepare()
+            first, self.nz_done = self.nz_done, nz
+            slices = list(range(first, nz))
+            job = self._job
+            if not self.exact or first == 0:
+                ms = self._launch(0.0, float(nz - 1), 0, acc=0)
+                return self._result(slices, ms, not self.exact)
+            behind = job.geometry.dstep[2] > 0
+            ms = self._launch(float(first - 1), float(nz - 1), 1, acc=1 if behind else 2)
+            return self._result(slices, ms, False)
+
+    def set_view(self, view: View) -> AccumUpdate:
+        """Change the view: re-render once from the volume so far, then accumulate."""
+        with self._lock:
+            if view.size != self.view.size:
+                self._wait_readbacks()
+                self._alloc(view)
+            self.view = view
+            self._job = None
+            nz = self.volume.nz
+            self.nz_done = nz
+            if nz == 0:
+                return self._result([], 0.0, True)
+            self._prepare()
+            ms = self._launch(0.0, float(nz - 1), 0, acc=0)
+            return self._result(list(range(nz)), ms, True)
+
+    def _launch(self, z_lo, z_hi, lo_open, acc) -> float:
+        nxt = 1 - self._cur
+        # the buffer about to be written may still be read back for display
+        wait = [e for e in (self._readback[nxt],) if e is not None]
+        ms = self.renderer.launch(self._job, z_lo, z_hi, lo_open, self._fb[nxt],
+                                  prev=self._fb[self._cur] if acc else None, acc=acc,
+                                  wait_for=wait or None)
+        self._cur = nxt
+        self.updates += 1
+        return ms
+
+    def _result(self, slices, ms, full) -> AccumUpdate:
+        h, w = self.view.size[1], self.view.size[0]
+        partial = np.empty((h, w, 4), np.float32)
+        if self.nz_done:
+            cl.enqueue_copy(self.renderer.rt.queue, partial, self._fb[self._cur]).wait()
+            self._start_readback()
+        else:
+            partial[:] = 0
+        image, _ = finish(self.mode, partial)
+        return AccumUpdate(slices=slices, kernel_ms=ms, image=image, partial=partial,
+                           nz=self.nz_done, full_render=full)
+
+    # ------------------------------------------------------------------ display
+    def _start_readback(self) -> None:
+        with self._display_lock:
+            self._poll()
+            hi = 0 if self._pending is None or self._pending[1] == 1 else 1
+            ev = cl.enqueue_copy(self._read_queue, self._host[hi], self._fb[self._cur],
+                                 is_blocking=False)
+            self._readback[self._cur] = ev
+            self._pending = (ev, hi, self.nz_done)
+            self._read_queue.flush()
+
+    def _poll(self) -> None:
+        p = self._pending
+        if p is not None and p[0].command_execution_status == cl.command_execution_status.COMPLETE:
+            image, _ = finish(self.mode, self._host[p[1]])
+            self._display = (image, p[2])
+            self._pending = None
+
+    def _wait_readbacks(self) -> None:
+        self._read_queue.finish()
+        with self._display_lock:
+            self._poll()
+
+    def display(self) -> tuple[np.ndarray, int]:
+        """The latest completed display image and its slice count; never waits."""
+        with self._display_lock:
+            self._poll()
+            return self._display
+
+    def close(self) -> None:
+        self._read_queue.finish()
