@@ -112,6 +112,12 @@ PARAMS: dict[str, Param] = {
             lambda v: isinstance(v, int) and 2 <= v <= 4096, "2..4096",
         ),
         Param(
+            "LANES", 8,
+            "Rays per packet: adjacent pixels marched in lockstep (a SIMD vector on a "
+            "CPU, parallel sample pipelines behind one wide channel on an FPGA).",
+            lambda v: v in (1, 2, 4, 8, 16), "1, 2, 4, 8 or 16",
+        ),
+        Param(
             "NUM_CU", 2,
             "Compute units of each single work-item pipeline stage (replicas; each "
             "takes a slab of the rays). On PoCL: the number of work-items launched.",

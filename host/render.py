@@ -37,8 +37,6 @@ ERT_DEFAULT = 1.0 - 1.0 / 512
 #: Elements of the emulated sample channel per compute unit and tile (bounds its memory).
 SAMPLE_BUDGET = 1 << 21
 
-_RAY_T = 32      # sizeof(ray_t) in raycast_pipeline.cl: float4 + 4 ints
-_PIXEL_T = 32    # sizeof(pixel_t): float4 + 4 ints
 
 
 class RenderError(ValueError):
@@ -60,6 +58,7 @@ class Frame:
     variant: str
     layout: str
     params: dict
+    access: dict | None = None   #: COUNT_ACCESS=1 builds: words read per buffer
 
     @property
     def msamples_per_s(self) -> float:
@@ -187,6 +186,7 @@ class Renderer:
         self._volumes: dict[int, tuple[Any, _DeviceVolume]] = {}
         self._channels: dict[tuple, dict[str, EmulatedChannel]] = {}
         self._thresholds: dict[tuple, float] = {}
+        self.last_access: dict | None = None
 
     @property
     def device_info(self):
@@ -256,10 +256,10 @@ class Renderer:
         partial = np.empty((h, w, 4), np.float32)
         cl.enqueue_copy(self.rt.queue, partial, out).wait()
         image, depth = finish(mode, partial)
-        samples = int(sample_counts(job.geometry, z_lo, z_hi, lo_open).sum())
+        samples = int(sample_ranges(job.geometry, z_lo, z_hi, lo_open)[1].sum())
         return Frame(mode=mode, partial=partial, image=image, depth=depth, kernel_ms=ms,
                      samples=samples, geometry=job.geometry, view=view, variant=self.variant,
-                     layout=self.layout, params=job.values)
+                     layout=self.layout, params=job.values, access=self.last_access)
 
     def prepare(self, vol: Volume, view: View, mode: str, *, threshold=None, tf=None,
                 ert: float = ERT_DEFAULT) -> "_Job":
@@ -312,47 +312,89 @@ class Renderer:
             prev = self._dummy()
         c = dict(vd=vd, nb=nb, img=img, zr=zr, cp=job.cp, tf=job.tf, out=out, prev=prev,
                  acc=np.int32(acc), **g4)
+        lanes = job.values["LANES"]
+        packets = -(-w // lanes)
+        counting = job.values["COUNT_ACCESS"] == 1
         if self.variant == "ndrange":
-            return self._run_ndrange(job.values, dv, c, w, h, wait_for)
-        return self._run_pipeline(job.values, dv, c, w, h, job.geometry, wait_for)
+            wx, wy = job.values["WG_X"], job.values["WG_Y"]
+            gs = (-(-packets // wx) * wx, -(-h // wy) * wy)
+            counts = self._counts(gs[0] * gs[1] if counting else 0)
+            ms = self._run_ndrange(job.values, dv, c, gs, counts, wait_for)
+        else:
+            counts = self._counts(job.values["NUM_CU"] if counting else 0)
+            steps = packet_steps(job.geometry, z_lo, z_hi, lo_open, lanes)
+            ms = self._run_pipeline(job.values, dv, c, packets * h, steps, counts, wait_for)
+        self.last_access = self._read_counts(counts, job.values) if counting else None
+        return ms
+
+    def _counts(self, n_slots: int):
+        """A zeroed counter buffer of n_slots x 4 ulong (COUNT_ACCESS), or a dummy."""
+        if n_slots == 0:
+            return self._dummy()
+        buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=32 * n_slots)
+        cl.enqueue_fill_buffer(self.rt.queue, buf, np.uint64(0), 0, 32 * n_slots)
+        return buf
+
+    def _read_counts(self, buf, values) -> dict:
+        host = np.empty(buf.size // 8, np.uint64)
+        cl.enqueue_copy(self.rt.queue, host, buf).wait()
+        t = host.reshape(-1, 4).sum(axis=0)
+        vsize = _params.VOXEL_TYPES[values["VOXEL_TYPE"]]
+        return {"volume_words": int(t[0]), "volume_reads": int(t[1]),
+                "volume_bytes": int(t[0]) * vsize, "tf_words": int(t[2]),
+                "framebuffer_words": int(t[3]),
+                "bytes": int(t[0]) * vsize + 4 * int(t[2]) + 4 * int(t[3])}
 
     def _dummy(self):
         if not hasattr(self, "_dummy_buf"):
             self._dummy_buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY, size=16)
         return self._dummy_buf
 
-    def _run_ndrange(self, values, dv, c, w, h, wait_for=None) -> float:
+    def _run_ndrange(self, values, dv, c, gs, counts, wait_for=None) -> float:
         wx, wy = values["WG_X"], values["WG_Y"]
-        gs = (-(-w // wx) * wx, -(-h // wy) * wy)
         knl = self.rt.kernel("raycast_ndrange.cl", values, "raycast")
         ev = knl(self.rt.queue, gs, (wx, wy), dv.buffer, c["vd"], c["nb"], c["p00"], c["du"],
                  c["dv"], c["dstep"], c["img"], c["zr"], c["cp"], c["tf"], c["prev"], c["acc"],
-                 c["out"], wait_for=wait_for)
+                 c["out"], counts, wait_for=wait_for)
         ev.wait()
         return (ev.profile.end - ev.profile.start) * 1e-6
 
-    def _channels_for(self, num_cu: int, tile: int, max_samples: int) -> dict[str, EmulatedChannel]:
+    def _channel_sizes(self, values) -> tuple[int, int, int]:
+        """sizeof(packet_t), sizeof(floatL), sizeof(pixels_t), asked of the device."""
+        key = ("sizes", values["LANES"])
+        if key not in self._channels:
+            out = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, size=12)
+            self.rt.kernel("raycast_pipeline.cl", values, "channel_sizes")(
+                self.rt.queue, (1,), (1,), out)
+            host = np.empty(3, np.uint32)
+            cl.enqueue_copy(self.rt.queue, host, out).wait()
+            self._channels[key] = tuple(int(v) for v in host)
+        return self._channels[key]
+
+    def _channels_for(self, values, tile: int, steps: int) -> dict[str, EmulatedChannel]:
+        num_cu = values["NUM_CU"]
         per_cu = -(-tile // num_cu)
-        key = (num_cu, per_cu, max_samples)
+        key = (num_cu, values["LANES"], per_cu, steps)
         ch = self._channels.get(key)
         if ch is None:
-            self._channels.clear()
+            for k in [k for k in self._channels if k[0] != "sizes"]:
+                del self._channels[k]
+            sp, ss, sx = self._channel_sizes(values)
             ch = {
-                "rays": EmulatedChannel(self.rt, "rays", _RAY_T, per_cu, num_cu),
-                "meta": EmulatedChannel(self.rt, "meta", _RAY_T, per_cu, num_cu),
-                "samples": EmulatedChannel(self.rt, "samples", 4, per_cu * max_samples, num_cu),
-                "pixels": EmulatedChannel(self.rt, "pixels", _PIXEL_T, per_cu, num_cu),
+                "rays": EmulatedChannel(self.rt, "rays", sp, per_cu, num_cu),
+                "meta": EmulatedChannel(self.rt, "meta", sp, per_cu, num_cu),
+                "samples": EmulatedChannel(self.rt, "samples", ss, per_cu * steps, num_cu),
+                "pixels": EmulatedChannel(self.rt, "pixels", sx, per_cu, num_cu),
             }
             self._channels[key] = ch
         return ch
 
-    def _run_pipeline(self, values, dv, c, w, h, geom: RayGeometry, wait_for=None) -> float:
+    def _run_pipeline(self, values, dv, c, npackets: int, steps: int, counts,
+                      wait_for=None) -> float:
         ncu = values["NUM_CU"]
-        nrays = w * h
-        ms = geom.max_samples
-        tile = max(ncu, min(nrays, ncu * max(1, SAMPLE_BUDGET // ms)))
+        tile = max(ncu, min(npackets, ncu * max(1, SAMPLE_BUDGET // max(steps, 1))))
         tile = -(-tile // ncu) * ncu
-        ch = self._channels_for(ncu, tile, ms)
+        ch = self._channels_for(values, tile, steps)
         q = self.rt.queue
         for x in ch.values():
             x.reset(q)
@@ -361,29 +403,30 @@ class Renderer:
         k_setup, k_sample, k_comp, k_write = (
             self.rt.kernel("raycast_pipeline.cl", values, n)
             for n in ("ray_setup", "sample_fetch", "composite", "write_out"))
-        for begin in range(0, nrays, tile):
-            count = np.int32(min(tile, nrays - begin))
+        for begin in range(0, npackets, tile):
+            count = np.int32(min(tile, npackets - begin))
             b = np.int32(begin)
             events.append(k_setup(q, gs, ls, c["vd"], c["p00"], c["du"], c["dv"], c["dstep"],
                                   c["img"], c["zr"], c["cp"], c["prev"], c["acc"], b, count,
                                   *ch["rays"].writer_args(),
                                   wait_for=wait_for if begin == 0 else None))
-            k_sample(q, gs, ls, dv.buffer, c["vd"], c["nb"], c["dstep"], b, count,
+            k_sample(q, gs, ls, dv.buffer, c["vd"], c["nb"], c["dstep"], b, count, counts,
                      *ch["rays"].reader_args(), *ch["meta"].writer_args(),
                      *ch["samples"].writer_args())
-            k_comp(q, gs, ls, c["zr"], c["cp"], c["tf"], c["prev"], c["acc"], b, count,
-                   *ch["meta"].reader_args(),
-                   *ch["samples"].reader_args(), *ch["pixels"].writer_args())
+            k_comp(q, gs, ls, c["zr"], c["cp"], c["tf"], c["prev"], c["acc"], b, count, counts,
+                   *ch["meta"].reader_args(), *ch["samples"].reader_args(),
+                   *ch["pixels"].writer_args())
             events.append(k_write(q, gs, ls, c["out"], b, count, *ch["pixels"].reader_args()))
         events[-1].wait()
         for name in ("rays", "meta", "pixels"):
-            ch[name].check(q, nrays)
+            ch[name].check(q, npackets)
         ch["samples"].check(q)
         return (events[-1].profile.end - events[0].profile.start) * 1e-6
 
 
-def sample_counts(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int) -> np.ndarray:
-    """Samples per ray inside [0,nx-1] x [0,ny-1] x [z_lo, z_hi] (float64 model), (H, W)."""
+def sample_ranges(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int):
+    """(first sample, samples) per ray inside [0,nx-1] x [0,ny-1] x [z_lo, z_hi] (float64
+    model of ray.h), each (H, W) int64."""
     p = geom.origins()
     nmin = np.full(p.shape[:2], -np.inf)
     nmax = np.full(p.shape[:2], np.inf)
@@ -405,4 +448,23 @@ def sample_counts(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int) -> 
             nmin = np.where(inside, nmin, np.inf)
             nmax = np.where(inside, nmax, -np.inf)
     cnt = nmax - nmin + 1
-    return np.where(np.isfinite(cnt) & (cnt > 0), cnt, 0).astype(np.int64)
+    ok = np.isfinite(cnt) & (cnt > 0)
+    return np.where(ok, nmin, 0).astype(np.int64), np.where(ok, cnt, 0).astype(np.int64)
+
+
+def packet_steps(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int, lanes: int) -> int:
+    """Upper bound of the union sample range of any packet of ``lanes`` adjacent pixels
+    (sizes the emulated sample channel; a wrong bound raises ChannelError, never more)."""
+    n0, cnt = sample_ranges(geom, z_lo, z_hi, lo_open)
+    h, w = cnt.shape
+    pw = -(-w // lanes) * lanes
+    big = np.iinfo(np.int64).max // 4
+    lo = np.full((h, pw), big, np.int64)
+    hi = np.full((h, pw), -big, np.int64)
+    lo[:, :w] = np.where(cnt > 0, n0, big)
+    hi[:, :w] = np.where(cnt > 0, n0 + cnt, -big)
+    span = hi.reshape(h, -1, lanes).max(axis=2) - lo.reshape(h, -1, lanes).min(axis=2)
+    span = np.where(span > 0, span, 0)
+    return int(span.max(initial=0)) + 2     # +2: float32 vs float64 rounding at each end
+
+

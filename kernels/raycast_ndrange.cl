@@ -1,23 +1,26 @@
 /*
- * raycast_ndrange.cl -- full ray casting, one work-item per pixel (NDRange).
+ * raycast_ndrange.cl -- full ray casting, one work-item per ray packet (NDRange).
  *
  * The data-parallel twin of raycast_pipeline.cl for CPUs and GPUs: the same ray set-up
  * (ray.h), the same trilinear fetch (sample.h) and the same compositing operators
  * (composite.h), so both variants compute the same image; only the schedule differs.
+ * A work-item takes LANES adjacent pixels of a row (lanes.h) and marches them in
+ * lockstep over the union of their sample ranges, each lane updating only inside its
+ * own range: on a CPU the packet is one SIMD vector.
  *
- *   work-item (px, py) --> ray_origin --> ray_samples (entry, exit, count)
- *                      --> march: pos += dstep, fetch_sample, comp_step
- *                      --> out[py * width + px] = comp_result (partial form)
+ *   work-item (px0, py) --> ray_origin, ray_samples (entry, exit, count per lane)
+ *                       --> MARCH: fetch_sample, comp_step; pos += dstep
+ *                       --> out[py * width + px0 + l] = comp_result (partial form)
  *
- * Loop-carried dependencies: the position (an addition) and the compositing state
- * (max/min/sum: one operation; alpha: two multiply-adds).  The loop ends early when
- * comp_step says nothing later can change the pixel (first hit, opacity >= ert).
+ * Loop-carried dependencies: the position (one addition per axis) and the compositing
+ * state (max/min/sum: one operation; alpha: two multiply-adds).  With nearest and
+ * alpha the loop ends once every lane is finished (first hit; opacity >= ert).
  *
- * Work-groups are WG_X x WG_Y pixels: neighbouring rays walk neighbouring cells, which
- * is what the caches and PoCL's work-group vectoriser want.
+ * Work-groups are WG_X x WG_Y packets: neighbouring packets walk neighbouring cells,
+ * which is what the caches want.
  *
- * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, WG_X, WG_Y
- * (and, checked but unused here, NUM_CU, CHANNEL_DEPTH, COUNT_ACCESS).
+ * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, LANES, WG_X, WG_Y,
+ * COUNT_ACCESS (and, checked but unused here, NUM_CU, CHANNEL_DEPTH).
  *
  * Arguments, in index space of the whole volume (see ray.h):
  *   vol, vd = (nx, ny, nz of the buffer, z of its first slice), nb = bricks along x, y
@@ -28,9 +31,12 @@
  *                           continues each ray from prev (the slab lies behind the
  *                           image so far); 2 composites the slab in front of prev
  *   out                     width * height float4, partial form
+ *   counts                  COUNT_ACCESS=1: per work-item (volume words, volume reads,
+ *                           transfer-function words, framebuffer words) read
  */
 #include "target.h"
 #include "params.h"
+#include "lanes.h"
 #include "ray.h"
 #include "sample.h"
 #include "composite.h"
@@ -41,34 +47,67 @@ void raycast(VOLUME_ARG, const int4 vd, const int2 nb,
              const int4 img, const float4 zr, const float4 cp,
              __constant const float4* restrict tf,
              __global const float4* restrict prev, const int acc,
-             __global float4* restrict out)
+             __global float4* restrict out, __global ulong* restrict counts)
 {
-    const int px = (int)get_global_id(0), py = (int)get_global_id(1);
-    if (px >= img.x || py >= img.y)
+    const int px0 = (int)get_global_id(0) * LANES, py = (int)get_global_id(1);
+    if (px0 >= img.x || py >= img.y)
         return;
-    const size_t pix = (size_t)py * img.x + px;
-    float4 p = ray_origin(p00, du, dv, px, py);
-    int2 r = ray_samples(p, dstep, vd.x, vd.y, zr.x, zr.y, img.z);
-    float4 pos = p + (float)r.x * dstep;
-    pos.z -= (float)vd.w;                         /* into the buffer's frame */
+    const int nvalid = min(LANES, img.x - px0);
+    const size_t pix = (size_t)py * img.x + px0;
+    pos3L p = ray_origin(p00, du, dv, px0, py);
+    intL n0, cnt;
+    ray_samples(p, dstep, vd.x, vd.y, zr.x, zr.y, img.z, px0, img.x, &n0, &cnt);
     comp_t s;
-    float4 before = (float4)(0.0f);
+    comp_init(&s);
+    ulong fb_words = 0, tf_words = 0, fetched = 0;
     if (acc == 1) {
-        before = prev[pix];
-        comp_init_from(&s, before);
-        if (comp_is_final(before, cp))
-            r.y = 0;
-    } else {
-        comp_init(&s);
+        for (int l = 0; l < nvalid; l++) {
+            float4 q = prev[pix + l];
+            comp_init_from(&s, l, q);
+            if (comp_is_final(q, cp))
+                LI(cnt, l) = 0;
+        }
+        fb_words += 4 * nvalid;
     }
-    for (int i = 0; i < r.y; i++) {
-        float v = fetch_sample(vol, pos, vd, nb);
-        if (comp_step(&s, v, r.x + i, zr.z, cp, tf))
+    intL nend = n0 + cnt;                               /* exclusive, per lane */
+    int lo = lanes_min(select(n0, (intL)(INT_MAX), cnt <= 0));
+    int hi = lanes_max(select(nend, (intL)(INT_MIN), cnt <= 0));
+    floatL x = p.x + (float)lo * dstep.x;
+    floatL y = p.y + (float)lo * dstep.y;
+    floatL z = p.z + (float)lo * dstep.z - (float)vd.w;   /* into the buffer's frame */
+    intL n = (intL)(lo);
+    for (int i = lo; i < hi; i++) {                     /* MARCH */
+        intL upd = (n >= n0) && (n < nend);
+#if defined(MODE_NEAREST) || defined(MODE_ALPHA)
+        intL fin = comp_final(&s, cp);
+        if (!ANY((n < nend) && !fin))
             break;
-        pos += dstep;
+        upd = upd && !fin;
+#endif
+        floatL v = fetch_sample(vol, x, y, z, vd, nb);
+        comp_step(&s, v, upd, n, zr.z, cp, tf);
+        fetched += LANES;
+#if defined(MODE_ALPHA)
+        tf_words += 8 * LANES;
+#endif
+        x += dstep.x;
+        y += dstep.y;
+        z += dstep.z;
+        n += 1;
     }
-    float4 res = comp_result(&s);
-    if (acc == 2)
-        res = comp_over(res, prev[pix]);
-    out[pix] = res;
+    for (int l = 0; l < nvalid; l++) {
+        float4 r = comp_result(&s, l);
+        if (acc == 2) {
+            r = comp_over(r, prev[pix + l]);
+            fb_words += 4;
+        }
+        out[pix + l] = r;
+    }
+#if COUNT_ACCESS
+    size_t wi = (size_t)get_global_id(1) * get_global_size(0) + get_global_id(0);
+    counts[4 * wi + 0] = fetched * WORDS_PER_SAMPLE;
+    counts[4 * wi + 1] = fetched * READS_PER_SAMPLE;
+    counts[4 * wi + 2] = tf_words;
+    counts[4 * wi + 3] = fb_words;
+#endif
 }

@@ -3,7 +3,10 @@
  *
  * The FPGA design.  Four stages, one kernel each, connected by channels; every stage is
  * replicated NUM_CU times (compute units) and replica c takes the c-th contiguous share
- * of the rays [ray_begin, ray_begin + ray_count):
+ * of the ray packets [ray_begin, ray_begin + ray_count).  A packet is LANES adjacent
+ * pixels of a row (lanes.h), marched in lockstep over the union of their sample ranges:
+ * the samples channel is LANES wide, i.e. LANES parallel sample pipelines per compute
+ * unit on an FPGA, one SIMD vector on a CPU.
  *
  *   ray_setup --rays--> sample_fetch --meta----> composite --pixels--> write_out
  *   (entry/exit,        (march, one wide --samples-->  (one operator     (store the
@@ -16,7 +19,7 @@
  *
  * Loops and their target II (one new sample per clock per compute unit):
  *   SETUP_RAYS   II 1   no loop-carried dependency (ray index only)
- *   MARCH        II 1   pos += dstep (a float add; the only loop-carried value)
+ *   MARCH        II 1   pos += dstep (a float add per axis; the only loop-carried value)
  *   COMPOSITE    II 1 for mip/minip/average (one compare or add), nearest; alpha carries
  *                two multiply-adds through A and needs II of the FMA latency unless
  *                interleaved over rays (future work)
@@ -37,30 +40,39 @@
  */
 #include "target.h"
 #include "params.h"
+#include "lanes.h"
 #include "ray.h"
 #include "sample.h"
 #include "composite.h"
 
-/* A ray as the stages pass it on: position of its first sample in the buffer's frame,
- * global index of that sample, number of samples, pixel index. */
+/* A ray packet as the stages pass it on: positions of sample `first` in the buffer's
+ * frame, each lane's range [n0, n0 + count), the union's first sample and length,
+ * the pixel of lane 0 and the number of lanes inside the image. */
 typedef struct {
-    float4 pos;
-    int n0;
-    int count;
-    int pixel;
-    int pad;
-} ray_t;
+    floatL x, y, z;
+    intL n0, count;
+    int first, steps, pixel, nvalid;
+} packet_t;
 
+/* A composited packet: the partial pixels' x, y, z, w per lane. */
 typedef struct {
-    float4 value;
-    int pixel;
-    int pad0, pad1, pad2;
-} pixel_t;
+    floatL a0, a1, a2, a3;
+    intL count;
+    int pixel, nvalid, pad0, pad1;
+} pixels_t;
 
-CHANNEL(ray_t, rays)
-CHANNEL(ray_t, meta)
-CHANNEL(float, samples)
-CHANNEL(pixel_t, pixels)
+CHANNEL(packet_t, rays)
+CHANNEL(packet_t, meta)
+CHANNEL(floatL, samples)
+CHANNEL(pixels_t, pixels)
+
+/* Element sizes of the channels, for the host's emulated-channel buffers. */
+__kernel void channel_sizes(__global uint* restrict out)
+{
+    out[0] = sizeof(packet_t);
+    out[1] = sizeof(floatL);
+    out[2] = sizeof(pixels_t);
+}
 
 /* The share of [begin, begin + count) that compute unit cu takes. */
 inline int2 cu_share(uint cu, int begin, int count)
@@ -76,109 +88,158 @@ __kernel void ray_setup(const int4 vd, const float4 p00, const float4 du, const 
                         const float4 dstep, const int4 img, const float4 zr, const float4 cp,
                         __global const float4* restrict prev, const int acc,
                         const int ray_begin, const int ray_count
-                        CHAN_OUT(ray_t, rays))
+                        CHAN_OUT(packet_t, rays))
 {
     const uint cu = CU_ID();
-    CHAN_OPEN_WRITE(ray_t, rays)
+    CHAN_OPEN_WRITE(packet_t, rays)
+    const int per_row = (img.x + LANES - 1) / LANES;
     int2 share = cu_share(cu, ray_begin, ray_count);
     PIPELINE_LOOP
     for (int r = share.x; r < share.y; r++) {            /* SETUP_RAYS */
-        int px = r % img.x, py = r / img.x;
-        float4 p = ray_origin(p00, du, dv, px, py);
-        int2 ns = ray_samples(p, dstep, vd.x, vd.y, zr.x, zr.y, img.z);
-        ray_t ray;
-        ray.pos = p + (float)ns.x * dstep;
-        ray.pos.z -= (float)vd.w;
-        ray.n0 = ns.x;
-        ray.count = (acc == 1 && comp_is_final(prev[r], cp)) ? 0 : ns.y;
-        ray.pixel = r;
-        ray.pad = 0;
-        CHAN_WRITE(rays, ray);
+        int py = r / per_row, px0 = (r % per_row) * LANES;
+        pos3L p = ray_origin(p00, du, dv, px0, py);
+        packet_t pk;
+        ray_samples(p, dstep, vd.x, vd.y, zr.x, zr.y, img.z, px0, img.x, &pk.n0, &pk.count);
+        pk.pixel = py * img.x + px0;
+        pk.nvalid = min(LANES, img.x - px0);
+        if (acc == 1)
+            for (int l = 0; l < pk.nvalid; l++)
+                if (comp_is_final(prev[pk.pixel + l], cp))
+                    LI(pk.count, l) = 0;
+        int lo = lanes_min(select(pk.n0, (intL)(INT_MAX), pk.count <= 0));
+        int hi = lanes_max(select(pk.n0 + pk.count, (intL)(INT_MIN), pk.count <= 0));
+        pk.first = hi > lo ? lo : 0;
+        pk.steps = hi > lo ? hi - lo : 0;
+        pk.x = p.x + (float)pk.first * dstep.x;
+        pk.y = p.y + (float)pk.first * dstep.y;
+        pk.z = p.z + (float)pk.first * dstep.z - (float)vd.w;
+        CHAN_WRITE(rays, pk);
     }
     CHAN_CLOSE_WRITE(rays);
 }
 
 TASK_KERNEL
 __kernel void sample_fetch(VOLUME_ARG, const int4 vd, const int2 nb, const float4 dstep,
-                           const int ray_begin, const int ray_count
-                           CHAN_IN(ray_t, rays) CHAN_OUT(ray_t, meta)
-                           CHAN_OUT(float, samples))
+                           const int ray_begin, const int ray_count,
+                           __global ulong* restrict counts
+                           CHAN_IN(packet_t, rays) CHAN_OUT(packet_t, meta)
+                           CHAN_OUT(floatL, samples))
 {
     const uint cu = CU_ID();
-    CHAN_OPEN_READ(ray_t, rays)
-    CHAN_OPEN_WRITE(ray_t, meta)
-    CHAN_OPEN_WRITE(float, samples)
+    CHAN_OPEN_READ(packet_t, rays)
+    CHAN_OPEN_WRITE(packet_t, meta)
+    CHAN_OPEN_WRITE(floatL, samples)
+    ulong fetched = 0;
     int2 share = cu_share(cu, ray_begin, ray_count);
     for (int r = share.x; r < share.y; r++) {
-        ray_t ray;
-        CHAN_READ(rays, ray);
-        CHAN_WRITE(meta, ray);
-        float4 pos = ray.pos;
+        packet_t pk;
+        CHAN_READ(rays, pk);
+        CHAN_WRITE(meta, pk);
+        floatL x = pk.x, y = pk.y, z = pk.z;
         PIPELINE_LOOP
-        for (int i = 0; i < ray.count; i++) {              /* MARCH */
-            float v = fetch_sample(vol, pos, vd, nb);
+        for (int i = 0; i < pk.steps; i++) {              /* MARCH */
+            floatL v = fetch_sample(vol, x, y, z, vd, nb);
             CHAN_WRITE(samples, v);
-            pos += dstep;
+            x += dstep.x;
+            y += dstep.y;
+            z += dstep.z;
         }
+        fetched += (ulong)pk.steps * LANES;
     }
     CHAN_CLOSE_READ(rays);
     CHAN_CLOSE_WRITE(meta);
     CHAN_CLOSE_WRITE(samples);
+#if COUNT_ACCESS
+    counts[4 * cu + 0] += fetched * WORDS_PER_SAMPLE;
+    counts[4 * cu + 1] += fetched * READS_PER_SAMPLE;
+#endif
 }
 
 TASK_KERNEL
 __kernel void composite(const float4 zr, const float4 cp, __constant const float4* restrict tf,
                         __global const float4* restrict prev, const int acc,
-                        const int ray_begin, const int ray_count
-                        CHAN_IN(ray_t, meta) CHAN_IN(float, samples)
-                        CHAN_OUT(pixel_t, pixels))
+                        const int ray_begin, const int ray_count,
+                        __global ulong* restrict counts
+                        CHAN_IN(packet_t, meta) CHAN_IN(floatL, samples)
+                        CHAN_OUT(pixels_t, pixels))
 {
     const uint cu = CU_ID();
-    CHAN_OPEN_READ(ray_t, meta)
-    CHAN_OPEN_READ(float, samples)
-    CHAN_OPEN_WRITE(pixel_t, pixels)
+    CHAN_OPEN_READ(packet_t, meta)
+    CHAN_OPEN_READ(floatL, samples)
+    CHAN_OPEN_WRITE(pixels_t, pixels)
+    ulong tf_words = 0, fb_words = 0;
     int2 share = cu_share(cu, ray_begin, ray_count);
     for (int r = share.x; r < share.y; r++) {
-        ray_t ray;
-        CHAN_READ(meta, ray);
+        packet_t pk;
+        CHAN_READ(meta, pk);
         comp_t s;
-        if (acc == 1)
-            comp_init_from(&s, prev[ray.pixel]);
-        else
-            comp_init(&s);
-        int done = 0;
-        PIPELINE_LOOP
-        for (int i = 0; i < ray.count; i++) {              /* COMPOSITE */
-            float v;
-            CHAN_READ(samples, v);
-            if (!done)
-                done = comp_step(&s, v, ray.n0 + i, zr.z, cp, tf);
+        comp_init(&s);
+        if (acc == 1) {
+            for (int l = 0; l < pk.nvalid; l++)
+                comp_init_from(&s, l, prev[pk.pixel + l]);
+            fb_words += 4 * pk.nvalid;
         }
-        pixel_t px;
-        px.value = comp_result(&s);
-        if (acc == 2)
-            px.value = comp_over(px.value, prev[ray.pixel]);
-        px.pixel = ray.pixel;
-        px.pad0 = px.pad1 = px.pad2 = 0;
+        intL nend = pk.n0 + pk.count;
+        intL n = (intL)(pk.first);
+        PIPELINE_LOOP
+        for (int i = 0; i < pk.steps; i++) {              /* COMPOSITE */
+            floatL v;
+            CHAN_READ(samples, v);
+            intL upd = (n >= pk.n0) && (n < nend);
+#if defined(MODE_NEAREST) || defined(MODE_ALPHA)
+            upd = upd && !comp_final(&s, cp);
+            tf_words += 8 * LANES;
+#endif
+            comp_step(&s, v, upd, n, zr.z, cp, tf);
+            n += 1;
+        }
+        pixels_t px;
+        px.a0 = s.a0;
+        px.a1 = s.a1;
+        px.a2 = s.a2;
+        px.a3 = s.a3;
+        px.count = s.count;
+        px.pixel = pk.pixel;
+        px.nvalid = pk.nvalid;
+        px.pad0 = px.pad1 = 0;
+        if (acc == 2) {
+            for (int l = 0; l < pk.nvalid; l++) {
+                float4 q = comp_over(comp_result(&s, l), prev[pk.pixel + l]);
+                LF(px.a0, l) = q.x; LF(px.a1, l) = q.y; LF(px.a2, l) = q.z; LF(px.a3, l) = q.w;
+                LI(px.count, l) = (int)q.y;
+            }
+            fb_words += 4 * pk.nvalid;
+        }
         CHAN_WRITE(pixels, px);
     }
     CHAN_CLOSE_READ(meta);
     CHAN_CLOSE_READ(samples);
     CHAN_CLOSE_WRITE(pixels);
+#if COUNT_ACCESS
+    counts[4 * cu + 2] += tf_words;
+    counts[4 * cu + 3] += fb_words;
+#endif
 }
 
 TASK_KERNEL
 __kernel void write_out(__global float4* restrict out, const int ray_begin, const int ray_count
-                        CHAN_IN(pixel_t, pixels))
+                        CHAN_IN(pixels_t, pixels))
 {
     const uint cu = CU_ID();
-    CHAN_OPEN_READ(pixel_t, pixels)
+    CHAN_OPEN_READ(pixels_t, pixels)
     int2 share = cu_share(cu, ray_begin, ray_count);
     PIPELINE_LOOP
     for (int r = share.x; r < share.y; r++) {              /* WRITE */
-        pixel_t px;
+        pixels_t px;
         CHAN_READ(pixels, px);
-        out[px.pixel] = px.value;
+        comp_t s;
+        s.a0 = px.a0;
+        s.a1 = px.a1;
+        s.a2 = px.a2;
+        s.a3 = px.a3;
+        s.count = px.count;
+        for (int l = 0; l < px.nvalid; l++)
+            out[px.pixel + l] = comp_result(&s, l);
     }
     CHAN_CLOSE_READ(pixels);
 }

@@ -144,11 +144,11 @@ def test_pipeline_with_one_compute_unit_and_small_tiles(runtime, monkeypatch):
 
 def test_channel_overflow_is_caught(runtime, monkeypatch):
     """An emulated channel too small for its stream raises, never writes out of bounds."""
+    import lscem.render as render_mod
     from lscem.render import Renderer as R
     from lscem.runtime import ChannelError
-    from lscem.view import RayGeometry
 
-    monkeypatch.setattr(RayGeometry, "max_samples", property(lambda self: 3))
+    monkeypatch.setattr(render_mod, "packet_steps", lambda *a: 3)
     stack = smooth_volume((12, 16, 16), np.uint16)
     with pytest.raises(ChannelError, match="samples.*overflowed"):
         R(variant="pipeline", runtime=runtime).render(

@@ -1,12 +1,18 @@
 /*
- * composite.h -- one compositing operator per -DMODE_*, shared by every kernel variant.
+ * composite.h -- one compositing operator per -DMODE_*, shared by every kernel variant,
+ * lane-wise over a ray packet (lanes.h).
  *
- *   comp_init(&s)                 empty ray
- *   comp_step(&s, v, n, ...)      add sample v (global sample index n); returns nonzero
- *                                 when nothing later on the ray can change the result
- *                                 (nearest: first hit; alpha: opacity >= ert)
- *   comp_result(&s, dt)           the pixel as float4, in the *partial* form that
- *                                 compositing across slabs and ranks needs:
+ *   comp_init(&s)                     empty rays
+ *   comp_init_from(&s, l, prev)       lane l continues from a partial pixel (accumulation:
+ *                                     the new slab lies behind what is composited)
+ *   comp_step(&s, v, upd, n, dt, cp, tf)
+ *                                     add sample v to the lanes in mask upd (n: global
+ *                                     sample index per lane)
+ *   comp_final(&s, cp)                lanes that nothing later can change (nearest: first
+ *                                     hit found; alpha: opacity >= ert); they take no
+ *                                     more samples (early ray termination)
+ *   comp_result(&s, l)                lane l's pixel as float4, in the *partial* form that
+ *                                     compositing across slabs and ranks needs:
  *
  *   mode     x              y               z          w
  *   mip      max (-inf: no sample) count    0          0
@@ -15,17 +21,14 @@
  *   nearest  value at hit   depth n*dt (um; +inf: no hit)  1 if hit  0
  *   alpha    R              G               B          A      (premultiplied)
  *
+ *   comp_is_final(p, cp)              a partial pixel that nothing behind can change
+ *   comp_over(front, back)            partial pixel of front composited over back
+ *                                     (accumulation looking from below)
+ *
  * Alpha: 1-D RGBA transfer function of TF_SIZE entries over u = (v - lo) * scale in
  * [0, 1], linearly interpolated; its alpha is already corrected on the host for the
  * step length, a' = 1 - (1 - a)^(dt / unit).  Front-to-back: C += (1 - A) a' c,
  * A += (1 - A) a'.
- *
- * Accumulation (a slab composited onto the image of the volume before it):
- *   comp_init_from(&s, prev)      continue front-to-back from a partial pixel (the new
- *                                 slab lies behind): the same operations, in the same
- *                                 order, as one ray through the whole volume
- *   comp_is_final(prev, cp)       nothing behind prev can change it: skip the slab
- *   comp_over(front, back)        the slab in front of the image (looking from below)
  *
  * cp = (lo, scale, threshold, ert) of the mode: lo and scale map values to the transfer
  * function, threshold is the nearest-point threshold, ert the early-termination opacity.
@@ -34,37 +37,53 @@
 #define LSCEM_COMPOSITE_H
 
 typedef struct {
-    float4 acc;
-    int count;
+    floatL a0, a1, a2, a3;   /* the partial pixel's x, y, z, w */
+    intL count;              /* samples taken (mip, minip, average) */
 } comp_t;
 
 inline void comp_init(comp_t* s)
 {
 #if defined(MODE_MIP)
-    s->acc = (float4)(-INFINITY, 0.0f, 0.0f, 0.0f);
+    s->a0 = (floatL)(-INFINITY);
 #elif defined(MODE_MINIP)
-    s->acc = (float4)(INFINITY, 0.0f, 0.0f, 0.0f);
-#elif defined(MODE_NEAREST)
-    s->acc = (float4)(0.0f, INFINITY, 0.0f, 0.0f);
+    s->a0 = (floatL)(INFINITY);
 #else
-    s->acc = (float4)(0.0f);
+    s->a0 = (floatL)(0.0f);
 #endif
-    s->count = 0;
+#if defined(MODE_NEAREST)
+    s->a1 = (floatL)(INFINITY);
+#else
+    s->a1 = (floatL)(0.0f);
+#endif
+    s->a2 = (floatL)(0.0f);
+    s->a3 = (floatL)(0.0f);
+    s->count = (intL)(0);
 }
 
-/* Continue a ray from a partial pixel prev (accumulation: the new slab lies behind). */
-inline void comp_init_from(comp_t* s, float4 prev)
+inline void comp_init_from(comp_t* s, int l, float4 prev)
 {
-    s->acc = prev;
+    LF(s->a0, l) = prev.x;
+    LF(s->a1, l) = prev.y;
+    LF(s->a2, l) = prev.z;
+    LF(s->a3, l) = prev.w;
 #if defined(MODE_MIP) || defined(MODE_MINIP) || defined(MODE_AVERAGE)
-    s->count = (int)prev.y;
-    s->acc.y = 0.0f;
-#else
-    s->count = 0;
+    LI(s->count, l) = (int)prev.y;
+    LF(s->a1, l) = 0.0f;
 #endif
 }
 
-/* Nothing behind a partial pixel p can change it (first hit found, or opaque). */
+/* Lane mask (comparison form) of finished lanes. */
+inline intL comp_final(const comp_t* s, float4 cp)
+{
+#if defined(MODE_NEAREST)
+    return s->a2 > 0.5f;
+#elif defined(MODE_ALPHA)
+    return s->a3 >= cp.w;
+#else
+    return s->a0 != s->a0;   /* never: no NaN reaches the state */
+#endif
+}
+
 inline int comp_is_final(float4 p, float4 cp)
 {
 #if defined(MODE_NEAREST)
@@ -76,7 +95,6 @@ inline int comp_is_final(float4 p, float4 cp)
 #endif
 }
 
-/* Partial pixel of `front` composited in front of `back` (accumulation from below). */
 inline float4 comp_over(float4 front, float4 back)
 {
 #if defined(MODE_MIP)
@@ -92,49 +110,45 @@ inline float4 comp_over(float4 front, float4 back)
 #endif
 }
 
-inline float4 tf_lookup(__constant const float4* restrict tf, float v, float4 cp)
+inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, float4 cp,
+                      __constant const float4* restrict tf)
 {
-    float u = clamp((v - cp.x) * cp.y, 0.0f, 1.0f) * (float)(TF_SIZE - 1);
-    int i = min((int)u, TF_SIZE - 2);
-    float f = u - (float)i;
-    float4 a = tf[i], b = tf[i + 1];
-    return a + f * (b - a);
-}
-
-inline int comp_step(comp_t* s, float v, int n, float dt, float4 cp,
-                     __constant const float4* restrict tf)
-{
-    s->count++;
+    s->count += select((intL)(0), (intL)(1), upd);
 #if defined(MODE_MIP)
-    s->acc.x = v > s->acc.x ? v : s->acc.x;
-    return 0;
+    s->a0 = select(s->a0, v, upd && (v > s->a0));
 #elif defined(MODE_MINIP)
-    s->acc.x = v < s->acc.x ? v : s->acc.x;
-    return 0;
+    s->a0 = select(s->a0, v, upd && (v < s->a0));
 #elif defined(MODE_AVERAGE)
-    s->acc.x += v;
-    return 0;
+    s->a0 = select(s->a0, s->a0 + v, upd);
 #elif defined(MODE_NEAREST)
-    if (v >= cp.z) {
-        s->acc = (float4)(v, (float)n * dt, 1.0f, 0.0f);
-        return 1;
-    }
-    return 0;
+    intL hit = upd && (v >= cp.z);
+    s->a0 = select(s->a0, v, hit);
+    s->a1 = select(s->a1, cvt_floatL(n) * dt, hit);
+    s->a2 = select(s->a2, (floatL)(1.0f), hit);
 #else /* MODE_ALPHA */
-    float4 c = tf_lookup(tf, v, cp);
-    float w = (1.0f - s->acc.w) * c.w;
-    s->acc.xyz += w * c.xyz;
-    s->acc.w += w;
-    return s->acc.w >= cp.w;
+    floatL u = clamp((v - cp.x) * cp.y, 0.0f, 1.0f) * (float)(TF_SIZE - 1);
+    intL i = min(cvt_intL(u), TF_SIZE - 2);
+    floatL f = u - cvt_floatL(i);
+    floatL r, g, b, a;
+    for (int l = 0; l < LANES; l++) {
+        float4 ta = tf[LI(i, l)], tb = tf[LI(i, l) + 1];
+        float4 c = ta + LF(f, l) * (tb - ta);
+        LF(r, l) = c.x; LF(g, l) = c.y; LF(b, l) = c.z; LF(a, l) = c.w;
+    }
+    floatL w = (1.0f - s->a3) * a;
+    s->a0 = select(s->a0, s->a0 + w * r, upd);
+    s->a1 = select(s->a1, s->a1 + w * g, upd);
+    s->a2 = select(s->a2, s->a2 + w * b, upd);
+    s->a3 = select(s->a3, s->a3 + w, upd);
 #endif
 }
 
-inline float4 comp_result(const comp_t* s)
+inline float4 comp_result(const comp_t* s, int l)
 {
 #if defined(MODE_MIP) || defined(MODE_MINIP) || defined(MODE_AVERAGE)
-    return (float4)(s->acc.x, (float)s->count, 0.0f, 0.0f);
+    return (float4)(LF(s->a0, l), (float)LI(s->count, l), 0.0f, 0.0f);
 #else
-    return s->acc;
+    return (float4)(LF(s->a0, l), LF(s->a1, l), LF(s->a2, l), LF(s->a3, l));
 #endif
 }
 

@@ -36,6 +36,12 @@
 #error "TF_SIZE must be in 2..4096"
 #endif
 
+#ifndef LANES
+#error "LANES (rays per packet) is required"
+#elif LANES != 1 && LANES != 2 && LANES != 4 && LANES != 8 && LANES != 16
+#error "LANES must be 1, 2, 4, 8 or 16"
+#endif
+
 #ifndef NUM_CU
 #error "NUM_CU (compute units per pipeline stage) is required"
 #elif NUM_CU < 1 || NUM_CU > 64

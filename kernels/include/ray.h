@@ -17,49 +17,69 @@
  * interval; bounds at a shared plane are computed by the same float operations on the
  * same operands on both sides, so neighbouring slabs never both take, nor both miss, a
  * sample.
+ *
+ * A packet (lanes.h) is LANES consecutive pixels of a row; everything here is
+ * lane-wise, with the per-axis step dstep shared by all lanes.
  */
 #ifndef LSCEM_RAY_H
 #define LSCEM_RAY_H
 
 #define LSCEM_NBIG 1.0e9f
 
-/* Admissible sample indices n along one axis: lo (<) <= p + n d <= hi. */
-inline float2 n_range_axis(float p, float d, float lo, float hi, int lo_open)
+typedef struct {
+    floatL x, y, z;     /* sample 0 of each lane's ray */
+} pos3L;
+
+/* Admissible sample indices n along one axis: lo (<) <= p + n d <= hi.  Returns the
+ * bounds through nmin/nmax (floatL, clamped to +-LSCEM_NBIG). */
+inline void n_range_axis(floatL p, float d, float lo, float hi, int lo_open,
+                         floatL* nmin, floatL* nmax)
 {
-    float nmin, nmax;
+    floatL a = (lo - p) / d, b = (hi - p) / d;
+    floatL mn, mx;
     if (d > 0.0f) {
-        float a = (lo - p) / d, b = (hi - p) / d;
-        nmin = lo_open ? floor(a) + 1.0f : ceil(a);
-        nmax = floor(b);
+        mn = lo_open ? floor(a) + 1.0f : ceil(a);
+        mx = floor(b);
     } else if (d < 0.0f) {
-        float a = (lo - p) / d, b = (hi - p) / d;
-        nmax = lo_open ? ceil(a) - 1.0f : floor(a);
-        nmin = ceil(b);
+        mx = lo_open ? ceil(a) - 1.0f : floor(a);
+        mn = ceil(b);
     } else {
-        int inside = (lo_open ? (p > lo) : (p >= lo)) && (p <= hi);
-        nmin = inside ? -LSCEM_NBIG : LSCEM_NBIG;
-        nmax = inside ? LSCEM_NBIG : -LSCEM_NBIG;
+        /* comparisons: -1/0 on vectors, 1/0 on scalars; select() reads both right */
+        floatL inside_lo = lo_open ? select((floatL)(0.0f), (floatL)(1.0f), p > lo)
+                                   : select((floatL)(0.0f), (floatL)(1.0f), p >= lo);
+        floatL inside = select((floatL)(0.0f), inside_lo, p <= hi);
+        mn = select((floatL)(LSCEM_NBIG), (floatL)(-LSCEM_NBIG), inside > 0.5f);
+        mx = select((floatL)(-LSCEM_NBIG), (floatL)(LSCEM_NBIG), inside > 0.5f);
     }
-    return (float2)(clamp(nmin, -LSCEM_NBIG, LSCEM_NBIG), clamp(nmax, -LSCEM_NBIG, LSCEM_NBIG));
+    *nmin = fmax(*nmin, clamp(mn, -LSCEM_NBIG, LSCEM_NBIG));
+    *nmax = fmin(*nmax, clamp(mx, -LSCEM_NBIG, LSCEM_NBIG));
 }
 
-/* Sample 0 of the ray through pixel (px, py). */
-inline float4 ray_origin(float4 p00, float4 du, float4 dv, int px, int py)
+/* Sample-0 positions of the packet starting at pixel (px0, py). */
+inline pos3L ray_origin(float4 p00, float4 du, float4 dv, int px0, int py)
 {
-    return p00 + (float)px * du + (float)py * dv;
+    floatL fpx = (float)px0 + LANE_INDEX;
+    float fpy = (float)py;
+    pos3L p;
+    p.x = (p00.x + fpx * du.x) + fpy * dv.x;
+    p.y = (p00.y + fpx * du.y) + fpy * dv.y;
+    p.z = (p00.z + fpx * du.z) + fpy * dv.z;
+    return p;
 }
 
-/* First sample index and sample count of a ray (count 0: the ray misses). */
-inline int2 ray_samples(float4 p, float4 d, int nx, int ny, float z_lo, float z_hi, int lo_open)
+/* First sample index and sample count of each lane's ray (count 0: the ray misses).
+ * Lanes at or beyond `width` (past the image's right edge) get count 0. */
+inline void ray_samples(pos3L p, float4 d, int nx, int ny, float z_lo, float z_hi,
+                        int lo_open, int px0, int width, intL* n0, intL* count)
 {
-    float2 rx = n_range_axis(p.x, d.x, 0.0f, (float)(nx - 1), 0);
-    float2 ry = n_range_axis(p.y, d.y, 0.0f, (float)(ny - 1), 0);
-    float2 rz = n_range_axis(p.z, d.z, z_lo, z_hi, lo_open);
-    float nmin = max(max(rx.x, ry.x), rz.x);
-    float nmax = min(min(rx.y, ry.y), rz.y);
-    int n0 = (int)nmin;
-    int count = nmax >= nmin ? (int)nmax - n0 + 1 : 0;
-    return (int2)(n0, count);
+    floatL nmin = (floatL)(-LSCEM_NBIG), nmax = (floatL)(LSCEM_NBIG);
+    n_range_axis(p.x, d.x, 0.0f, (float)(nx - 1), 0, &nmin, &nmax);
+    n_range_axis(p.y, d.y, 0.0f, (float)(ny - 1), 0, &nmin, &nmax);
+    n_range_axis(p.z, d.z, z_lo, z_hi, lo_open, &nmin, &nmax);
+    floatL inside = select((floatL)(0.0f), (floatL)(1.0f),
+                           (nmax >= nmin) && ((float)px0 + LANE_INDEX < (float)width));
+    *n0 = cvt_intL(nmin);
+    *count = cvt_intL(select((floatL)(0.0f), nmax - nmin + 1.0f, inside > 0.5f));
 }
 
 #endif /* LSCEM_RAY_H */

@@ -5,7 +5,7 @@
  * (-DVOXEL_TYPE_UINT8 / _UINT16 / _FLOAT32):
  *
  *   linear   vol[(k * ny + j) * nx + i]: the plain z, y, x array.  A sample reads the
- *            eight corners of its cell with eight narrow loads from three rows in two
+ *            eight corners of its cell with eight narrow loads from four rows in two
  *            slices: on an FPGA, eight bursts to DDR.
  *   cubic    one cell per voxel of the (nz-1)(ny-1)(nx-1) cell grid, holding the cell's
  *            2x2x2 corner neighbourhood contiguously (corner c = dz*4 + dy*2 + dx), so one
@@ -17,9 +17,17 @@
  *            tables, which cost block RAM and three extra reads per sample.  The price is
  *            memory: about 8x the raw volume (plus padding to whole bricks).
  *
+ * A packet of LANES samples is fetched at once: the address arithmetic and the
+ * interpolation are lane-wise (SIMD on a CPU), the loads are one per lane and corner
+ * (linear) or one wide load per lane (cubic).
+ *
  * Positions are clamped to the box of the buffer, so rounding in the march can never
  * read outside it; the cell index is clamped to n-2 so the upper face interpolates with
- * weight 1 on its own voxels.
+ * weight 1 on its own voxels.  Interpolation uses the weights form a(1-t) + bt, exact
+ * at both ends.
+ *
+ * COUNT_ACCESS=1 (the instrumented build) adds the words each sample reads to a
+ * private counter that the kernel stores per work-item (see the kernels).
  */
 #ifndef LSCEM_SAMPLE_H
 #define LSCEM_SAMPLE_H
@@ -27,12 +35,15 @@
 #if defined(VOXEL_TYPE_UINT8)
 typedef uchar voxel_t;
 typedef uchar8 voxel8_t;
+typedef intL gatherL;            /* lanes gathered as integers, converted once */
 #elif defined(VOXEL_TYPE_UINT16)
 typedef ushort voxel_t;
 typedef ushort8 voxel8_t;
+typedef intL gatherL;
 #else
 typedef float voxel_t;
 typedef float8 voxel8_t;
+typedef floatL gatherL;
 #endif
 
 #if defined(LAYOUT_CUBIC)
@@ -43,48 +54,65 @@ typedef float8 voxel8_t;
 
 #define BRICK_CELLS (BRICK * BRICK * BRICK)
 
-/* Weights form: exact at both ends (t = 0 gives a, t = 1 gives b), unlike a + t*(b-a),
- * so a sample on the buffer's upper face returns that face's voxel exactly. */
-inline float lerp1(float a, float b, float t) { return a * (1.0f - t) + b * t; }
-
-/* Trilinear interpolation of the eight corners c (corner index dz*4 + dy*2 + dx). */
-inline float trilinear8(float8 c, float fx, float fy, float fz)
-{
-    float c00 = lerp1(c.s0, c.s1, fx), c01 = lerp1(c.s2, c.s3, fx);
-    float c10 = lerp1(c.s4, c.s5, fx), c11 = lerp1(c.s6, c.s7, fx);
-    return lerp1(lerp1(c00, c01, fy), lerp1(c10, c11, fy), fz);
-}
+inline floatL lerpL(floatL a, floatL b, floatL t) { return a * (1.0f - t) + b * t; }
 
 /* Address, in cells, of cell (i, j, k) of the cubic-bricked layout. */
-inline size_t cubic_cell_index(uint i, uint j, uint k, uint nbx, uint nby)
+inline uintL cubic_cell_index(uintL i, uintL j, uintL k, uint nbx, uint nby)
 {
-    uint brick = ((k / BRICK) * nby + (j / BRICK)) * nbx + (i / BRICK);
-    uint inner = ((k % BRICK) * BRICK + (j % BRICK)) * BRICK + (i % BRICK);
-    return (size_t)brick * BRICK_CELLS + inner;
+    uintL brick = ((k / BRICK) * nby + (j / BRICK)) * nbx + (i / BRICK);
+    uintL inner = ((k % BRICK) * BRICK + (j % BRICK)) * BRICK + (i % BRICK);
+    return brick * BRICK_CELLS + inner;
 }
 
-/*
- * The sample at local index-space position p (z relative to the buffer's first slice).
- * vd = (nx, ny, nz of the buffer, unused); nb = bricks along x and y (cubic only).
- */
-inline float fetch_sample(VOLUME_ARG, float4 p, int4 vd, int2 nb)
-{
-    float x = clamp(p.x, 0.0f, (float)(vd.x - 1));
-    float y = clamp(p.y, 0.0f, (float)(vd.y - 1));
-    float z = clamp(p.z, 0.0f, (float)(vd.z - 1));
-    int i = min((int)x, vd.x - 2), j = min((int)y, vd.y - 2), k = min((int)z, vd.z - 2);
-    float fx = x - (float)i, fy = y - (float)j, fz = z - (float)k;
+/* Words of voxel_t one sample reads (the instrumented build's unit). */
 #if defined(LAYOUT_CUBIC)
-    float8 c = convert_float8(vol[cubic_cell_index(i, j, k, nb.x, nb.y)]);
+#define WORDS_PER_SAMPLE 8   /* one wide read of eight voxel_t */
+#define READS_PER_SAMPLE 1
 #else
-    size_t sx = 1, sy = (size_t)vd.x, sz = (size_t)vd.x * vd.y;
-    size_t b = (size_t)k * sz + (size_t)j * sy + (size_t)i;
-    float8 c = (float8)((float)vol[b], (float)vol[b + sx],
-                        (float)vol[b + sy], (float)vol[b + sy + sx],
-                        (float)vol[b + sz], (float)vol[b + sz + sx],
-                        (float)vol[b + sz + sy], (float)vol[b + sz + sy + sx]);
+#define WORDS_PER_SAMPLE 8   /* eight narrow reads */
+#define READS_PER_SAMPLE 8
 #endif
-    return trilinear8(c, fx, fy, fz);
+
+/*
+ * The samples at local index-space positions (x, y, z) (z relative to the buffer's
+ * first slice).  vd = (nx, ny, nz of the buffer, unused); nb = bricks along x and y
+ * (cubic only).
+ */
+inline floatL fetch_sample(VOLUME_ARG, floatL x, floatL y, floatL z, int4 vd, int2 nb)
+{
+    x = clamp(x, 0.0f, (float)(vd.x - 1));
+    y = clamp(y, 0.0f, (float)(vd.y - 1));
+    z = clamp(z, 0.0f, (float)(vd.z - 1));
+    intL i = min(cvt_intL(x), vd.x - 2), j = min(cvt_intL(y), vd.y - 2), k = min(cvt_intL(z), vd.z - 2);
+    floatL fx = x - cvt_floatL(i), fy = y - cvt_floatL(j), fz = z - cvt_floatL(k);
+    gatherL g0, g1, g2, g3, g4, g5, g6, g7;
+#if defined(VOXEL_TYPE_FLOAT32)
+#define PUT(g, v) LF(g, l) = (v)
+#else
+#define PUT(g, v) LI(g, l) = (int)(v)
+#endif
+#if defined(LAYOUT_CUBIC)
+    uintL cell = cubic_cell_index(cvt_uintL(i), cvt_uintL(j), cvt_uintL(k), (uint)nb.x, (uint)nb.y);
+    for (int l = 0; l < LANES; l++) {
+        voxel8_t c = vol[LU(cell, l)];
+        PUT(g0, c.s0); PUT(g1, c.s1); PUT(g2, c.s2); PUT(g3, c.s3);
+        PUT(g4, c.s4); PUT(g5, c.s5); PUT(g6, c.s6); PUT(g7, c.s7);
+    }
+#else
+    const int sy = vd.x, sz = vd.x * vd.y;
+    intL b = (k * vd.y + j) * vd.x + i;
+    for (int l = 0; l < LANES; l++) {
+        int o = LI(b, l);
+        PUT(g0, vol[o]);           PUT(g1, vol[o + 1]);
+        PUT(g2, vol[o + sy]);      PUT(g3, vol[o + sy + 1]);
+        PUT(g4, vol[o + sz]);      PUT(g5, vol[o + sz + 1]);
+        PUT(g6, vol[o + sz + sy]); PUT(g7, vol[o + sz + sy + 1]);
+    }
+#endif
+#undef PUT
+    floatL c0 = lerpL(cvt_floatL(g0), cvt_floatL(g1), fx), c1 = lerpL(cvt_floatL(g2), cvt_floatL(g3), fx);
+    floatL c2 = lerpL(cvt_floatL(g4), cvt_floatL(g5), fx), c3 = lerpL(cvt_floatL(g6), cvt_floatL(g7), fx);
+    return lerpL(lerpL(c0, c1, fy), lerpL(c2, c3, fy), fz);
 }
 
 #endif /* LSCEM_SAMPLE_H */
