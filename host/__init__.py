@@ -19,12 +19,9 @@ from .volume import Volume, VolumeError  # noqa: E402
 from .transfer import TransferFunction  # noqa: E402
 from .render import Renderer, Frame, RenderError  # noqa: E402
 
-
-def phantom(*args, **kwargs):
-    """The built-in LSCEM-like phantom; see :func:`lscem.phantom.phantom`."""
-    from .phantom import phantom as _p
-
-    return _p(*args, **kwargs)
+# Bound after the submodule import, so `lscem.phantom` stays the function even once
+# `lscem.phantom` the module has been imported elsewhere.
+from .phantom import phantom  # noqa: E402
 
 
 __all__ = ["View", "Volume", "VolumeError", "TransferFunction", "Renderer", "Frame",

@@ -121,6 +121,8 @@ class Accumulator:
     def _prepare(self) -> None:
         if self._job is None:
             self._job = self.renderer.prepare(self.volume, self.view, self.mode, **self._kw)
+            # the block table would change with every slice: accumulate without skipping
+            self._job.values = {**self._job.values, "SKIP": 0}
             # keep what defaults resolved to, for view changes
             self._kw["threshold"] = self._job.threshold
             self._kw["tf"] = self._job.transfer

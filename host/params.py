@@ -141,6 +141,17 @@ PARAMS: dict[str, Param] = {
             lambda v: isinstance(v, int) and 1 <= v <= 256, "1..256",
         ),
         Param(
+            "SKIP", 0,
+            "Empty-space skipping with a per-block min/max table (1) or not (0).",
+            lambda v: v in (0, 1), "0 or 1",
+        ),
+        Param(
+            "SKIP_BLOCK", 8,
+            "Edge, in cells, of a block of the empty-space-skipping table.",
+            lambda v: isinstance(v, int) and _pow2(v) and 2 <= v <= 64,
+            "power of two, 2..64",
+        ),
+        Param(
             "COUNT_ACCESS", 0,
             "Instrumented build: count words read per buffer (1) or not (0).",
             lambda v: v in (0, 1), "0 or 1",
@@ -156,7 +167,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "pocl-large-brick": {"BRICK": 16, "NUM_CU": 2},
     "pocl-unbricked": {"BRICK": 1, "NUM_CU": 2},
     "stratix10": {"BRICK": 16, "NUM_CU": 4, "CHANNEL_DEPTH": 512},
-    "alveo-u280": {"BRICK": 8, "NUM_CU": 4, "CHANNEL_DEPTH": 256},
+    # Vitis replicates compute units at link time (v++ --connectivity.nk), so the
+    # kernel source is built with one
+    "alveo-u280": {"BRICK": 8, "NUM_CU": 1, "CHANNEL_DEPTH": 256},
 }
 
 

@@ -149,6 +149,7 @@ class _Job:
     tf: Any
     threshold: float | None
     transfer: TransferFunction | None
+    tf_table: np.ndarray
 
 
 class Renderer:
@@ -167,12 +168,15 @@ class Renderer:
         Build-parameter preset (:data:`lscem.params.PRESETS`).
     runtime : Runtime, optional
         Share a context and program cache with other renderers.
+    skip : bool
+        Empty-space skipping with a per-block table (build parameter ``SKIP``); the image
+        is the same, the work less where blocks cannot matter (kernels/include/skip.h).
     **build : parameter overrides, e.g. ``BRICK=16``.
     """
 
     def __init__(self, device: str | None = None, *, variant: str = "ndrange",
                  layout: str = "cubic", preset: str = "pocl", runtime: Runtime | None = None,
-                 **build: Any):
+                 skip: bool = False, **build: Any):
         if variant not in VARIANTS:
             raise RenderError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
         if layout not in _params.LAYOUTS:
@@ -182,7 +186,10 @@ class Renderer:
                 raise RenderError(f"{k} is chosen per render (mode=, the volume's dtype, layout=)")
         self.rt = runtime or Runtime(device)
         self.variant, self.layout, self.preset = variant, layout, preset
+        if skip:
+            build["SKIP"] = 1
         self.base_params = _params.resolve(preset, LAYOUT=layout, **build)
+        self._skip_tables: dict[tuple, tuple] = {}
         self._volumes: dict[int, tuple[Any, _DeviceVolume]] = {}
         self._channels: dict[tuple, dict[str, EmulatedChannel]] = {}
         self._thresholds: dict[tuple, float] = {}
@@ -290,7 +297,7 @@ class Renderer:
         tf_buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
                            hostbuf=tf_table)
         return _Job(vol=vol, view=view, mode=mode, geometry=geom, values=values, cp=cp,
-                    tf=tf_buf, threshold=threshold, transfer=tf)
+                    tf=tf_buf, threshold=threshold, transfer=tf, tf_table=tf_table)
 
     def launch(self, job: "_Job", z_lo: float, z_hi: float, lo_open: int, out,
                prev=None, acc: int = 0, wait_for=None) -> float:
@@ -302,7 +309,8 @@ class Renderer:
         w, h = job.view.size
         g4 = job.geometry.as_float4()
         ny, nx = vol.shape[1:]
-        vd = np.array([nx, ny, max(vol.nz, 2), vol.z_offset], np.int32)
+        # the slices actually on the device: another thread may append meanwhile
+        vd = np.array([nx, ny, max(dv.nz, 2), vol.z_offset], np.int32)
         nb = np.array([0, 0], np.int32)
         if self.layout == "cubic":
             nb[:] = dv.host.nb[2], dv.host.nb[1]
@@ -310,8 +318,9 @@ class Renderer:
         zr = np.array([z_lo, z_hi, job.geometry.dt, 0.0], np.float32)
         if prev is None:
             prev = self._dummy()
+        keys, sb = self._skip_table(job) if job.values["SKIP"] else (self._dummy(), np.zeros(4, np.int32))
         c = dict(vd=vd, nb=nb, img=img, zr=zr, cp=job.cp, tf=job.tf, out=out, prev=prev,
-                 acc=np.int32(acc), **g4)
+                 acc=np.int32(acc), keys=keys, sb=sb, **g4)
         lanes = job.values["LANES"]
         packets = -(-w // lanes)
         counting = job.values["COUNT_ACCESS"] == 1
@@ -326,6 +335,30 @@ class Renderer:
             ms = self._run_pipeline(job.values, dv, c, packets * h, steps, counts, wait_for)
         self.last_access = self._read_counts(counts, job.values) if counting else None
         return ms
+
+    def _skip_table(self, job: "_Job"):
+        """The block-key buffer of skip.h for this volume, mode and mode values (cached)."""
+        from .skipping import block_keys, block_ranges
+
+        vol, values = job.vol, job.values
+        block = values["SKIP_BLOCK"]
+        rkey = ("ranges", id(vol), vol.version, vol.nz, block)
+        if rkey not in self._skip_tables:
+            for k in [k for k in self._skip_tables if k[1] == id(vol)]:
+                del self._skip_tables[k]
+            data = vol.data if vol.nz >= 2 else np.concatenate([vol.data, vol.data])
+            self._skip_tables[rkey] = block_ranges(data, block)
+        lo, hi = self._skip_tables[rkey]
+        kkey = ("keys", id(vol), vol.version, vol.nz, block, job.mode, job.cp.tobytes(),
+                job.tf_table.tobytes() if job.mode == "alpha" else b"")
+        if kkey not in self._skip_tables:
+            key = block_keys(job.mode, lo, hi, tf_table=job.tf_table, tf_lo=float(job.cp[0]),
+                             tf_scale=float(job.cp[1]))
+            buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                            hostbuf=key)
+            nbz, nby, nbx = key.shape
+            self._skip_tables[kkey] = (buf, np.array([nbx, nby, nbz, 0], np.int32))
+        return self._skip_tables[kkey]
 
     def _counts(self, n_slots: int):
         """A zeroed counter buffer of n_slots x 4 ulong (COUNT_ACCESS), or a dummy."""
@@ -355,7 +388,7 @@ class Renderer:
         knl = self.rt.kernel("raycast_ndrange.cl", values, "raycast")
         ev = knl(self.rt.queue, gs, (wx, wy), dv.buffer, c["vd"], c["nb"], c["p00"], c["du"],
                  c["dv"], c["dstep"], c["img"], c["zr"], c["cp"], c["tf"], c["prev"], c["acc"],
-                 c["out"], counts, wait_for=wait_for)
+                 c["out"], counts, c["keys"], c["sb"], wait_for=wait_for)
         ev.wait()
         return (ev.profile.end - ev.profile.start) * 1e-6
 
@@ -410,7 +443,8 @@ class Renderer:
                                   c["img"], c["zr"], c["cp"], c["prev"], c["acc"], b, count,
                                   *ch["rays"].writer_args(),
                                   wait_for=wait_for if begin == 0 else None))
-            k_sample(q, gs, ls, dv.buffer, c["vd"], c["nb"], c["dstep"], b, count, counts,
+            k_sample(q, gs, ls, dv.buffer, c["vd"], c["nb"], c["dstep"], c["cp"], c["keys"],
+                     c["sb"], b, count, counts,
                      *ch["rays"].reader_args(), *ch["meta"].writer_args(),
                      *ch["samples"].writer_args())
             k_comp(q, gs, ls, c["zr"], c["cp"], c["tf"], c["prev"], c["acc"], b, count, counts,

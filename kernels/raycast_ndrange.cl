@@ -19,8 +19,12 @@
  * Work-groups are WG_X x WG_Y packets: neighbouring packets walk neighbouring cells,
  * which is what the caches want.
  *
+ * Empty-space skipping (SKIP=1, skip.h): a lane whose block cannot change its result
+ * (dynamic test: for MIP, block max <= the lane's current max) takes no sample; a packet
+ * whose lanes all skip makes no fetch at all.  The image is unchanged.
+ *
  * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, LANES, WG_X, WG_Y,
- * COUNT_ACCESS (and, checked but unused here, NUM_CU, CHANNEL_DEPTH).
+ * COUNT_ACCESS, SKIP, SKIP_BLOCK (and, checked but unused here, NUM_CU, CHANNEL_DEPTH).
  *
  * Arguments, in index space of the whole volume (see ray.h):
  *   vol, vd = (nx, ny, nz of the buffer, z of its first slice), nb = bricks along x, y
@@ -33,6 +37,7 @@
  *   out                     width * height float4, partial form
  *   counts                  COUNT_ACCESS=1: per work-item (volume words, volume reads,
  *                           transfer-function words, framebuffer words) read
+ *   keys, sb                SKIP=1: the block table and its shape (skip.h)
  */
 #include "target.h"
 #include "params.h"
@@ -40,6 +45,7 @@
 #include "ray.h"
 #include "sample.h"
 #include "composite.h"
+#include "skip.h"
 
 __kernel __attribute__((reqd_work_group_size(WG_X, WG_Y, 1)))
 void raycast(VOLUME_ARG, const int4 vd, const int2 nb,
@@ -47,7 +53,8 @@ void raycast(VOLUME_ARG, const int4 vd, const int2 nb,
              const int4 img, const float4 zr, const float4 cp,
              __constant const float4* restrict tf,
              __global const float4* restrict prev, const int acc,
-             __global float4* restrict out, __global ulong* restrict counts)
+             __global float4* restrict out, __global ulong* restrict counts,
+             __global const float* restrict keys, const int4 sb)
 {
     const int px0 = (int)get_global_id(0) * LANES, py = (int)get_global_id(1);
     if (px0 >= img.x || py >= img.y)
@@ -59,7 +66,7 @@ void raycast(VOLUME_ARG, const int4 vd, const int2 nb,
     ray_samples(p, dstep, vd.x, vd.y, zr.x, zr.y, img.z, px0, img.x, &n0, &cnt);
     comp_t s;
     comp_init(&s);
-    ulong fb_words = 0, tf_words = 0, fetched = 0;
+    COUNTED(ulong fb_words = 0, tf_words = 0, fetched = 0;)
     if (acc == 1) {
         for (int l = 0; l < nvalid; l++) {
             float4 q = prev[pix + l];
@@ -67,7 +74,7 @@ void raycast(VOLUME_ARG, const int4 vd, const int2 nb,
             if (comp_is_final(q, cp))
                 LI(cnt, l) = 0;
         }
-        fb_words += 4 * nvalid;
+        COUNTED(fb_words += 4 * nvalid;)
     }
     intL nend = n0 + cnt;                               /* exclusive, per lane */
     int lo = lanes_min(select(n0, (intL)(INT_MAX), cnt <= 0));
@@ -84,11 +91,22 @@ void raycast(VOLUME_ARG, const int4 vd, const int2 nb,
             break;
         upd = upd && !fin;
 #endif
+#if SKIP
+        cellL c = locate(x, y, z, vd);
+        intL skipped = skip_dynamic(skip_key(keys, c.i, c.j, c.k, sb), &s, cp);
+        floatL v = (floatL)(0.0f);
+        if (ANY(upd && !skipped)) {
+            v = fetch_cell(vol, c, vd, nb);
+            COUNTED(fetched += LANES;)
+        }
+        v = skip_standin(v, skipped);
+#else
         floatL v = fetch_sample(vol, x, y, z, vd, nb);
+        COUNTED(fetched += LANES;)
+#endif
         comp_step(&s, v, upd, n, zr.z, cp, tf);
-        fetched += LANES;
 #if defined(MODE_ALPHA)
-        tf_words += 8 * LANES;
+        COUNTED(tf_words += 8 * LANES;)
 #endif
         x += dstep.x;
         y += dstep.y;
@@ -99,7 +117,7 @@ void raycast(VOLUME_ARG, const int4 vd, const int2 nb,
         float4 r = comp_result(&s, l);
         if (acc == 2) {
             r = comp_over(r, prev[pix + l]);
-            fb_words += 4;
+            COUNTED(fb_words += 4;)
         }
         out[pix + l] = r;
     }

@@ -34,8 +34,15 @@
  * that prev already finalises (acc = 1), composite starts from or composites over prev;
  * both read prev forwards, so the graph stays acyclic.
  *
- * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, NUM_CU,
- * CHANNEL_DEPTH (and, checked but unused here, WG_X, WG_Y, COUNT_ACCESS).
+ * Empty-space skipping (SKIP=1, skip.h): sample_fetch skips the fetch where the block
+ * table says no sample of the block can matter whatever the compositing state
+ * (transparent for alpha, below the threshold for nearest, all zero for average) and
+ * sends NaN, which composite counts but does not composite: on an FPGA, DDR bursts
+ * saved.  MIP's dynamic test needs the running maximum, which lives downstream.
+ *
+ * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, LANES, NUM_CU,
+ * CHANNEL_DEPTH, SKIP, SKIP_BLOCK, COUNT_ACCESS (and, checked but unused here, WG_X,
+ * WG_Y).
  * Geometry and compositing arguments as in raycast_ndrange.cl.
  */
 #include "target.h"
@@ -44,6 +51,7 @@
 #include "ray.h"
 #include "sample.h"
 #include "composite.h"
+#include "skip.h"
 
 /* A ray packet as the stages pass it on: positions of sample `first` in the buffer's
  * frame, each lane's range [n0, n0 + count), the union's first sample and length,
@@ -120,6 +128,7 @@ __kernel void ray_setup(const int4 vd, const float4 p00, const float4 du, const 
 
 TASK_KERNEL
 __kernel void sample_fetch(VOLUME_ARG, const int4 vd, const int2 nb, const float4 dstep,
+                           const float4 cp, __global const float* restrict keys, const int4 sb,
                            const int ray_begin, const int ray_count,
                            __global ulong* restrict counts
                            CHAN_IN(packet_t, rays) CHAN_OUT(packet_t, meta)
@@ -129,7 +138,7 @@ __kernel void sample_fetch(VOLUME_ARG, const int4 vd, const int2 nb, const float
     CHAN_OPEN_READ(packet_t, rays)
     CHAN_OPEN_WRITE(packet_t, meta)
     CHAN_OPEN_WRITE(floatL, samples)
-    ulong fetched = 0;
+    COUNTED(ulong fetched = 0;)
     int2 share = cu_share(cu, ray_begin, ray_count);
     for (int r = share.x; r < share.y; r++) {
         packet_t pk;
@@ -138,13 +147,24 @@ __kernel void sample_fetch(VOLUME_ARG, const int4 vd, const int2 nb, const float
         floatL x = pk.x, y = pk.y, z = pk.z;
         PIPELINE_LOOP
         for (int i = 0; i < pk.steps; i++) {              /* MARCH */
+#if SKIP
+            cellL c = locate(x, y, z, vd);
+            intL skipped = skip_static(skip_key(keys, c.i, c.j, c.k, sb), cp);
+            floatL v = (floatL)(0.0f);
+            if (ANY(!skipped)) {
+                v = fetch_cell(vol, c, vd, nb);
+                COUNTED(fetched += LANES;)
+            }
+            v = skip_standin(v, skipped);
+#else
             floatL v = fetch_sample(vol, x, y, z, vd, nb);
+            COUNTED(fetched += LANES;)
+#endif
             CHAN_WRITE(samples, v);
             x += dstep.x;
             y += dstep.y;
             z += dstep.z;
         }
-        fetched += (ulong)pk.steps * LANES;
     }
     CHAN_CLOSE_READ(rays);
     CHAN_CLOSE_WRITE(meta);
@@ -167,7 +187,7 @@ __kernel void composite(const float4 zr, const float4 cp, __constant const float
     CHAN_OPEN_READ(packet_t, meta)
     CHAN_OPEN_READ(floatL, samples)
     CHAN_OPEN_WRITE(pixels_t, pixels)
-    ulong tf_words = 0, fb_words = 0;
+    COUNTED(ulong tf_words = 0, fb_words = 0;)
     int2 share = cu_share(cu, ray_begin, ray_count);
     for (int r = share.x; r < share.y; r++) {
         packet_t pk;
@@ -177,7 +197,7 @@ __kernel void composite(const float4 zr, const float4 cp, __constant const float
         if (acc == 1) {
             for (int l = 0; l < pk.nvalid; l++)
                 comp_init_from(&s, l, prev[pk.pixel + l]);
-            fb_words += 4 * pk.nvalid;
+            COUNTED(fb_words += 4 * pk.nvalid;)
         }
         intL nend = pk.n0 + pk.count;
         intL n = (intL)(pk.first);
@@ -188,7 +208,7 @@ __kernel void composite(const float4 zr, const float4 cp, __constant const float
             intL upd = (n >= pk.n0) && (n < nend);
 #if defined(MODE_NEAREST) || defined(MODE_ALPHA)
             upd = upd && !comp_final(&s, cp);
-            tf_words += 8 * LANES;
+            COUNTED(tf_words += 8 * LANES;)
 #endif
             comp_step(&s, v, upd, n, zr.z, cp, tf);
             n += 1;
@@ -208,7 +228,7 @@ __kernel void composite(const float4 zr, const float4 cp, __constant const float
                 LF(px.a0, l) = q.x; LF(px.a1, l) = q.y; LF(px.a2, l) = q.z; LF(px.a3, l) = q.w;
                 LI(px.count, l) = (int)q.y;
             }
-            fb_words += 4 * pk.nvalid;
+            COUNTED(fb_words += 4 * pk.nvalid;)
         }
         CHAN_WRITE(pixels, px);
     }

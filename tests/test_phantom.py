@@ -112,7 +112,9 @@ def test_cells_grow_with_depth():
 
 
 def test_shot_noise_is_poisson_like():
-    from lscem import phantom as ph
+    import importlib
+
+    ph = importlib.import_module("lscem.phantom")   # the module (lscem.phantom is the function)
 
     shape, spacing = (1, 128, 128), PHANTOM_SPACING
     lam = ph._expected_photons(0, shape, spacing, ph._cells(shape, spacing, 0))

@@ -153,3 +153,43 @@ def test_channel_overflow_is_caught(runtime, monkeypatch):
     with pytest.raises(ChannelError, match="samples.*overflowed"):
         R(variant="pipeline", runtime=runtime).render(
             lscem.Volume(stack), lscem.View(size=(16, 16)), "mip")
+
+
+@pytest.mark.parametrize("variant", ["ndrange", "pipeline"])
+@pytest.mark.parametrize("mode", ["mip", "minip", "average", "nearest", "alpha"])
+def test_empty_space_skipping_changes_nothing(runtime, variant, mode):
+    """Sparse data (bright blobs in zeros): skipping gives the same image, fewer reads."""
+    rng = np.random.default_rng(21)
+    stack = np.zeros((24, 40, 44), np.uint16)
+    for _ in range(6):
+        z, y, x = rng.integers(3, 20), rng.integers(5, 35), rng.integers(5, 39)
+        stack[z - 2:z + 2, y - 3:y + 3, x - 3:x + 3] = rng.integers(1500, 4095)
+    from scipy import ndimage
+    stack = ndimage.uniform_filter(stack, 3).astype(np.uint16)
+    vol = lscem.Volume(stack, spacing=(1.0, 0.8, 0.8))
+    view = lscem.View(rotate=(25, 35, 0), size=(40, 36))
+    kw = _kw(mode, np.uint16)
+    plain = Renderer(variant=variant, runtime=runtime, COUNT_ACCESS=1)
+    skip = Renderer(variant=variant, runtime=runtime, skip=True, SKIP_BLOCK=4, COUNT_ACCESS=1)
+    a = plain.render(vol, view, mode, **kw)
+    b = skip.render(vol, view, mode, **kw)
+    np.testing.assert_allclose(b.partial, a.partial, rtol=1e-6, atol=1e-6 * 4095)
+    static_only = variant == "pipeline" and mode in ("mip", "minip")
+    if static_only:
+        assert b.access["volume_words"] == a.access["volume_words"]
+    else:
+        assert b.access["volume_words"] < 0.8 * a.access["volume_words"]
+
+
+def test_access_counts_match_the_sample_count(runtime):
+    """The instrumented build counts 8 words per fetched lane-sample: at least the
+    samples inside the volume (lanes march the union of their ranges)."""
+    stack = smooth_volume((16, 24, 32), np.uint16)
+    vol = lscem.Volume(stack)
+    for lanes in (1, 8):
+        r = Renderer(runtime=runtime, COUNT_ACCESS=1, LANES=lanes)
+        f = r.render(vol, lscem.View(size=(32, 24), rotate=(20, 10, 0)), "mip")
+        words = f.access["volume_words"]
+        assert words >= 8 * f.samples
+        if lanes == 1:
+            assert words == 8 * f.samples

@@ -2,8 +2,9 @@
 
 Each rank renders the z slab it owns (:mod:`lscem.cluster.decompose`) into a full-size
 partial image; :func:`composite` merges the partial images by binary swap
-(:mod:`lscem.cluster.compositing`). Nothing here needs OpenCL, and importing it does not
-import mpi4py (so it does not initialise MPI).
+(:mod:`lscem.cluster.compositing`); :mod:`lscem.cluster.render` drives both for the ray
+caster (:class:`MPIRenderer`, the only part that uses OpenCL). Importing this package does
+not import mpi4py (so it does not initialise MPI).
 """
 
 from .compositing import (
@@ -23,10 +24,24 @@ from .compositing import (
     simulate_composite,
 )
 from .decompose import slab_bounds, visibility_order
+from .render import (
+    OPERATOR_FOR_MODE,
+    DistributedVolume,
+    MPIFrame,
+    MPIRenderer,
+    SlabSource,
+    render_mpi,
+)
 
 __all__ = [
     "ALIASES",
     "OPERATORS",
+    "OPERATOR_FOR_MODE",
+    "DistributedVolume",
+    "MPIFrame",
+    "MPIRenderer",
+    "SlabSource",
+    "render_mpi",
     "ClusterError",
     "CompositeStats",
     "Operator",

@@ -7,7 +7,8 @@
  *                                     the new slab lies behind what is composited)
  *   comp_step(&s, v, upd, n, dt, cp, tf)
  *                                     add sample v to the lanes in mask upd (n: global
- *                                     sample index per lane)
+ *                                     sample index per lane); a NaN sample (skipped,
+ *                                     skip.h) is counted but not composited
  *   comp_final(&s, cp)                lanes that nothing later can change (nearest: first
  *                                     hit found; alpha: opacity >= ert); they take no
  *                                     more samples (early ray termination)
@@ -114,6 +115,7 @@ inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, float4 cp
                       __constant const float4* restrict tf)
 {
     s->count += select((intL)(0), (intL)(1), upd);
+    upd = upd && (v == v);          /* a NaN sample was skipped (skip.h): count only */
 #if defined(MODE_MIP)
     s->a0 = select(s->a0, v, upd && (v > s->a0));
 #elif defined(MODE_MINIP)
@@ -126,6 +128,7 @@ inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, float4 cp
     s->a1 = select(s->a1, cvt_floatL(n) * dt, hit);
     s->a2 = select(s->a2, (floatL)(1.0f), hit);
 #else /* MODE_ALPHA */
+    v = select(v, (floatL)(cp.x), v != v);
     floatL u = clamp((v - cp.x) * cp.y, 0.0f, 1.0f) * (float)(TF_SIZE - 1);
     intL i = min(cvt_intL(u), TF_SIZE - 2);
     floatL f = u - cvt_floatL(i);

@@ -60,10 +60,29 @@
 #error "WG_X and WG_Y must be in 1..256"
 #endif
 
+#ifndef SKIP
+#error "SKIP (0 or 1: empty-space skipping) is required"
+#elif SKIP != 0 && SKIP != 1
+#error "SKIP must be 0 or 1"
+#endif
+
+#ifndef SKIP_BLOCK
+#error "SKIP_BLOCK (cells per skip-table block edge) is required"
+#elif SKIP_BLOCK < 2 || SKIP_BLOCK > 64 || (SKIP_BLOCK & (SKIP_BLOCK - 1)) != 0
+#error "SKIP_BLOCK must be a power of two in 2..64"
+#endif
+
 #ifndef COUNT_ACCESS
 #error "COUNT_ACCESS (0 or 1) is required"
 #elif COUNT_ACCESS != 0 && COUNT_ACCESS != 1
 #error "COUNT_ACCESS must be 0 or 1"
+#endif
+
+/* Statements of the instrumented build only (COUNT_ACCESS=1). */
+#if COUNT_ACCESS
+#define COUNTED(...) __VA_ARGS__
+#else
+#define COUNTED(...)
 #endif
 
 #endif /* LSCEM_PARAMS_H */

@@ -73,18 +73,34 @@ inline uintL cubic_cell_index(uintL i, uintL j, uintL k, uint nbx, uint nby)
 #define READS_PER_SAMPLE 8
 #endif
 
+/* The cell of each lane's position and the offsets inside it. */
+typedef struct {
+    intL i, j, k;
+    floatL fx, fy, fz;
+} cellL;
+
 /*
- * The samples at local index-space positions (x, y, z) (z relative to the buffer's
- * first slice).  vd = (nx, ny, nz of the buffer, unused); nb = bricks along x and y
- * (cubic only).
+ * The cells at local index-space positions (x, y, z) (z relative to the buffer's first
+ * slice); vd = (nx, ny, nz of the buffer, unused).
  */
-inline floatL fetch_sample(VOLUME_ARG, floatL x, floatL y, floatL z, int4 vd, int2 nb)
+inline cellL locate(floatL x, floatL y, floatL z, int4 vd)
 {
     x = clamp(x, 0.0f, (float)(vd.x - 1));
     y = clamp(y, 0.0f, (float)(vd.y - 1));
     z = clamp(z, 0.0f, (float)(vd.z - 1));
-    intL i = min(cvt_intL(x), vd.x - 2), j = min(cvt_intL(y), vd.y - 2), k = min(cvt_intL(z), vd.z - 2);
-    floatL fx = x - cvt_floatL(i), fy = y - cvt_floatL(j), fz = z - cvt_floatL(k);
+    cellL c;
+    c.i = min(cvt_intL(x), vd.x - 2);
+    c.j = min(cvt_intL(y), vd.y - 2);
+    c.k = min(cvt_intL(z), vd.z - 2);
+    c.fx = x - cvt_floatL(c.i);
+    c.fy = y - cvt_floatL(c.j);
+    c.fz = z - cvt_floatL(c.k);
+    return c;
+}
+
+/* The samples in cells c; nb = bricks along x and y (cubic only). */
+inline floatL fetch_cell(VOLUME_ARG, cellL c, int4 vd, int2 nb)
+{
     gatherL g0, g1, g2, g3, g4, g5, g6, g7;
 #if defined(VOXEL_TYPE_FLOAT32)
 #define PUT(g, v) LF(g, l) = (v)
@@ -92,15 +108,16 @@ inline floatL fetch_sample(VOLUME_ARG, floatL x, floatL y, floatL z, int4 vd, in
 #define PUT(g, v) LI(g, l) = (int)(v)
 #endif
 #if defined(LAYOUT_CUBIC)
-    uintL cell = cubic_cell_index(cvt_uintL(i), cvt_uintL(j), cvt_uintL(k), (uint)nb.x, (uint)nb.y);
+    uintL cell = cubic_cell_index(cvt_uintL(c.i), cvt_uintL(c.j), cvt_uintL(c.k),
+                                  (uint)nb.x, (uint)nb.y);
     for (int l = 0; l < LANES; l++) {
-        voxel8_t c = vol[LU(cell, l)];
-        PUT(g0, c.s0); PUT(g1, c.s1); PUT(g2, c.s2); PUT(g3, c.s3);
-        PUT(g4, c.s4); PUT(g5, c.s5); PUT(g6, c.s6); PUT(g7, c.s7);
+        voxel8_t w = vol[LU(cell, l)];
+        PUT(g0, w.s0); PUT(g1, w.s1); PUT(g2, w.s2); PUT(g3, w.s3);
+        PUT(g4, w.s4); PUT(g5, w.s5); PUT(g6, w.s6); PUT(g7, w.s7);
     }
 #else
     const int sy = vd.x, sz = vd.x * vd.y;
-    intL b = (k * vd.y + j) * vd.x + i;
+    intL b = (c.k * vd.y + c.j) * vd.x + c.i;
     for (int l = 0; l < LANES; l++) {
         int o = LI(b, l);
         PUT(g0, vol[o]);           PUT(g1, vol[o + 1]);
@@ -110,9 +127,14 @@ inline floatL fetch_sample(VOLUME_ARG, floatL x, floatL y, floatL z, int4 vd, in
     }
 #endif
 #undef PUT
-    floatL c0 = lerpL(cvt_floatL(g0), cvt_floatL(g1), fx), c1 = lerpL(cvt_floatL(g2), cvt_floatL(g3), fx);
-    floatL c2 = lerpL(cvt_floatL(g4), cvt_floatL(g5), fx), c3 = lerpL(cvt_floatL(g6), cvt_floatL(g7), fx);
-    return lerpL(lerpL(c0, c1, fy), lerpL(c2, c3, fy), fz);
+    floatL c0 = lerpL(cvt_floatL(g0), cvt_floatL(g1), c.fx), c1 = lerpL(cvt_floatL(g2), cvt_floatL(g3), c.fx);
+    floatL c2 = lerpL(cvt_floatL(g4), cvt_floatL(g5), c.fx), c3 = lerpL(cvt_floatL(g6), cvt_floatL(g7), c.fx);
+    return lerpL(lerpL(c0, c1, c.fy), lerpL(c2, c3, c.fy), c.fz);
+}
+
+inline floatL fetch_sample(VOLUME_ARG, floatL x, floatL y, floatL z, int4 vd, int2 nb)
+{
+    return fetch_cell(vol, locate(x, y, z, vd), vd, nb);
 }
 
 #endif /* LSCEM_SAMPLE_H */

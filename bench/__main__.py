@@ -1,0 +1,8 @@
+"""``python -m lscem.bench``: the same options as ``lscem bench``."""
+
+import sys
+
+from lscem.bench_cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())

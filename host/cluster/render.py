@@ -1,0 +1,624 @@
+"""Sort-last parallel rendering over MPI: one z slab per rank, binary-swap compositing.
+
+>>> from mpi4py import MPI                                   # under mpiexec -n P
+>>> import lscem
+>>> from lscem.cluster.render import MPIRenderer, SlabSource
+>>> mr = MPIRenderer(MPI.COMM_WORLD)                         # one OpenCL device per rank
+>>> dv = mr.distribute(SlabSource.phantom((40, 512, 512)), spacing=(3.0, 0.5, 0.5))
+>>> f = mr.render(dv, lscem.View(rotate=(30, 20, 0), size=(512, 512)), "mip")
+>>> f.image          # on the root (rank 0): the image a single-process render gives
+>>> f.image is None  # on every other rank
+True
+
+Data flow of one frame on ``p`` ranks::
+
+    stack (nz slices) --slab_bounds--> rank r holds slices z0..z1 (neighbours share z1)
+      |   each rank reads its own slab (SlabSource: .npy memory map, phantom slices,
+      |   an array every rank has, a callback) or the root reads all and sends the slabs
+      v
+    Volume(part, spacing, z_offset=z0, global_nz=nz)   (samples z in (z0, z1]; z0 = 0: [0, z1])
+      |   Renderer.render on this rank's device -> Frame.partial (H, W, 4), composite.h form
+      v
+    composite(comm, partial, op, order=visibility_order(bounds, dstep_z), timeout=...)
+      |   mip->max, minip->min, average->sum, nearest->nearest, alpha->over
+      v
+    root: lscem.render.finish(mode, composited) -> image (+ depth for nearest)
+
+Why there is no seam: the sample grid is global (:mod:`lscem.view`: sample ``n`` of a
+ray lies at ``n * dt`` from a plane fixed by the whole volume), and a slab with
+``z_offset > 0`` takes the samples with ``z`` in ``(z0, z1]`` (the lower bound open,
+:file:`kernels/include/ray.h`), the first slab ``[0, z1]``. The slabs' z ranges
+therefore partition ``[0, nz-1]``: every sample of the single-process render is taken
+by exactly one rank, at the same position, interpolated from the same two slices (the
+shared boundary slice is held by both neighbours). Each operator is associative, so
+compositing the per-slab partial results in visibility order gives the single-process
+partial up to float rounding (``over``, ``sum``) or exactly (the selections).
+Parameters that depend on the whole volume (nearest's default Otsu threshold, alpha's
+default percentile transfer function) are computed once on the root from the same
+subsample :class:`lscem.Renderer` uses and sent to every rank.
+
+Alpha with early ray termination: one process stops a ray at opacity ``ert``; a slab
+behind cannot know that the slabs in front are already opaque and renders on, so the
+composite differs from the single-process image by at most ``1 - ert`` (about 0.002
+for the default; less than one 8-bit step). ``ert > 1`` gives the exact image.
+
+Failure behaviour: every message this module exchanges is nonblocking and completed by
+a polling loop against a deadline (``timeout`` seconds per exchange), as
+:func:`lscem.cluster.composite` does; a rank that died or hangs makes the rank waiting
+on it raise :class:`lscem.cluster.ClusterError` naming it and, by default, call
+``comm.Abort(1)`` so that ``mpiexec`` ends the job with a non-zero status. The one
+blocking collective (``Split_type``, at construction) is preceded by a deadline-bound
+barrier. ``timeout`` must cover the imbalance of the ranks' reading and rendering times.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pickle
+import socket
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from .compositing import DEFAULT_TIMEOUT, ClusterError, CompositeStats, composite
+from .decompose import slab_bounds, visibility_order
+
+__all__ = [
+    "OPERATOR_FOR_MODE",
+    "DistributedVolume",
+    "MPIFrame",
+    "MPIRenderer",
+    "SlabSource",
+    "global_parameters",
+    "render_mpi",
+    "sample_step",
+    "split_threads",
+]
+
+#: Compositing operator of each rendering mode.
+OPERATOR_FOR_MODE = {"mip": "max", "minip": "min", "average": "sum", "nearest": "nearest",
+                     "alpha": "over"}
+
+#: MPI tags of this module's messages (composite() uses 7300..7363).
+_TAG = 7400
+_TAG_HEADER, _TAG_SLAB, _TAG_SUB, _TAG_PARAMS, _TAG_STATS, _TAG_INPUT = (
+    _TAG + k for k in range(6))
+
+
+def _collective(exc: BaseException) -> BaseException:
+    """Mark an error that every rank raises alike (before any rank goes its own way), so
+    that a caller may exit cleanly instead of aborting the job."""
+    exc.lscem_collective = True
+    return exc
+
+
+# --------------------------------------------------------------------------- sources
+
+
+class SlabSource:
+    """Where each rank reads its own slab from.
+
+    Parameters
+    ----------
+    shape : (int, int, int)
+        Shape ``(nz, ny, nx)`` of the whole stack; the same on every rank.
+    dtype : dtype
+        uint8, uint16 or float32.
+    read : callable
+        ``read(z0, z1)`` returns slices ``z0 .. z1`` inclusive, ``(z1 - z0 + 1, ny, nx)``.
+    description : dict, optional
+        What the stack is (for records), e.g. ``{"input": "phantom"}``.
+    """
+
+    def __init__(self, shape, dtype, read: Callable[[int, int], np.ndarray],
+                 description: dict | None = None):
+        self.shape = tuple(int(n) for n in shape)
+        if len(self.shape) != 3:
+            raise ValueError(f"shape must be (nz, ny, nx), got {shape!r}")
+        self.dtype = np.dtype(dtype)
+        self._read = read
+        self.description = dict(description or {})
+
+    def read(self, z0: int, z1: int) -> np.ndarray:
+        part = np.ascontiguousarray(self._read(z0, z1))
+        want = (z1 - z0 + 1,) + self.shape[1:]
+        if part.shape != want or part.dtype != self.dtype:
+            raise ValueError(f"slab reader returned {part.shape} {part.dtype} for slices "
+                             f"{z0}..{z1}; expected {want} {self.dtype}")
+        return part
+
+    @classmethod
+    def from_array(cls, array, description: dict | None = None) -> "SlabSource":
+        """An array (or memory map) that every rank holds; each rank copies its slab."""
+        a = array
+        if a.ndim == 2:
+            a = a[None]
+        if a.ndim == 3 and a.shape[0] == 1:  # a single plane: a slab one spacing thick
+            a = np.concatenate([a, a])
+        return cls(a.shape, a.dtype, lambda z0, z1: a[z0:z1 + 1], description)
+
+    @classmethod
+    def from_npy(cls, path) -> "SlabSource":
+        """A 3-D ``.npy`` file of a supported native dtype, memory-mapped: each rank
+        reads only its own slices.
+
+        Raises
+        ------
+        ValueError
+            If the file is not such an array (use the root-scatter path instead).
+        """
+        from ..volume import SUPPORTED_DTYPES
+
+        mm = np.load(path, mmap_mode="r", allow_pickle=False)
+        if not isinstance(mm, np.ndarray) or mm.ndim != 3 or mm.shape[0] < 2:
+            raise ValueError(f"{path}: not a 3-D .npy array of 2 or more slices")
+        if mm.dtype not in SUPPORTED_DTYPES or mm.dtype.byteorder == ">":
+            raise ValueError(f"{path}: dtype {mm.dtype} needs conversion")
+        return cls(mm.shape, mm.dtype, lambda z0, z1: mm[z0:z1 + 1],
+                   {"input": str(path), "reader": "npy-mmap"})
+
+    @classmethod
+    def phantom(cls, shape, *, dtype=np.uint16, seed: int = 0) -> "SlabSource":
+        """The built-in phantom; each rank generates only its own slices
+        (:func:`lscem.phantom.phantom_slice`, bit-identical to the whole volume's)."""
+        from ..phantom import phantom_slice
+
+        shape = tuple(int(n) for n in shape)
+        dt = np.dtype(dtype)
+
+        def read(z0, z1):
+            return np.stack([phantom_slice(k, shape, seed=seed, dtype=dt)
+                             for k in range(z0, z1 + 1)])
+
+        return cls(shape, dt, read, {"input": "phantom", "shape": list(shape), "dtype": str(dt)})
+
+
+# --------------------------------------------------------------------------- messaging
+
+
+class _Messenger:
+    """Point-to-point messages with deadlines (MPI's blocking calls cannot time out)."""
+
+    SPIN_S, SLEEP_MIN_S, SLEEP_MAX_S = 0.02, 5e-5, 2e-3
+
+    def __init__(self, comm, timeout: float | None, abort: bool):
+        self.comm, self.timeout, self.abort = comm, timeout, abort
+        self.rank, self.size = comm.Get_rank(), comm.Get_size()
+
+    def fail(self, msg: str):
+        if not self.abort:
+            raise ClusterError(msg)
+        print(f"lscem.cluster.ClusterError: {msg}; calling MPI_Abort", file=sys.stderr, flush=True)
+        self.comm.Abort(1)
+        os._exit(1)  # Abort may return before the process manager ends this process
+
+    def _deadline(self, factor: float = 1.0):
+        return None if self.timeout is None else time.monotonic() + factor * self.timeout
+
+    def _nap(self, start, nap):
+        if time.monotonic() - start < self.SPIN_S:
+            os.sched_yield()
+            return nap
+        time.sleep(nap)
+        return min(2 * nap, self.SLEEP_MAX_S)
+
+    def _expired(self, deadline, start, what):
+        if deadline is not None and time.monotonic() > deadline:
+            self.fail(f"rank {self.rank}: {what} within {time.monotonic() - start:.3g} s "
+                      f"(timeout {self.timeout:g} s)")
+
+    def wait(self, pending: list, phase: str, factor: float = 1.0) -> None:
+        """Complete ``[(request, "send"|"recv", peer), ...]`` or fail naming the peer.
+
+        `factor` scales the deadline: a wait that follows another exchange with the
+        same peers (a broadcast after a gather) gets a later deadline, so the rank that
+        waits directly on a dead peer gives up first and names it."""
+        start, deadline, nap = time.monotonic(), self._deadline(factor), self.SLEEP_MIN_S
+        while True:
+            pending = [it for it in pending if not it[0].Test()]
+            if not pending:
+                return
+            _, kind, peer = pending[0]
+            what = (f"no message from rank {peer} during {phase}" if kind == "recv"
+                    else f"rank {peer} did not take its message during {phase}")
+            self._expired(deadline, start, what)
+            nap = self._nap(start, nap)
+
+    def barrier(self, phase: str) -> None:
+        """A barrier that gives up after the timeout."""
+        from mpi4py import MPI  # noqa: F401
+
+        req = self.comm.Ibarrier()
+        start, deadline, nap = time.monotonic(), self._deadline(), self.SLEEP_MIN_S
+        while not req.Test():
+            self._expired(deadline, start, f"not every rank reached {phase}")
+            nap = self._nap(start, nap)
+
+    # objects: pickled bytes; the receiver probes for the size
+    def isend_obj(self, obj, dest: int, tag: int):
+        buf = np.frombuffer(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL), np.uint8)
+        return (self.comm.Isend(buf, dest=dest, tag=tag), "send", dest), buf
+
+    def recv_objs(self, sources: Sequence[int], tag: int, phase: str,
+                  factor: float = 1.0) -> dict:
+        from mpi4py import MPI
+
+        out, reqs = {}, {}
+        todo = list(sources)
+        start, deadline, nap = time.monotonic(), self._deadline(factor), self.SLEEP_MIN_S
+        st = MPI.Status()
+        while todo or reqs:
+            for src in list(todo):
+                if self.comm.Iprobe(source=src, tag=tag, status=st):
+                    buf = np.empty(st.Get_count(MPI.BYTE), np.uint8)
+                    reqs[src] = (self.comm.Irecv(buf, source=src, tag=tag), buf)
+                    todo.remove(src)
+            for src in list(reqs):
+                req, buf = reqs[src]
+                if req.Test():
+                    out[src] = pickle.loads(buf.tobytes())
+                    del reqs[src]
+            if not todo and not reqs:
+                break
+            missing = todo[0] if todo else next(iter(reqs))
+            self._expired(deadline, start, f"no message from rank {missing} during {phase}")
+            nap = self._nap(start, nap)
+        return out
+
+    def to_all(self, obj, root: int, tag: int, phase: str, factor: float = 1.0):
+        """Root's `obj` on every rank."""
+        if self.size == 1:
+            return obj
+        if self.rank == root:
+            sends = [self.isend_obj(obj, r, tag) for r in range(self.size) if r != root]
+            self.wait([s[0] for s in sends], phase, factor)
+            return obj
+        return self.recv_objs([root], tag, phase, factor)[root]
+
+    def to_root(self, obj, root: int, tag: int, phase: str):
+        """Every rank's `obj` as a list on the root (None elsewhere)."""
+        if self.rank != root:
+            item, _buf = self.isend_obj(obj, root, tag)
+            self.wait([item], phase)
+            return None
+        got = self.recv_objs([r for r in range(self.size) if r != root], tag, phase)
+        got[root] = obj
+        return [got[r] for r in range(self.size)]
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def split_threads(local_size: int, cores: int | None = None, *, env=None) -> int | None:
+    """Set ``POCL_MAX_PTHREAD_COUNT = max(1, cores // local_size)`` unless already set.
+
+    Must run before pyopencl creates a context (PoCL reads it when it initialises its
+    CPU device). Returns the thread count set, or None where the variable was set
+    already (the user's choice wins).
+    """
+    env = os.environ if env is None else env
+    if env.get("POCL_MAX_PTHREAD_COUNT"):
+        return None
+    if cores is None:
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except AttributeError:  # not Linux
+            cores = os.cpu_count() or 1
+    n = max(1, int(cores) // max(1, int(local_size)))
+    env["POCL_MAX_PTHREAD_COUNT"] = str(n)
+    return n
+
+
+def sample_step(size: int) -> int:
+    """Subsampling step of :meth:`lscem.Renderer.default_threshold` / ``default_tf``."""
+    return max(1, int(round((size / 2e6) ** (1 / 3))))
+
+
+def global_parameters(sub: np.ndarray, spacing) -> dict:
+    """Nearest's default threshold and alpha's default transfer-function window from the
+    volume's subsample ``d[::s, ::s, ::s]`` (``s = sample_step(d.size)``), computed as
+    :meth:`lscem.Renderer.default_threshold` and :meth:`lscem.Renderer.default_tf` do."""
+    from skimage.filters import threshold_otsu
+
+    f = sub.astype(np.float32)
+    thr = float(threshold_otsu(f)) if np.ptp(f) > 0 else float(f.max())
+    lo, hi = np.percentile(sub, [50.0, 99.9])
+    if hi <= lo:
+        lo, hi = float(sub.min()), float(sub.max()) + 1.0
+    return {"threshold": thr, "tf_lo": float(lo), "tf_hi": float(hi),
+            "tf_unit": float(min(spacing))}
+
+
+def _tf_from(params: dict):
+    from ..transfer import TransferFunction
+
+    return TransferFunction.ramp(params["tf_lo"], params["tf_hi"], opacity=0.1,
+                                 unit=params["tf_unit"])
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclasses.dataclass
+class DistributedVolume:
+    """This rank's slab of a stack split over the ranks of an :class:`MPIRenderer`."""
+
+    volume: Any                  #: lscem.Volume of this rank's slices (z_offset = z0)
+    bounds: list                 #: (z0, z1) of every rank, slices inclusive
+    global_shape: tuple          #: (nz, ny, nx) of the whole stack
+    dtype: np.dtype
+    spacing: tuple
+    description: dict
+    read_ms: float = 0.0         #: time this rank spent getting its slab
+    _params: dict | None = dataclasses.field(default=None, repr=False)
+
+    @property
+    def z_range(self) -> tuple[int, int]:
+        return self.volume.z_offset, self.volume.z_offset + self.volume.nz - 1
+
+
+@dataclasses.dataclass
+class MPIFrame:
+    """One frame rendered over MPI. Image fields are None except on the root."""
+
+    mode: str
+    image: np.ndarray | None     #: as Frame.image of a single-process render
+    depth: np.ndarray | None     #: nearest only
+    partial: np.ndarray | None   #: the composited partial image (composite.h form)
+    local: Any                   #: this rank's lscem.Frame (its slab's partial image)
+    order: list                  #: ranks front to back
+    operator: str
+    samples: int | None          #: samples of all ranks (root), this rank's elsewhere
+    render_ms: float             #: this rank's Renderer.render wall time
+    kernel_ms: float             #: this rank's device time
+    composite_ms: float          #: this rank's composite() wall time
+    composite: CompositeStats
+    frame_ms: float              #: this rank: entry to return
+    ranks: list | None = None    #: root: a dict per rank (see MPIRenderer.render)
+    parameters: dict | None = None  #: threshold / transfer function used
+
+
+# --------------------------------------------------------------------------- renderer
+
+
+class MPIRenderer:
+    """Sort-last rendering: one z slab and one OpenCL device per rank.
+
+    Collective: every rank of `comm` constructs it and calls :meth:`distribute` and
+    :meth:`render` with the same arguments (the data argument apart).
+
+    Parameters
+    ----------
+    comm : mpi4py.MPI.Intracomm, optional
+        Default ``MPI.COMM_WORLD``.
+    device : str or sequence of str, optional
+        As for :class:`lscem.Renderer`; a sequence gives the ranks of one node different
+        devices (local rank i takes ``device[i % len(device)]``).
+    timeout : float or None
+        Deadline in seconds of each exchange and each compositing phase (see
+        :func:`lscem.cluster.composite`); must cover the imbalance between ranks.
+    abort : bool
+        On a timeout call ``comm.Abort(1)`` (default) rather than raise ClusterError.
+    root : int
+        Rank that gets the image.
+    threads : bool
+        Split the node's cores among its ranks (``POCL_MAX_PTHREAD_COUNT``, see
+        :func:`split_threads`); only effective if no OpenCL context was created in this
+        process before.
+    **renderer_kwargs
+        variant, layout, preset, runtime and build overrides for :class:`lscem.Renderer`.
+    """
+
+    def __init__(self, comm=None, device: str | Sequence[str] | None = None, *,
+                 timeout: float | None = DEFAULT_TIMEOUT, abort: bool = True, root: int = 0,
+                 threads: bool = True, **renderer_kwargs):
+        if comm is None:
+            from mpi4py import MPI
+
+            comm = MPI.COMM_WORLD
+        from mpi4py import MPI
+
+        self.comm, self.abort, self.root = comm, abort, int(root)
+        self.rank, self.size = comm.Get_rank(), comm.Get_size()
+        if not 0 <= self.root < self.size:
+            raise ValueError(f"root {root} outside 0..{self.size - 1}")
+        self.msg = _Messenger(comm, timeout, abort)
+        self.timeout = timeout
+        self.msg.barrier("start-up")  # every rank alive before the blocking Split_type
+        node = comm.Split_type(MPI.COMM_TYPE_SHARED, key=self.rank)
+        self.local_rank, self.local_size = node.Get_rank(), node.Get_size()
+        node.Free()
+        self.threads = split_threads(self.local_size) if threads else None
+        if device is not None and not isinstance(device, str):
+            device = list(device)[self.local_rank % len(device)]
+        from ..render import Renderer
+
+        self.renderer = Renderer(device, **renderer_kwargs)
+        self.host = socket.gethostname()
+
+    @property
+    def timeout(self) -> float | None:
+        """Deadline (s) of each exchange and compositing phase; may be changed between
+        frames (the same on every rank)."""
+        return self._timeout
+
+    @timeout.setter
+    def timeout(self, value: float | None) -> None:
+        self._timeout = None if value is None else float(value)
+        self.msg.timeout = self._timeout
+
+    @property
+    def device_info(self):
+        return self.renderer.device_info
+
+    # ------------------------------------------------------------------ data
+    def _bounds(self, nz: int) -> list:
+        from ..render import RenderError
+
+        if nz - 1 < self.size:
+            raise _collective(RenderError(
+                f"cannot split a stack of {nz} slices ({nz - 1} cells between slices) over "
+                f"{self.size} MPI ranks: every rank needs at least one cell (two slices); "
+                f"run at most {max(nz - 1, 1)} ranks"))
+        return slab_bounds(nz, self.size)
+
+    def distribute(self, data, spacing, description: dict | None = None) -> DistributedVolume:
+        """Give every rank its slab.
+
+        Parameters
+        ----------
+        data : SlabSource or array_like
+            A :class:`SlabSource` (every rank passes one; each reads only its slices),
+            or the whole ``(nz, ny, nx)`` array on the root (ignored elsewhere, pass
+            None): the root sends each rank its slab. Errors on the root's data
+            (checked by :class:`lscem.Volume`) are raised on every rank.
+        spacing : (float, float, float)
+            Voxel size (z, y, x) in µm.
+
+        Raises
+        ------
+        lscem.RenderError
+            If there are more ranks than cells (``nz - 1``).
+        """
+        from ..volume import Volume, VolumeError, check_spacing
+
+        spacing = check_spacing(spacing)
+        t0 = time.perf_counter()
+        if isinstance(data, SlabSource):
+            shape, dtype = data.shape, data.dtype
+            desc = {**data.description, **(description or {})}
+            bounds = self._bounds(shape[0])
+            z0, z1 = bounds[self.rank]
+            part = data.read(z0, z1)
+        else:
+            header = None
+            if self.rank == self.root:
+                try:
+                    a = Volume(data, spacing).data  # checks; a single plane made 2 thick
+                    header = {"shape": a.shape, "dtype": a.dtype.str}
+                except VolumeError as e:
+                    header = {"error": str(e)}
+            header = self.msg.to_all(header, self.root, _TAG_HEADER, "the stack header")
+            if "error" in header:
+                raise _collective(VolumeError(header["error"]))
+            shape, dtype = tuple(header["shape"]), np.dtype(header["dtype"])
+            desc = dict(description or {})
+            bounds = self._bounds(shape[0])
+            z0, z1 = bounds[self.rank]
+            if self.rank == self.root:
+                a = np.ascontiguousarray(a)
+                sends = [(self.comm.Isend(a[b0:b1 + 1], dest=r, tag=_TAG_SLAB), "send", r)
+                         for r, (b0, b1) in enumerate(bounds) if r != self.root]
+                part = a[z0:z1 + 1]
+                self.msg.wait(sends, "the slab scatter")
+            else:
+                part = np.empty((z1 - z0 + 1,) + shape[1:], dtype)
+                req = self.comm.Irecv(part, source=self.root, tag=_TAG_SLAB)
+                self.msg.wait([(req, "recv", self.root)], "the slab scatter")
+        vol = Volume(part, spacing, z_offset=z0, global_nz=shape[0])
+        desc.setdefault("shape", list(shape))
+        desc.setdefault("dtype", str(np.dtype(dtype)))
+        desc.setdefault("spacing", list(spacing))
+        return DistributedVolume(volume=vol, bounds=bounds, global_shape=tuple(shape),
+                                 dtype=np.dtype(dtype), spacing=spacing, description=desc,
+                                 read_ms=(time.perf_counter() - t0) * 1e3)
+
+    def parameters(self, dvol: DistributedVolume) -> dict:
+        """Whole-volume defaults (threshold, transfer-function window), the same on every
+        rank: the root gathers the subsample ``d[::s, ::s, ::s]`` piece by piece (each
+        slice from the one rank that owns it) and sends the result. Collective; cached."""
+        if dvol._params is None:
+            nz, ny, nx = dvol.global_shape
+            s = sample_step(nz * ny * nx)
+            z0, z1 = dvol.z_range
+            last = self.rank == max(range(self.size), key=lambda r: dvol.bounds[r][1])
+            zs = [z for z in range(z0, z1 + (1 if last else 0)) if z % s == 0]
+            piece = np.ascontiguousarray(dvol.volume.data[[z - z0 for z in zs]][:, ::s, ::s])
+            got = self.msg.to_root((z0, piece), self.root, _TAG_SUB, "the subsample gather")
+            params = None
+            if self.rank == self.root:
+                sub = np.concatenate([pc for _, pc in sorted(got, key=lambda t: t[0])])
+                params = global_parameters(sub, dvol.spacing)
+            # receivers wait longer than the gather does: the root, waiting on the rank
+            # that failed, gives up first and names it
+            dvol._params = self.msg.to_all(params, self.root, _TAG_PARAMS, "the parameters",
+                                           factor=2.0)
+        return dvol._params
+
+    # ------------------------------------------------------------------ render
+    def render(self, dvol: DistributedVolume, view, mode: str = "mip", *,
+               threshold: float | None = None, tf=None, ert: float | None = None,
+               stats: bool = True) -> MPIFrame:
+        """Render `dvol` with `view` in `mode`; the image lands on the root.
+
+        Parameters are those of :meth:`lscem.Renderer.render`; defaults of `threshold`
+        and `tf` are computed from the whole volume (:meth:`parameters`). With
+        `stats`, the root also collects each rank's timings and traffic
+        (:attr:`MPIFrame.ranks`: rank, host, slices, samples, render_ms, kernel_ms,
+        composite_ms, composite_wait_ms, composite_compute_ms, bytes_sent,
+        bytes_received, gather_bytes_sent, gather_bytes_received, role, vrank).
+        """
+        from ..render import ERT_DEFAULT, RenderError, finish
+
+        if mode not in OPERATOR_FOR_MODE:
+            raise RenderError(f"unknown mode {mode!r}; choose from {', '.join(OPERATOR_FOR_MODE)}")
+        t0 = time.perf_counter()
+        kw: dict = {"ert": ERT_DEFAULT if ert is None else ert}
+        used: dict = {}
+        if mode == "nearest":
+            kw["threshold"] = (self.parameters(dvol)["threshold"] if threshold is None
+                               else float(threshold))
+            used["threshold"] = kw["threshold"]
+        if mode == "alpha":
+            if tf is None:
+                p = self.parameters(dvol)
+                tf = _tf_from(p)
+            kw["tf"] = tf
+            used.update(tf_lo=tf.lo, tf_hi=tf.hi, ert=kw["ert"])
+        t1 = time.perf_counter()
+        local = self.renderer.render(dvol.volume, view, mode, **kw)
+        render_ms = (time.perf_counter() - t1) * 1e3
+        op = OPERATOR_FOR_MODE[mode]
+        order = visibility_order(dvol.bounds, float(local.geometry.dstep[2]))
+        t2 = time.perf_counter()
+        result, cst = composite(self.comm, local.partial, op, order=order, root=self.root,
+                                timeout=self.timeout, abort=self.abort, return_stats=True)
+        composite_ms = (time.perf_counter() - t2) * 1e3
+        mine = {"rank": self.rank, "host": self.host, "slices": list(dvol.z_range),
+                "samples": local.samples, "render_ms": render_ms, "kernel_ms": local.kernel_ms,
+                "composite_ms": composite_ms, "composite_wait_ms": cst.seconds_wait * 1e3,
+                "composite_compute_ms": cst.seconds_compute * 1e3, "role": cst.role,
+                "vrank": cst.vrank, "bytes_sent": cst.bytes_sent,
+                "bytes_received": cst.bytes_received, "gather_bytes_sent": cst.gather_bytes_sent,
+                "gather_bytes_received": cst.gather_bytes_received,
+                "params_ms": (t1 - t0) * 1e3}
+        ranks = self.msg.to_root(mine, self.root, _TAG_STATS, "the statistics") if stats else None
+        image = depth = None
+        samples = local.samples
+        if self.rank == self.root:
+            image, depth = finish(mode, result)
+            if ranks is not None:
+                samples = sum(r["samples"] for r in ranks)
+        return MPIFrame(mode=mode, image=image, depth=depth, partial=result, local=local,
+                        order=order, operator=op, samples=samples, render_ms=render_ms,
+                        kernel_ms=local.kernel_ms, composite_ms=composite_ms, composite=cst,
+                        frame_ms=(time.perf_counter() - t0) * 1e3, ranks=ranks,
+                        parameters=used or None)
+
+
+def render_mpi(comm, data, spacing, view, mode: str = "mip", *, timeout=DEFAULT_TIMEOUT,
+               device=None, threshold=None, tf=None, ert=None, **renderer_kwargs) -> MPIFrame:
+    """One-shot: build an :class:`MPIRenderer`, distribute `data`, render one frame.
+
+    `data` as for :meth:`MPIRenderer.distribute`: a :class:`SlabSource` on every rank,
+    a path to a ``.npy`` file (memory-mapped where possible), or the array on the root.
+    """
+    mr = MPIRenderer(comm, device, timeout=timeout, **renderer_kwargs)
+    if isinstance(data, (str, Path)):
+        data = SlabSource.from_npy(data)
+    dv = mr.distribute(data, spacing)
+    return mr.render(dv, view, mode, threshold=threshold, tf=tf, ert=ert)

@@ -1,0 +1,455 @@
+"""``lscem acquire``: an acquisition session on the command line.
+
+::
+
+    lscem acquire                                  # emulated session on the built-in phantom
+    lscem acquire --interval 0 --phantom-shape 40x256x256 --out demo/
+    lscem acquire --source stack.tif --fault crc=3,7 --fault disconnect=20
+    lscem acquire --source usb --slices 60 --z-step 2.5
+
+Writes to ``--out`` (default ``lscem-out/``): ``recording.tif`` (every slice, crash-safe),
+``slices/acc-0001.png`` ... (the live image after each slice), ``overview.png``,
+``accumulation.gif`` and ``session.json`` (the report).  See docs/acquisition.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import queue
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import cli as _cli
+
+#: Emulator fault kinds taking a set of numbers, and those taking one.
+SET_FAULTS = ("timeout", "stall", "short", "crc", "duplicate", "out_of_order",
+              "huge_payload", "relay_no_ack")
+ONE_FAULTS = ("disconnect", "relay_disconnect")
+
+
+def _fault(text: str) -> tuple[str, list[int]]:
+    kind, sep, nums = text.partition("=")
+    kind = kind.strip().replace("-", "_")
+    if not sep or kind not in SET_FAULTS + ONE_FAULTS:
+        raise argparse.ArgumentTypeError(
+            f"--fault must be KIND=N[,N...] with KIND one of {', '.join(SET_FAULTS + ONE_FAULTS)};"
+            f" got {text!r}")
+    try:
+        vals = [int(v) for v in nums.replace(" ", "").split(",") if v != ""]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--fault {kind}= takes frame (or step) numbers, "
+                                         f"got {nums!r}") from None
+    if not vals or min(vals) < 0:
+        raise argparse.ArgumentTypeError(f"--fault {kind}= needs numbers >= 0, got {nums!r}")
+    if kind in ONE_FAULTS and len(vals) != 1:
+        raise argparse.ArgumentTypeError(f"--fault {kind}= takes one number, got {nums!r}")
+    return kind, vals
+
+
+def _rate(text: str) -> tuple[str, float]:
+    from .devices import WIRE_FAULTS
+
+    kind, sep, p = text.partition("=")
+    kind = kind.strip().replace("-", "_")
+    try:
+        prob = float(p)
+    except ValueError:
+        prob = -1.0
+    if not sep or kind not in WIRE_FAULTS or not 0.0 <= prob <= 1.0:
+        raise argparse.ArgumentTypeError(f"--fault-rate must be KIND=P with KIND one of "
+                                         f"{', '.join(WIRE_FAULTS)} and 0 <= P <= 1; got {text!r}")
+    return kind, prob
+
+
+def _nonneg(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not (v >= 0 and np.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return v
+
+
+def _positive(text: str) -> float:
+    v = _nonneg(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
+    return v
+
+
+def _count(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if not 1 <= v <= 0xFFFF:
+        raise argparse.ArgumentTypeError(f"must be an integer in 1..65535, got {text!r}")
+    return v
+
+
+def add_acquire_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``lscem acquire``."""
+    p = subparsers.add_parser(
+        "acquire", help="run an acquisition session (emulated by default) with online rendering",
+        description="Capture slices from the imager (emulated on the built-in phantom by "
+                    "default), step the relay after each, record every slice crash-safely, "
+                    "and composite each into a live image as it arrives.",
+        epilog="Outputs in --out: recording.tif, slices/acc-NNNN.png, overview.png, "
+               "accumulation.gif, session.json. Exit status 0 when every slice was acquired, "
+               "1 on a device (or render) error -- the outputs are still written --, 2 on a "
+               "usage error, 130 when interrupted.")
+    g = p.add_argument_group("acquisition")
+    g.add_argument("--source", default="phantom", metavar="phantom|usb|STACK",
+                   help="'phantom' (default): the built-in phantom through the emulator; "
+                        "'usb': real hardware found by VID/PID; or a TIFF/.npy stack replayed "
+                        "through the emulator")
+    g.add_argument("--slices", type=_count, default=None,
+                   help="slices to acquire (default: the source's depth; 40 for usb)")
+    g.add_argument("--interval", type=_nonneg, default=1.4, metavar="S",
+                   help="slice period in s (default 1.4, the real device's cadence; 0: as "
+                        "fast as possible, emulated)")
+    g.add_argument("--z-step", type=_positive, default=None, metavar="UM",
+                   help="relay increment (depth step) in µm (default: the source's z spacing; "
+                        "3 for the phantom and usb)")
+    g.add_argument("--pacing", choices=("host", "stream"), default="host",
+                   help="host: capture, then command the relay step and wait for its "
+                        "acknowledgement (default); stream: arm all captures and let the relay "
+                        "step on the imager's sync line")
+    g.add_argument("--settle-ms", type=int, default=None, metavar="MS",
+                   help="relay interval from step command to completed move (default 0 "
+                        "emulated; the device's own setting for usb)")
+    g.add_argument("--bits", type=int, choices=(8, 12, 16), default=None,
+                   help="sample depth (default: from the source's dtype and range; 12 for usb)")
+    g.add_argument("--out", default=str(_cli.DEFAULT_OUT), metavar="DIR",
+                   help="output folder (default %(default)s/)")
+    g.add_argument("--overwrite", action="store_true",
+                   help="replace an existing recording (and images) in --out")
+    g.add_argument("--quiet", action="store_true", help="no per-slice lines")
+
+    f = p.add_argument_group("emulator faults (robustness demo)")
+    f.add_argument("--fault", type=_fault, action="append", default=[], metavar="KIND=N,...",
+                   help="inject KIND on frames (or relay steps) N,...; KIND: "
+                        + ", ".join(SET_FAULTS + ONE_FAULTS) + " (repeatable)")
+    f.add_argument("--fault-repeat", type=int, default=1, metavar="K",
+                   help="attempts each listed fault affects (default 1: recoverable; large: "
+                        "permanent)")
+    f.add_argument("--fault-rate", type=_rate, action="append", default=[], metavar="KIND=P",
+                   help="random wire faults: probability per transmission (repeatable)")
+    f.add_argument("--fault-seed", type=int, default=0, help="seed of the random faults")
+    f.add_argument("--fifo-depth", type=int, default=4,
+                   help="emulated imager's frame FIFO (default 4)")
+
+    o = p.add_argument_group("overview and outputs")
+    o.add_argument("--overview-rotate", type=_cli._rotate, default=(30.0, 20.0, 0.0),
+                   metavar="AX,AY,AZ", help="overview view rotation (default 30,20,0)")
+    o.add_argument("--overview-size", type=_cli._size, default=(512, 512), metavar="WxH",
+                   help="overview image size (default 512x512)")
+    o.add_argument("--no-overview", action="store_true", help="no overview render")
+    o.add_argument("--no-backfill", action="store_true",
+                   help="do not replay slices whose live render was coalesced (their "
+                        "slices/acc-NNNN.png is then missing)")
+    o.add_argument("--frame-ms", type=int, default=120,
+                   help="animation frame duration in ms (default 120)")
+
+    _cli.add_input_args(p)
+    _cli.add_view_args(p)
+    _cli.add_render_args(p)
+    p.set_defaults(func=cmd_acquire)
+    return p
+
+
+# --------------------------------------------------------------------------
+# sources
+# --------------------------------------------------------------------------
+def _bits_for(data: np.ndarray) -> int:
+    if data.dtype == np.uint8:
+        return 8
+    return 12 if (data.size == 0 or int(data.max()) <= 4095) else 16
+
+
+def _load_source(args):
+    """(stack or None, spacing, description) for --source."""
+    src = args.source
+    if src == "usb":
+        sp = args.spacing or (3.0, 0.5, 0.5)
+        return None, sp, {"source": "usb"}
+    if src == "phantom":
+        from .phantom import PHANTOM_SPACING, phantom
+
+        if args.dtype == "float32":
+            raise _cli.CliError("the emulated imager replays detector counts: --dtype uint16 "
+                                "or uint8")
+        sp = args.spacing or PHANTOM_SPACING
+        shape = tuple(args.phantom_shape)
+        if not args.quiet:
+            print(f"building the phantom {shape[0]}x{shape[1]}x{shape[2]} {args.dtype} ...",
+                  flush=True)
+        data = phantom(shape, dtype=np.dtype(args.dtype), spacing=sp)
+        return data, sp, {"source": "phantom", "shape": list(shape), "dtype": args.dtype}
+    from .io import read_stack
+
+    st = read_stack(src, channel=args.channel, spacing=args.spacing)
+    data = st.data
+    notes = list(st.metadata.get("notes", []))
+    if data.dtype == np.float32:
+        lo, hi = float(data.min()), float(data.max())
+        data = np.rint((data - lo) / ((hi - lo) or 1.0) * 4095.0).astype(np.uint16)
+        notes.append(f"float32 data {lo:g}..{hi:g} scaled to 12-bit counts for the emulator")
+    if data.shape[1] < 2 or data.shape[2] < 2:
+        raise _cli.CliError(f"{src}: slices of {data.shape[2]}x{data.shape[1]} pixels are too "
+                            f"small to render")
+    sp = st.spacing
+    if sp is None:
+        raise _cli.CliError(f"{src}: the file records no (complete) voxel size; give --spacing "
+                            f"Z,Y,X in µm (known: {st.metadata.get('partial_spacing')})")
+    return np.ascontiguousarray(data), sp, {"source": str(src), "shape": list(data.shape),
+                                            "dtype": str(data.dtype), "notes": notes}
+
+
+def _faults(args):
+    if not (args.fault or args.fault_rate):
+        return None
+    from .devices import Faults
+
+    kw: dict = {}
+    for kind, vals in args.fault:
+        if kind in ONE_FAULTS:
+            kw[kind] = vals[0]
+        else:
+            kw.setdefault(kind, set()).update(vals)
+    if args.fault_repeat < 1:
+        raise _cli.CliError("--fault-repeat must be at least 1")
+    return Faults(**kw, repeat=args.fault_repeat, rates=dict(args.fault_rate),
+                  seed=args.fault_seed)
+
+
+# --------------------------------------------------------------------------
+# images
+# --------------------------------------------------------------------------
+def _to_u8(image: np.ndarray, window: tuple[float, float]) -> np.ndarray:
+    img = np.asarray(image, np.float64)
+    if img.ndim == 3:                                 # premultiplied RGBA over black
+        x = img[..., :3]
+    else:
+        lo, hi = window
+        x = (img - lo) / (hi - lo)
+    x = np.nan_to_num(x, nan=0.0, posinf=1.0, neginf=0.0)
+    return np.rint(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def _write_u8_png(path: Path, u8: np.ndarray) -> None:
+    """Write atomically (a viewer polling the folder never sees half a file)."""
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    Image.fromarray(u8).save(tmp)
+    os.replace(tmp, path)
+
+
+def _write_gif(path: Path, frames: list[np.ndarray], frame_ms: int) -> None:
+    from PIL import Image
+
+    ims = [Image.fromarray(f) for f in frames]
+    if ims[0].mode != "L":
+        ims = [im.convert("P", palette=Image.Palette.ADAPTIVE) for im in ims]
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    durations = [max(20, int(frame_ms))] * len(ims)
+    durations[-1] = max(durations[-1], 1500)          # hold the final image
+    ims[0].save(tmp, format="GIF", save_all=True, append_images=ims[1:], duration=durations,
+                loop=0)
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------
+# the command
+# --------------------------------------------------------------------------
+def _fmt_faults(faults: list[dict]) -> str:
+    if not faults:
+        return "-"
+    parts = []
+    for f in faults:
+        parts.append(f"{f['kind']}({f['action']})" if f["device"] == "imager"
+                     else f"relay:{f['kind']}({f['action']})")
+    return ",".join(parts)
+
+
+def cmd_acquire(args) -> int:
+    from .devices import DeviceError, DeviceNotFoundError
+    from .render import Renderer
+    from .session import Session, SessionConfig, open_emulated, open_usb, replay_accumulation
+    from .view import View
+
+    out = Path(args.out)
+    rec_path = out / "recording.tif"
+    if rec_path.exists() and not args.overwrite:
+        raise _cli.CliError(f"{rec_path} exists (an earlier session's recording); pass "
+                            f"--overwrite to replace it or choose another --out")
+    usb = args.source == "usb"
+    faults = _faults(args)
+    if usb and faults is not None:
+        raise _cli.CliError("--fault and --fault-rate inject faults into the emulator; they "
+                            "do not apply to --source usb")
+    stack, spacing, desc = _load_source(args)
+    z_step = args.z_step or float(spacing[0])
+    n = args.slices or (40 if stack is None else int(stack.shape[0]))
+    bits = args.bits or (12 if stack is None else _bits_for(stack))
+    if stack is not None and bits == 8 and stack.dtype != np.uint8 or \
+            stack is not None and bits != 8 and stack.dtype != np.uint16:
+        raise _cli.CliError(f"--bits {bits} does not fit the source's {stack.dtype} samples")
+    view = _cli.view_from_args(args)
+    mode_kw = {} if args.threshold is None else {"threshold": float(args.threshold)}
+    cfg = SessionConfig(
+        slices=n, interval_s=float(args.interval), step_um=z_step,
+        pixel_um=(float(spacing[1]), float(spacing[2])), bits=bits, pacing=args.pacing,
+        settle_ms=(args.settle_ms if args.settle_ms is not None else (None if usb else 0)),
+        view=view, mode=args.mode, mode_kw=mode_kw,
+        overview_view=None if args.no_overview else View(
+            rotate=args.overview_rotate, size=tuple(args.overview_size)),
+        metadata={"source": desc})
+    try:
+        cfg.check()
+    except ValueError as exc:
+        raise _cli.CliError(str(exc)) from None
+    renderer = Renderer(args.device, variant=args.variant, layout=args.layout,
+                        preset=args.preset)
+    try:
+        if usb:
+            rig = open_usb()
+        else:
+            rig = open_emulated(stack, interval_s=cfg.interval_s, step_um=z_step,
+                                settle_ms=cfg.settle_ms or 0, faults=faults,
+                                fifo_depth=args.fifo_depth)
+    except DeviceNotFoundError as exc:
+        print(f"lscem: error: {str(exc).splitlines()[0]} (without --source usb, lscem acquire "
+              f"uses the emulator)", file=sys.stderr)
+        return 1
+    except DeviceError as exc:
+        print(f"lscem: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 1
+
+    slices_dir = out / "slices"
+    if args.overwrite and slices_dir.is_dir():
+        for old in slices_dir.glob("acc-*.png"):
+            old.unlink()
+    full_scale = float((1 << bits) - 1)
+    window = (0.0, full_scale)
+    events: queue.Queue = queue.Queue()
+    session = Session(rig.imager, rig.relay, rec_path, cfg, renderer=renderer,
+                      backend=rig.backend, overwrite=args.overwrite,
+                      on_render=lambda ev: events.put(("render", ev)),
+                      on_overview=lambda fr, nz: events.put(("overview", fr.image, nz)))
+    acc_u8: dict[int, np.ndarray] = {}
+    printed: set[int] = set()
+    interrupted = False
+
+    def say(line: str) -> None:
+        if not args.quiet:
+            print(line, flush=True)
+
+    def slice_line(k: int, batch: list | None) -> str:
+        r = session.records[k]
+        ren = f"{r.render_ms:7.1f} ms" if r.render_ms is not None else "      - ms"
+        co = f" (x{len(batch)})" if batch and len(batch) > 1 else ""
+        return (f"slice {k + 1:4d}/{n}  z {r.depth_um:8.2f} µm  capture {r.capture_ms:8.1f} ms"
+                f"  transfer {r.transfer_ms:6.1f} ms  render {ren}{co}  faults {_fmt_faults(r.faults)}")
+
+    def handle(item) -> None:
+        if item[0] == "render":
+            ev = item[1]
+            u8 = _to_u8(ev.image, window)
+            acc_u8[ev.nz] = u8
+            _write_u8_png(slices_dir / f"acc-{ev.nz:04d}.png", u8)
+            for k in ev.slices:
+                if k not in printed and k < len(session.records):
+                    printed.add(k)
+                    say(slice_line(k, ev.slices))
+        elif item[0] == "overview":
+            _write_u8_png(out / "overview.png", _to_u8(item[1], window))
+
+    src_name = desc["source"] if desc["source"] in ("phantom", "usb") else Path(desc["source"]).name
+    say(f"lscem acquire: {rig.source} ({src_name}), {n} slices every {cfg.interval_s:g} s, "
+        f"step {z_step:g} µm, {cfg.pacing} pacing, {cfg.mode} "
+        f"{view.size[0]}x{view.size[1]} on {renderer.device_info.device} -> {out}/")
+    try:
+        try:
+            session.start()
+        except DeviceError as exc:
+            print(f"lscem: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+            return 1
+        while True:
+            try:
+                try:
+                    item = events.get(timeout=0.1)
+                except queue.Empty:
+                    if not session.running and events.empty():
+                        break
+                    continue
+                handle(item)
+            except KeyboardInterrupt:
+                if interrupted:
+                    raise
+                interrupted = True
+                print("interrupted: stopping after the slice in progress "
+                      "(Ctrl-C again to abort)", file=sys.stderr, flush=True)
+                session.stop()
+        session.close()
+    finally:
+        session.close()
+        rig.close()
+
+    vol = session.volume
+    nz = vol.nz
+    for k in range(len(session.records)):
+        if k not in printed:
+            say(slice_line(k, session.records[k].render_batch))
+    outputs: dict = {"recording": str(rec_path), "report": str(out / "session.json")}
+    backfilled: list[int] = []
+    if nz:
+        missing = [c for c in range(1, nz + 1) if c not in acc_u8]
+        if missing and not args.no_backfill and session.render_error is None:
+            imgs = replay_accumulation(renderer, vol.data, vol.spacing, vol.capacity, cfg.view,
+                                       cfg.mode, missing, mode_kw=session.render_kw())
+            for c, im in imgs.items():
+                acc_u8[c] = _to_u8(im, window)
+                _write_u8_png(slices_dir / f"acc-{c:04d}.png", acc_u8[c])
+            backfilled = sorted(imgs)
+        counts = sorted(acc_u8)
+        outputs["slices"] = [str(slices_dir / f"acc-{c:04d}.png") for c in counts]
+        if counts:
+            gif = out / "accumulation.gif"
+            _write_gif(gif, [acc_u8[c] for c in counts], args.frame_ms)
+            outputs["animation"] = str(gif)
+        if cfg.overview_view is not None and nz >= 2:
+            if session.overview_nz < nz:
+                fr = session.render()
+                _write_u8_png(out / "overview.png", _to_u8(fr.image, window))
+            outputs["overview"] = str(out / "overview.png")
+    extra = {"source": desc, "backfilled": backfilled, "interrupted": interrupted}
+    session.write_report(out / "session.json", outputs=outputs, extra=extra)
+    rep = session.report()
+    tot = rep["totals"]
+    ren = rep["renders"]
+    say(f"{tot['slices']}/{n} slices in {tot['capture_wall_s']:.2f} s "
+        f"({tot['slices_per_s']:.2f} slices/s); {tot['faults']} fault events; "
+        f"{ren['coalesced_updates']} coalesced renders ({ren['coalesced_slices']} slices"
+        f"{', backfilled' if backfilled else ''}); outputs in {out}/")
+    err = session.error
+    if err is not None:
+        print(f"lscem: error: {err['type']}: {err['message']} -- kept the {err['slices_kept']} "
+              f"completed slice(s) of {n} in {rec_path}", file=sys.stderr)
+        return 1
+    if session.render_error is not None:
+        print(f"lscem: error: rendering failed: {session.render_error['type']}: "
+              f"{session.render_error['message']} -- all {nz} slices are in {rec_path}",
+              file=sys.stderr)
+        return 1
+    if interrupted:
+        print(f"lscem: interrupted after {nz} of {n} slices (kept in {rec_path})",
+              file=sys.stderr)
+        return 130
+    return 0

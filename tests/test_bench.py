@@ -1,0 +1,242 @@
+"""The benchmark suite's own machinery: lifecycle, native baseline, records, model,
+compare, table and plots.  Tiny sizes; no timing is asserted (the machine is shared)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from lscem.bench import lifecycle, model, records
+from lscem.bench.benchmarks import Context, NativeBench, RenderBench
+from lscem.bench.lifecycle import Outcome, PairedBench, run_benchmark
+
+TINY = dict(shape=(6, 24, 20), size=(16, 12))
+
+
+@pytest.fixture(scope="module")
+def ctx(runtime):
+    return Context(runtime=runtime, validate_budget=None)
+
+
+@pytest.fixture(scope="module")
+def native(ctx):
+    from lscem.bench.native import NativeUnavailable
+
+    try:
+        return ctx.native()
+    except NativeUnavailable as e:
+        pytest.skip(str(e))
+
+
+class _Wrong(RenderBench):
+    """A renderer whose output is deliberately off by 1% of the value range."""
+
+    def execute(self):
+        o = super().execute()
+        p = o.output.copy()
+        p[..., 0] += 0.01 * 4095
+        o.output = p
+        o.extra["frame"].partial = p
+        return o
+
+
+@pytest.mark.parametrize("mode", ["mip", "nearest", "alpha"])
+@pytest.mark.parametrize("variant,layout", [("ndrange", "cubic"), ("pipeline", "linear")])
+def test_lifecycle_validates_and_times(ctx, mode, variant, layout):
+    b = RenderBench(ctx, variant=variant, layout=layout, mode=mode, **TINY)
+    e = run_benchmark(b, reps=2, warmup=0)
+    assert e["status"] == "ok", e
+    assert e["validation"]["ok"] and e["validation"]["error"] <= e["validation"]["tolerance"]
+    assert len(e["reps"]) == 2 and e["min"] <= e["median"] <= e["max"]
+    assert e["samples"] > 0 and e["defines"]["MODE"] == mode
+    assert set(e["model"]) == set(model.TARGETS)
+
+
+def test_wrong_result_is_flagged_and_not_timed(ctx):
+    e = run_benchmark(_Wrong(ctx, mode="mip", **TINY), reps=3, warmup=1)
+    assert e["status"] == "invalid"
+    assert e["reps"] == [] and e["median"] is None
+    assert not e["validation"]["ok"] and e["validation"]["error"] > lifecycle.TOL_REL
+
+
+def test_wrong_alpha_is_flagged():
+    ref = np.zeros((3, 4, 4))
+    ref[..., 3] = 0.5
+    got = ref.copy()
+    assert lifecycle.compare_partials("alpha", got, ref, np.uint16).ok
+    got[1, 2, 3] += 0.01
+    assert not lifecycle.compare_partials("alpha", got, ref, np.uint16).ok
+    mip = np.zeros((2, 2, 4))
+    mip[..., 1] = 5
+    bad = mip.copy()
+    bad[0, 0, 1] = 4                        # one ray with another sample count
+    assert not lifecycle.compare_partials("mip", bad, mip, np.uint16).ok
+    assert lifecycle.compare_partials("mip", bad, mip, np.uint16, strict_counts=False).ok
+
+
+def test_row_stride_is_power_of_two():
+    assert lifecycle.row_stride(100, 64, None) == 1
+    assert lifecycle.row_stride(100, 64, 1000) == 1
+    assert lifecycle.row_stride(10_000, 64, 1000) == 16
+
+
+def test_row_subsampled_validation_matches_full(ctx):
+    """Every k-th row validated against a k-row reference gives the full frame's rows."""
+    b = RenderBench(ctx, mode="mip", shape=(6, 24, 20), size=(16, 16))
+    b.generate()
+    o = b.execute()
+    ctx.validate_budget = 1
+    try:
+        v = b.validate(o)
+    finally:
+        ctx.validate_budget = None
+    assert v.ok and v.details["row_stride"] >= 2
+    assert v.details["rows_validated"] == -(-16 // v.details["row_stride"])
+
+
+@pytest.mark.parametrize("dtype", ["uint8", "uint16", "float32"])
+@pytest.mark.parametrize("mode,ert", [("mip", None), ("alpha", None), ("alpha", 2.0)])
+@pytest.mark.parametrize("vectorised", [True, False])
+def test_native_matches_reference(ctx, native, dtype, mode, ert, vectorised):
+    b = NativeBench(ctx, mode=mode, dtype=dtype, vectorised=vectorised, ert=ert,
+                    shape=(7, 21, 19), size=(13, 11), rotate=(-35, 25, 10))
+    e = run_benchmark(b, reps=1, warmup=0)
+    assert e["status"] == "ok", e
+    assert e["validation"]["ok"]
+    assert e["native"]["isa"] in ("avx2-gather-8", "generic-8")
+
+
+def test_native_equals_ndrange_linear(ctx, native):
+    """Same rays and sample counts; values within float32 march rounding."""
+    rb = RenderBench(ctx, variant="ndrange", layout="linear", mode="mip", **TINY)
+    nb = NativeBench(ctx, mode="mip", **TINY)
+    rb.generate()
+    nb.generate()
+    a, b = rb.execute().output, nb.execute().output
+    np.testing.assert_array_equal(a[..., 1], b[..., 1])
+    np.testing.assert_allclose(a[..., 0], b[..., 0], rtol=0, atol=2e-5 * 4095)
+
+
+def test_paired_bench(ctx, native):
+    p = PairedBench(RenderBench(ctx, mode="mip", **TINY), NativeBench(ctx, mode="mip", **TINY),
+                    "goal/test")
+    e = run_benchmark(p, reps=2, warmup=0)
+    assert e["status"] == "ok", e
+    assert e["unit"] == "A/B time ratio"
+    assert all(r > 0 for r in e["reps"])
+    assert e["a_samples"] > 0
+
+
+def test_model_hand_computed():
+    t = model.Target(name="t", preset="stratix10", board="b", clock_mhz=200.0, bus_bits=512,
+                     ports=2, port_gbps=10.0, efficiency=0.5, ii={"mip": 1, "alpha": 4},
+                     lanes=2, fill_cycles=100, ray_overhead=2.0)
+    # compute: 100 + (1e6 * 1 + 1e4 * 2) / (2 lanes * 4 CUs) = 127600 cycles at 200 MHz
+    p = model.predict(t, samples=1_000_000, rays=10_000, mode="mip", layout="cubic",
+                      dtype="uint16", num_cu=4)
+    assert p["cycles"] == pytest.approx(127_600)
+    assert p["compute_s"] == pytest.approx(127_600 / 200e6)
+    # cubic uint16: 16 bytes in one 512-bit word; 1e6 words * 64 B / (2 * 10 GB/s * 0.5)
+    assert p["words_per_sample"] == 1
+    assert p["memory_s"] == pytest.approx(64e6 / 10e9)
+    assert p["bound"] == "memory" and p["frame_s"] == pytest.approx(6.4e-3)
+    assert p["msamples_per_s"] == pytest.approx(1e6 / 6.4e-3 / 1e6)
+    assert p["fps"] == pytest.approx(1 / 6.4e-3)
+    lin = model.predict(t, samples=1_000_000, rays=10_000, mode="alpha", layout="linear",
+                        dtype="float32", num_cu=4)
+    assert lin["words_per_sample"] == 8 and lin["ii"] == 4
+    assert lin["cycles"] == pytest.approx(100 + (4e6 + 2e4) / 8)
+    assert model.words_per_sample("cubic", "float32", 256) == 1
+    assert model.words_per_sample("cubic", "float32", 128) == 2
+    assert "stratix10" in model.assumptions_table() and "alveo-u280" in model.assumptions_table()
+
+
+def _fake(name, reps, **extra):
+    e = {"name": name, "kind": "render", "group": "matrix", "label": "x", "params": {},
+         "metric": "kernel_ms", "unit": "ms", "status": "ok", "reps": reps,
+         "validation": {"error": 0.0}, **lifecycle.summarise(reps)}
+    e.update(extra)
+    return e
+
+
+def test_compare_ratios():
+    a = {"results": [_fake("k1", [10.0, 11.0, 12.0]), _fake("k2", [5.0, 5.0, 5.0]),
+                     _fake("only-a", [1.0])]}
+    b = {"results": [_fake("k1", [20.0, 22.0, 24.0]), _fake("k2", [4.9, 5.0, 5.2])]}
+    rows = {r["name"]: r for r in records.compare_records(a, b)}
+    assert set(rows) == {"k1", "k2"}
+    assert rows["k1"]["ratio"] == pytest.approx(2.0)
+    assert rows["k1"]["low"] == pytest.approx(20 / 12) and rows["k1"]["high"] == pytest.approx(24 / 10)
+    assert rows["k1"]["significant"] and not rows["k2"]["significant"]
+    text = records.format_compare(list(rows.values()))
+    assert "B slower" in text and "within noise" in text
+
+
+@pytest.fixture(scope="module")
+def tiny_record(ctx, tmp_path_factory):
+    from lscem.bench.suites import run_suite
+
+    rec = run_suite("tiny", ctx=ctx, only=["ndrange/cubic/mip/uint16/6x24x20/16x12/oblique",
+                                           "native-vector/linear/mip/uint16/6x24x20/16x12/oblique",
+                                           "scaling", "transfer/", "empty-kernel", "goal/ndrange-cubic-mip",
+                                           "build/warm/raycast_ndrange", "skip", "accumulate"])
+    path = records.write_record(rec, tmp_path_factory.mktemp("rec") / "tiny.json")
+    return rec, path
+
+
+def test_record_has_required_fields(tiny_record):
+    rec, path = tiny_record
+    loaded = records.load_record(path)
+    for k in records.REQUIRED_FIELDS:
+        assert k in loaded, k
+    assert {"commit", "dirty"} <= set(loaded["git"])
+    assert loaded["platform"]["cpu_model"] and loaded["platform"]["cpu_count"]
+    assert loaded["device"]["device"] and "pocl_version" in loaded["device"]
+    assert loaded["results"], "no results"
+    kinds = {e["kind"] for e in loaded["results"]}
+    assert {"render", "transfer", "empty-kernel", "build"} <= kinds
+    for e in loaded["results"]:
+        for k in records.ENTRY_FIELDS:
+            assert k in e, (e["name"], k)
+        assert e["status"] in ("ok", "unstable"), (e["name"], e.get("error"), e.get("validation"))
+        assert e["unit"] and all(isinstance(r, (int, float)) for r in e["reps"])
+    r = next(e for e in loaded["results"] if e["kind"] == "render" and e["group"] == "matrix")
+    assert r["defines"]["BRICK"] and r["build_options"] and "samples" in r
+    assert r["model"]["stratix10"]["label"] == model.MODEL_LABEL
+    assert r["label"] == "CPU emulation (PoCL)"
+    for s in loaded["skipped"]:
+        assert s["reason"]
+    json.dumps(loaded)
+
+
+def test_table_and_plots(tiny_record, tmp_path):
+    rec, path = tiny_record
+    text = records.markdown_table([rec, rec])
+    assert text.count("| benchmark |") == 2 and "ndrange/cubic/mip" in text
+    fake = {"suite": "fake", "results": [
+        _fake(f"img{n}", [n / 10, n / 9], group="scaling-image", series="s", x=n, x_label="px",
+              msamples_per_s={"median": 1.0, "min": 0.9, "max": 1.1}) for n in (8, 16, 32)]}
+    files = records.plot_records([rec, fake], tmp_path / "plots")
+    assert files and all(f.exists() and f.stat().st_size > 1000 for f in files)
+    assert any("scaling-image" in f.name for f in files)
+
+
+def test_cli_table_compare_model(tiny_record, tmp_path, capsys):
+    from lscem.cli import main
+
+    rec, path = tiny_record
+    assert main(["bench", "--table", str(path)]) == 0
+    assert "| benchmark |" in capsys.readouterr().out
+    assert main(["bench", "--compare", str(path), str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "1.000" in out
+    assert main(["bench", "--model"]) == 0
+    assert "alveo-u280" in capsys.readouterr().out
+    assert main(["bench", "--plot", str(path), "-o", str(tmp_path / "p")]) == 0
+    assert list((tmp_path / "p").glob("*.png"))
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    assert main(["bench", "--table", str(bad)]) == 2
