@@ -15,7 +15,7 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 
 # The main job on the built-in data.
 demo: setup
-	$(BIN)/lscem acquire --out lscem-out
+	$(BIN)/lscem acquire --out lscem-out --overwrite
 
 test: setup
 	$(BIN)/python -m pytest

@@ -88,7 +88,9 @@ def add_render_args(p: argparse.ArgumentParser) -> None:
                    help="nearest-point threshold in data units (default: Otsu's threshold)")
     g.add_argument("--variant", choices=("ndrange", "pipeline"), default="ndrange",
                    help="kernel variant (default ndrange)")
-    g.add_argument("--layout", choices=_params.LAYOUTS, default="cubic", help="volume layout (default cubic)")
+    g.add_argument("--layout", choices=("auto",) + _params.LAYOUTS, default="auto",
+                   help="volume layout (default auto: linear on CPUs, cubic-bricked elsewhere)")
+    g.add_argument("--skip", action="store_true", help="empty-space skipping (same image, less work on sparse data)")
     g.add_argument("--preset", choices=sorted(_params.PRESETS), default="pocl", help="build-parameter preset")
     g.add_argument("--device", default=None,
                    help="OpenCL device: 'P:D' indices or a name substring (default: PYOPENCL_CTX, else PoCL CPU)")
@@ -156,7 +158,8 @@ def cmd_render(args) -> int:
         raise CliError("--repeat must be at least 1")
     vol, desc = load_input(args)
     view = view_from_args(args)
-    r = Renderer(args.device, variant=args.variant, layout=args.layout, preset=args.preset)
+    r = Renderer(args.device, variant=args.variant, layout=args.layout, preset=args.preset,
+                 skip=getattr(args, "skip", False))
     frames = []
     t0 = time.perf_counter()
     for _ in range(args.repeat):
@@ -175,7 +178,7 @@ def cmd_render(args) -> int:
     if args.json:
         rec = {
             "device": r.device_info.device, "platform": r.device_info.platform_version,
-            "mode": args.mode, "variant": args.variant, "layout": args.layout,
+            "mode": args.mode, "variant": args.variant, "layout": r.layout,
             "image": list(view.size), "samples": f.samples,
             "kernel_ms": {"median": statistics.median(ms), "min": min(ms), "max": max(ms),
                           "all": ms},
@@ -188,7 +191,7 @@ def cmd_render(args) -> int:
         print(json.dumps(rec))
     else:
         print(f"{desc['input']} {tuple(desc['shape'])} {desc['dtype']} -> {out} "
-              f"({args.mode}, {view.size[0]}x{view.size[1]}, {args.variant}/{args.layout}) on "
+              f"({args.mode}, {view.size[0]}x{view.size[1]}, {args.variant}/{r.layout}) on "
               f"{r.device_info.device} [{r.device_info.platform_version}]: "
               f"{statistics.median(ms):.1f} ms/frame, {f.samples / (statistics.median(ms) * 1e3):.0f} Msamples/s")
     return 0
@@ -202,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("devices", help="list OpenCL platforms and devices")
     d.add_argument("--device", default=None, help="show which device this choice selects")
     d.set_defaults(func=cmd_devices)
+
+    pp = sub.add_parser("params", help="print the kernel build parameters and presets (markdown)")
+    pp.set_defaults(func=lambda args: (print(_params.parameters_doc(), end=""), 0)[1])
 
     r = sub.add_parser("render", help="render a stack (or the built-in phantom) to PNG")
     r.add_argument("stack", nargs="?", default=None, help="TIFF/OME-TIFF/LSM or .npy stack (default: built-in phantom)")

@@ -132,12 +132,12 @@ PARAMS: dict[str, Param] = {
         ),
         Param(
             "WG_X", 16,
-            "NDRange work-group width in pixels.",
+            "NDRange work-group width in ray packets (LANES pixels each).",
             lambda v: isinstance(v, int) and 1 <= v <= 256, "1..256",
         ),
         Param(
             "WG_Y", 4,
-            "NDRange work-group height in pixels.",
+            "NDRange work-group height in image rows.",
             lambda v: isinstance(v, int) and 1 <= v <= 256, "1..256",
         ),
         Param(
@@ -152,6 +152,12 @@ PARAMS: dict[str, Param] = {
             "power of two, 2..64",
         ),
         Param(
+            "PAIR_READS", 0,
+            "Linear layout, integer voxels: read the two x-neighbours of a row with one "
+            "misaligned read of twice the width (CPU builds; x86 tolerates it).",
+            lambda v: v in (0, 1), "0 or 1",
+        ),
+        Param(
             "COUNT_ACCESS", 0,
             "Instrumented build: count words read per buffer (1) or not (0).",
             lambda v: v in (0, 1), "0 or 1",
@@ -162,10 +168,10 @@ PARAMS: dict[str, Param] = {
 #: Named presets. Each is a partial mapping over :data:`PARAMS`; missing names keep
 #: their default.
 PRESETS: dict[str, dict[str, Any]] = {
-    "pocl": {"BRICK": 8, "NUM_CU": 2, "CHANNEL_DEPTH": 64},
-    "pocl-small-brick": {"BRICK": 4, "NUM_CU": 2},
-    "pocl-large-brick": {"BRICK": 16, "NUM_CU": 2},
-    "pocl-unbricked": {"BRICK": 1, "NUM_CU": 2},
+    "pocl": {"BRICK": 8, "NUM_CU": 2, "CHANNEL_DEPTH": 64, "PAIR_READS": 1},
+    "pocl-small-brick": {"BRICK": 4, "NUM_CU": 2, "PAIR_READS": 1},
+    "pocl-large-brick": {"BRICK": 16, "NUM_CU": 2, "PAIR_READS": 1},
+    "pocl-unbricked": {"BRICK": 1, "NUM_CU": 2, "PAIR_READS": 0},
     "stratix10": {"BRICK": 16, "NUM_CU": 4, "CHANNEL_DEPTH": 512},
     # Vitis replicates compute units at link time (v++ --connectivity.nk), so the
     # kernel source is built with one
@@ -215,3 +221,13 @@ def markdown_table() -> str:
     for name, vals in PRESETS.items():
         rows.append(f"| `{name}` | " + ", ".join(f"{k}={v}" for k, v in vals.items()) + " |")
     return "\n".join(rows)
+
+
+def parameters_doc() -> str:
+    """docs/parameters.md, rendered from the table (``lscem params``)."""
+    return ("# Kernel build parameters\n\n"
+            "Generated from `host/params.py` (the one declaration of every `-D` parameter) by\n"
+            "`lscem params > docs/parameters.md`; `tests/test_kernels_build.py` checks\n"
+            "that this file is current.  The kernels re-check each value with `#error`\n"
+            "(`kernels/include/params.h`).  A choice parameter reaches the kernel as a flag\n"
+            "(`-DMODE_MIP`), the others as `-DNAME=value`.\n\n" + markdown_table() + "\n")

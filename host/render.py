@@ -162,8 +162,10 @@ class Renderer:
     variant : {"ndrange", "pipeline"}
         NDRange (one work-item per pixel) or the single work-item pipeline with
         replicated compute units and emulated channels.
-    layout : {"cubic", "linear"}
-        Volume layout on the device.
+    layout : {"auto", "cubic", "linear"}
+        Volume layout on the device.  ``auto``: linear on CPU devices (measured about
+        2x faster on PoCL: the cubic buffer is 8x larger and defeats the caches), cubic
+        elsewhere (one wide read per sample: what cache-less FPGA memory wants).
     preset : str
         Build-parameter preset (:data:`lscem.params.PRESETS`).
     runtime : Runtime, optional
@@ -175,20 +177,24 @@ class Renderer:
     """
 
     def __init__(self, device: str | None = None, *, variant: str = "ndrange",
-                 layout: str = "cubic", preset: str = "pocl", runtime: Runtime | None = None,
+                 layout: str = "auto", preset: str = "pocl", runtime: Runtime | None = None,
                  skip: bool = False, **build: Any):
         if variant not in VARIANTS:
             raise RenderError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
-        if layout not in _params.LAYOUTS:
-            raise RenderError(f"unknown layout {layout!r}; choose from {', '.join(_params.LAYOUTS)}")
+        if layout not in _params.LAYOUTS + ("auto",):
+            raise RenderError(f"unknown layout {layout!r}; choose from auto, {', '.join(_params.LAYOUTS)}")
         for k in ("MODE", "VOXEL_TYPE", "LAYOUT"):
             if k in build:
                 raise RenderError(f"{k} is chosen per render (mode=, the volume's dtype, layout=)")
         self.rt = runtime or Runtime(device)
+        if layout == "auto":
+            layout = "linear" if self.rt.device.type & cl.device_type.CPU else "cubic"
         self.variant, self.layout, self.preset = variant, layout, preset
         if skip:
             build["SKIP"] = 1
         self.base_params = _params.resolve(preset, LAYOUT=layout, **build)
+        if not (self.rt.device.type & cl.device_type.CPU):
+            self.base_params["PAIR_READS"] = 0      # misaligned reads: CPUs only
         self._skip_tables: dict[tuple, tuple] = {}
         self._volumes: dict[int, tuple[Any, _DeviceVolume]] = {}
         self._channels: dict[tuple, dict[str, EmulatedChannel]] = {}

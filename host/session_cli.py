@@ -129,6 +129,10 @@ def add_acquire_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--overwrite", action="store_true",
                    help="replace an existing recording (and images) in --out")
     g.add_argument("--quiet", action="store_true", help="no per-slice lines")
+    g.add_argument("--mpi", action="store_true",
+                   help="composite the live image over MPI ranks, each holding a z slab "
+                        "(run under mpiexec; rank 0 runs the devices and the recording; "
+                        "see docs/mpi.md)")
 
     f = p.add_argument_group("emulator faults (robustness demo)")
     f.add_argument("--fault", type=_fault, action="append", default=[], metavar="KIND=N,...",
@@ -278,7 +282,12 @@ def _fmt_faults(faults: list[dict]) -> str:
     return ",".join(parts)
 
 
-def cmd_acquire(args) -> int:
+def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=None,
+                banner: str | None = None) -> int:
+    """``lscem acquire``. The keywords are for ``lscem acquire --mpi`` on rank 0
+    (:mod:`lscem.cluster.online`): the renderer to use, the Session's
+    ``accumulator_factory``, a callable returning extra report entries, and a line
+    printed after the banner."""
     from .devices import DeviceError, DeviceNotFoundError
     from .render import Renderer
     from .session import Session, SessionConfig, open_emulated, open_usb, replay_accumulation
@@ -315,8 +324,9 @@ def cmd_acquire(args) -> int:
         cfg.check()
     except ValueError as exc:
         raise _cli.CliError(str(exc)) from None
-    renderer = Renderer(args.device, variant=args.variant, layout=args.layout,
-                        preset=args.preset)
+    if renderer is None:
+        renderer = Renderer(args.device, variant=args.variant, layout=args.layout,
+                            preset=args.preset)
     try:
         if usb:
             rig = open_usb()
@@ -341,6 +351,7 @@ def cmd_acquire(args) -> int:
     events: queue.Queue = queue.Queue()
     session = Session(rig.imager, rig.relay, rec_path, cfg, renderer=renderer,
                       backend=rig.backend, overwrite=args.overwrite,
+                      accumulator_factory=accumulator_factory,
                       on_render=lambda ev: events.put(("render", ev)),
                       on_overview=lambda fr, nz: events.put(("overview", fr.image, nz)))
     acc_u8: dict[int, np.ndarray] = {}
@@ -375,6 +386,8 @@ def cmd_acquire(args) -> int:
     say(f"lscem acquire: {rig.source} ({src_name}), {n} slices every {cfg.interval_s:g} s, "
         f"step {z_step:g} µm, {cfg.pacing} pacing, {cfg.mode} "
         f"{view.size[0]}x{view.size[1]} on {renderer.device_info.device} -> {out}/")
+    if banner:
+        say(banner)
     try:
         try:
             session.start()
@@ -430,6 +443,8 @@ def cmd_acquire(args) -> int:
                 _write_u8_png(out / "overview.png", _to_u8(fr.image, window))
             outputs["overview"] = str(out / "overview.png")
     extra = {"source": desc, "backfilled": backfilled, "interrupted": interrupted}
+    if report_extra is not None:
+        extra.update(report_extra())
     session.write_report(out / "session.json", outputs=outputs, extra=extra)
     rep = session.report()
     tot = rep["totals"]

@@ -90,8 +90,14 @@ class Volume:
         self.version = 0
 
     @classmethod
-    def growing(cls, shape_yx, nz_max: int, dtype, spacing) -> "Volume":
-        """An empty volume of capacity ``nz_max`` slices, to be filled by :meth:`append`."""
+    def growing(cls, shape_yx, nz_max: int, dtype, spacing, *, z_offset: int = 0,
+                global_nz: int | None = None) -> "Volume":
+        """An empty volume of capacity ``nz_max`` slices, to be filled by :meth:`append`.
+
+        ``z_offset`` / ``global_nz``: as for the constructor, for one rank's slab of a
+        volume acquired online over MPI (:mod:`lscem.cluster.online`); views are then
+        framed on the whole volume's ``global_nz`` slices (default ``z_offset + nz_max``).
+        """
         ny, nx = (int(s) for s in shape_yx)
         if nz_max < 2:
             raise VolumeError(f"a growing volume needs room for at least 2 slices, got {nz_max}")
@@ -104,8 +110,11 @@ class Volume:
         v.single_plane = False
         v._data = np.zeros((nz_max, ny, nx), dtype=dtype)
         v.nz = 0
-        v.z_offset = 0
-        v._global_nz = int(nz_max)    # views are framed on the whole acquisition's box
+        v.z_offset = int(z_offset)
+        if v.z_offset < 0:
+            raise VolumeError(f"z_offset must be >= 0, got {z_offset}")
+        # views are framed on the whole acquisition's box
+        v._global_nz = int(global_nz) if global_nz is not None else v.z_offset + int(nz_max)
         v.lock = threading.RLock()
         v.version = 0
         return v

@@ -87,3 +87,11 @@ def test_markdown_table_lists_every_parameter():
     table = params.markdown_table()
     for name in params.PARAMS:
         assert f"`{name}`" in table
+
+
+def test_parameters_doc_is_current():
+    from pathlib import Path
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "parameters.md"
+    assert doc.read_text() == params.parameters_doc(), \
+        "docs/parameters.md is stale: lscem params > docs/parameters.md"

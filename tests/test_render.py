@@ -118,6 +118,12 @@ def test_all_variants_agree(renderers, runtime, dtype, mode):
         for variant in ("ndrange", "pipeline"):
             r = Renderer(variant=variant, layout="cubic", preset=preset, runtime=runtime)
             others.append(r.render(vol, view, mode, **kw).partial)
+    for variant in ("ndrange", "pipeline"):          # eight narrow reads, not pairs
+        r = Renderer(variant=variant, layout="linear", runtime=runtime, PAIR_READS=0)
+        others.append(r.render(vol, view, mode, **kw).partial)
+    for lanes in (1, 4):                              # other packet widths
+        r = Renderer(variant="ndrange", layout="linear", runtime=runtime, LANES=lanes)
+        others.append(r.render(vol, view, mode, **kw).partial)
     for o in others:
         np.testing.assert_allclose(o, base, rtol=1e-6, atol=1e-6 * value_range(dtype))
 

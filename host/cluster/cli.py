@@ -105,7 +105,12 @@ def _source(args, rank, msg):
 
 
 def run_mpi(args) -> int:
-    """Entry point of ``lscem render --mpi`` (under mpiexec); returns the exit status."""
+    """Entry point of ``lscem render --mpi`` and ``lscem acquire --mpi`` (under mpiexec);
+    returns the exit status."""
+    if getattr(args, "command", None) == "acquire":
+        from .online import run_acquire_mpi
+
+        return run_acquire_mpi(args)
     from mpi4py import MPI
 
     from ..cli import CliError

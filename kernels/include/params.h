@@ -72,6 +72,14 @@
 #error "SKIP_BLOCK must be a power of two in 2..64"
 #endif
 
+#ifndef PAIR_READS
+#error "PAIR_READS (0 or 1) is required"
+#elif PAIR_READS != 0 && PAIR_READS != 1
+#error "PAIR_READS must be 0 or 1"
+#elif PAIR_READS && (defined(INTEL_FPGA) || defined(XILINX_FPGA))
+#error "PAIR_READS=1 is for CPU builds (misaligned reads); FPGA builds take 0"
+#endif
+
 #ifndef COUNT_ACCESS
 #error "COUNT_ACCESS (0 or 1) is required"
 #elif COUNT_ACCESS != 0 && COUNT_ACCESS != 1

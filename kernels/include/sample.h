@@ -68,6 +68,9 @@ inline uintL cubic_cell_index(uintL i, uintL j, uintL k, uint nbx, uint nby)
 #if defined(LAYOUT_CUBIC)
 #define WORDS_PER_SAMPLE 8   /* one wide read of eight voxel_t */
 #define READS_PER_SAMPLE 1
+#elif PAIR_READS && !defined(VOXEL_TYPE_FLOAT32)
+#define WORDS_PER_SAMPLE 8   /* four reads of two voxel_t */
+#define READS_PER_SAMPLE 4
 #else
 #define WORDS_PER_SAMPLE 8   /* eight narrow reads */
 #define READS_PER_SAMPLE 8
@@ -115,6 +118,32 @@ inline floatL fetch_cell(VOLUME_ARG, cellL c, int4 vd, int2 nb)
         PUT(g0, w.s0); PUT(g1, w.s1); PUT(g2, w.s2); PUT(g3, w.s3);
         PUT(g4, w.s4); PUT(g5, w.s5); PUT(g6, w.s6); PUT(g7, w.s7);
     }
+#elif PAIR_READS && !defined(VOXEL_TYPE_FLOAT32)
+    /* PAIR_READS (CPU builds): the two x-neighbours of a row are adjacent, so one read
+     * of twice the voxel width gets both, packed: four reads per sample instead of
+     * eight, split lane-wise afterwards.  The read is misaligned for odd x, which x86
+     * tolerates; other targets build with PAIR_READS=0. */
+#if defined(VOXEL_TYPE_UINT8)
+    typedef ushort pair_t;
+    const uint mask = 0xffu, shift = 8u;
+#else
+    typedef uint pair_t;
+    const uint mask = 0xffffu, shift = 16u;
+#endif
+    const int sy = vd.x, sz = vd.x * vd.y;
+    intL b = (c.k * vd.y + c.j) * vd.x + c.i;
+    uintL w0, w1, w2, w3;
+    for (int l = 0; l < LANES; l++) {
+        __global const voxel_t* q = vol + LI(b, l);
+        LU(w0, l) = *(__global const pair_t*)q;
+        LU(w1, l) = *(__global const pair_t*)(q + sy);
+        LU(w2, l) = *(__global const pair_t*)(q + sz);
+        LU(w3, l) = *(__global const pair_t*)(q + sz + sy);
+    }
+    g0 = as_intL(w0 & mask); g1 = as_intL(w0 >> shift);
+    g2 = as_intL(w1 & mask); g3 = as_intL(w1 >> shift);
+    g4 = as_intL(w2 & mask); g5 = as_intL(w2 >> shift);
+    g6 = as_intL(w3 & mask); g7 = as_intL(w3 >> shift);
 #else
     const int sy = vd.x, sz = vd.x * vd.y;
     intL b = (c.k * vd.y + c.j) * vd.x + c.i;
