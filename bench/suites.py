@@ -185,11 +185,12 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
              RenderBench(ctx, variant="ndrange", layout=layout, mode="mip", shape=S, size=W),
              NativeBench(ctx, mode="mip", shape=S, size=W))
     skip_ok = not features.get("skip")
-    for ert_native, tag in ((2.0, "brute-force"), (None, "native-ert")):
-        pair(f"goal/ndrange-cubic-alpha{'-skip' if skip_ok else ''}-ert-vs-native-vector-{tag}",
-             RenderBench(ctx, variant="ndrange", layout="cubic", mode="alpha", shape=S, size=W,
-                         skip=skip_ok),
-             NativeBench(ctx, mode="alpha", shape=S, size=W, ert=ert_native))
+    for layout in ("cubic", "linear"):
+        for ert_native, tag in ((2.0, "brute-force"), (None, "native-ert")):
+            pair(f"goal/ndrange-{layout}-alpha{'-skip' if skip_ok else ''}-ert-vs-native-vector-{tag}",
+                 RenderBench(ctx, variant="ndrange", layout=layout, mode="alpha", shape=S,
+                             size=W, skip=skip_ok),
+                 NativeBench(ctx, mode="alpha", shape=S, size=W, ert=ert_native))
     if cfg.big_shape:
         add_native(mode="mip", shape=S, size=W, rotate=AXIS)
     # -- empty-space skipping and access counts

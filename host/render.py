@@ -82,6 +82,44 @@ def finish(mode: str, partial: np.ndarray):
     return p.copy(), None
 
 
+#: Opacity per minimum voxel spacing at the top of the default transfer function: rays
+#: through the phantom's epithelium saturate within a few slices, as a clinician reading
+#: the surface layers wants (and early ray termination then pays).
+DEFAULT_TF_OPACITY = 0.3
+
+
+def subsample_step(size: int) -> int:
+    """Stride of the ~2-million-voxel subsample the mode defaults are computed from."""
+    return max(1, int(round((size / 2e6) ** (1 / 3))))
+
+
+def subsample(data: np.ndarray) -> np.ndarray:
+    s = subsample_step(data.size)
+    return data[::s, ::s, ::s]
+
+
+def mode_defaults(sub: np.ndarray, spacing) -> dict:
+    """Defaults of the mode parameters from a volume's :func:`subsample`: nearest's
+    threshold (Otsu's) and alpha's transfer-function window (50th to 99.9th percentile)
+    and unit length (the smallest spacing).  One function, so that every rank of an MPI
+    render and every session computes the same."""
+    from skimage.filters import threshold_otsu
+
+    f = sub.astype(np.float32)
+    thr = float(threshold_otsu(f)) if np.ptp(f) > 0 else float(f.max())
+    lo, hi = np.percentile(sub, [50.0, 99.9])
+    if hi <= lo:
+        lo, hi = float(sub.min()), float(sub.max()) + 1.0
+    return {"threshold": thr, "tf_lo": float(lo), "tf_hi": float(hi),
+            "tf_unit": float(min(spacing))}
+
+
+def default_tf_from(params: dict) -> TransferFunction:
+    """The default transfer function for :func:`mode_defaults` values."""
+    return TransferFunction.ramp(params["tf_lo"], params["tf_hi"], opacity=DEFAULT_TF_OPACITY,
+                                 unit=params["tf_unit"])
+
+
 class _DeviceVolume:
     """A volume's buffer on one device in one layout, kept in step with its slices."""
 
@@ -225,24 +263,13 @@ class Renderer:
         """Nearest-point threshold when none is given: Otsu's threshold of the volume."""
         key = (id(vol), vol.version)
         if key not in self._thresholds:
-            from skimage.filters import threshold_otsu
-
-            d = vol.data
-            step = max(1, int(round((d.size / 2e6) ** (1 / 3))))
-            sub = d[::step, ::step, ::step].astype(np.float32)
-            self._thresholds[key] = float(threshold_otsu(sub)) if np.ptp(sub) > 0 else float(sub.max())
+            self._thresholds[key] = mode_defaults(subsample(vol.data), vol.spacing)["threshold"]
         return self._thresholds[key]
 
     @staticmethod
     def default_tf(vol: Volume) -> TransferFunction:
-        """A hot ramp over the 50th to 99.9th percentile of the data."""
-        d = vol.data
-        step = max(1, int(round((d.size / 2e6) ** (1 / 3))))
-        sub = d[::step, ::step, ::step]
-        lo, hi = np.percentile(sub, [50.0, 99.9])
-        if hi <= lo:
-            lo, hi = float(sub.min()), float(sub.max()) + 1.0
-        return TransferFunction.ramp(lo, hi, opacity=0.1, unit=min(vol.spacing))
+        """A hot ramp over the 50th to 99.9th percentile of the data (see mode_defaults)."""
+        return default_tf_from(mode_defaults(subsample(vol.data), vol.spacing))
 
     # ------------------------------------------------------------------ render
     def render(self, vol: Volume, view: View, mode: str = "mip", *, threshold: float | None = None,

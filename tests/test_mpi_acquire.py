@@ -101,8 +101,9 @@ def test_slab_accumulators_composite_to_the_whole(runtime, rotate):
         v = lscem.Volume.growing(data.shape[1:], z1 - z0 + 1, data.dtype, ac.SPACING,
                                  z_offset=z0, global_nz=NZ)
         slabs.append((v, SlabAccumulator(r, v, view, "alpha", ert=2.0, tf=ref._kw["tf"])))
-    dz = ref.exact and (1.0 if rotate[0] == 30 else -1.0)
-    order = visibility_order(bounds, dz)
+    g = lscem.ray_geometry(view, data.shape, ac.SPACING)
+    order = visibility_order(bounds, float(g.dstep[2]))
+    assert order == ([0, 1, 2] if rotate[0] == 30 else [2, 1, 0])
     for k in range(NZ):
         whole.append(data[k])
         want = ref.update()
@@ -237,7 +238,7 @@ def test_cli_acquire_mpi_writes_every_output(tmp_path):
 def test_cli_hung_rank_clear_error_recording_intact(tmp_path):
     out = tmp_path / "hang"
     code, so, se = _acquire(3, out, "--mode", "mip", script=SCRIPTS / "acquire_fail.py",
-                            env_extra={"LSCEM_MPI_TIMEOUT": "3", "ACQUIRE_FAIL": "sleep:2:4"},
+                            env_extra={"LSCEM_MPI_TIMEOUT": "3", "ACQUIRE_FAIL": "sleep:2:7"},
                             timeout=120.0)
     assert code != 0, f"stdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
     assert re.search(r"lscem: error: rendering failed: ClusterError: rank 0: .*rank 2", se), se[-3000:]
@@ -255,7 +256,7 @@ def test_cli_hung_rank_clear_error_recording_intact(tmp_path):
 def test_cli_rank_error_reported_without_hang(tmp_path):
     out = tmp_path / "raise"
     code, so, se = _acquire(2, out, script=SCRIPTS / "acquire_fail.py",
-                            env_extra={"LSCEM_MPI_TIMEOUT": "20", "ACQUIRE_FAIL": "raise:1:3"})
+                            env_extra={"LSCEM_MPI_TIMEOUT": "20", "ACQUIRE_FAIL": "raise:1:6"})
     assert code == 1, f"stdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
     assert "rank 1: RuntimeError: planted failure" in se
     data, _, _, _ = read_recording(out / "recording.tif")

@@ -314,30 +314,25 @@ def split_threads(local_size: int, cores: int | None = None, *, env=None) -> int
 
 
 def sample_step(size: int) -> int:
-    """Subsampling step of :meth:`lscem.Renderer.default_threshold` / ``default_tf``."""
-    return max(1, int(round((size / 2e6) ** (1 / 3))))
+    """Stride of the subsample the mode defaults come from (as the single renderer's)."""
+    from ..render import subsample_step
+
+    return subsample_step(size)
 
 
 def global_parameters(sub: np.ndarray, spacing) -> dict:
     """Nearest's default threshold and alpha's default transfer-function window from the
-    volume's subsample ``d[::s, ::s, ::s]`` (``s = sample_step(d.size)``), computed as
-    :meth:`lscem.Renderer.default_threshold` and :meth:`lscem.Renderer.default_tf` do."""
-    from skimage.filters import threshold_otsu
+    volume's subsample ``d[::s, ::s, ::s]`` (``s = sample_step(d.size)``): the single
+    renderer's :func:`lscem.render.mode_defaults`, computed once and broadcast."""
+    from ..render import mode_defaults
 
-    f = sub.astype(np.float32)
-    thr = float(threshold_otsu(f)) if np.ptp(f) > 0 else float(f.max())
-    lo, hi = np.percentile(sub, [50.0, 99.9])
-    if hi <= lo:
-        lo, hi = float(sub.min()), float(sub.max()) + 1.0
-    return {"threshold": thr, "tf_lo": float(lo), "tf_hi": float(hi),
-            "tf_unit": float(min(spacing))}
+    return mode_defaults(sub, spacing)
 
 
 def _tf_from(params: dict):
-    from ..transfer import TransferFunction
+    from ..render import default_tf_from
 
-    return TransferFunction.ramp(params["tf_lo"], params["tf_hi"], opacity=0.1,
-                                 unit=params["tf_unit"])
+    return default_tf_from(params)
 
 
 # --------------------------------------------------------------------------- results
