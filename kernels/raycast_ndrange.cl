@@ -94,12 +94,10 @@ void raycast(VOLUME_ARG, const int4 vd, const int2 nb,
 #if SKIP
         cellL c = locate(x, y, z, vd);
         intL skipped = skip_dynamic(skip_key(keys, c.i, c.j, c.k, sb), &s, cp);
-        floatL v = (floatL)(0.0f);
-        if (ANY(upd && !skipped)) {
-            v = fetch_cell(vol, c, vd, nb);
-            COUNTED(fetched += LANES;)
-        }
-        v = skip_standin(v, skipped);
+        floatL v;
+        int f_ = fetch_unless_skipped(vol, c, skipped, upd, vd, nb, &v);
+        COUNTED(fetched += f_ ? LANES : 0;)
+        (void)f_;
 #else
         floatL v = fetch_sample(vol, x, y, z, vd, nb);
         COUNTED(fetched += LANES;)

@@ -150,12 +150,10 @@ __kernel void sample_fetch(VOLUME_ARG, const int4 vd, const int2 nb, const float
 #if SKIP
             cellL c = locate(x, y, z, vd);
             intL skipped = skip_static(skip_key(keys, c.i, c.j, c.k, sb), cp);
-            floatL v = (floatL)(0.0f);
-            if (ANY(!skipped)) {
-                v = fetch_cell(vol, c, vd, nb);
-                COUNTED(fetched += LANES;)
-            }
-            v = skip_standin(v, skipped);
+            floatL v;
+            int f_ = fetch_unless_skipped(vol, c, skipped, ALL_LANES, vd, nb, &v);
+            COUNTED(fetched += f_ ? LANES : 0;)
+            (void)f_;
 #else
             floatL v = fetch_sample(vol, x, y, z, vd, nb);
             COUNTED(fetched += LANES;)

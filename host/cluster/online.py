@@ -44,7 +44,6 @@ default); the recording on rank 0 holds every slice completed before that (crash
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import signal
 import sys
@@ -207,7 +206,7 @@ class _Slab:
             self.acc.close()
 
 
-def _step(comm, slab: _Slab, timeout, work, phase: str) -> tuple:
+def _step(comm, slab: _Slab, timeout, work) -> tuple:
     """Run `work` (this rank's part: returns kernel ms), composite, and return
     ``(composited or None, stats dict)``; an error in `work` is caught and reported in
     the stats (the rank composites its last image so nobody waits)."""
@@ -484,8 +483,7 @@ class MPIAccumulator:
                                                 f"sending the {kind} of slices "
                                                 f"{slices[0]}..{slices[-1]}")
                 t1 = time.perf_counter()
-                composited, mine = _step(root.comm, slab, root.timeout, lambda: local(slab),
-                                         f"the {kind}")
+                composited, mine = _step(root.comm, slab, root.timeout, lambda: local(slab))
                 ranks = root.msg.to_root(mine, 0, _TAG_STATS, f"the statistics of the {kind}")
         except ClusterError as exc:
             root._fail(exc, cluster=True)
@@ -571,12 +569,12 @@ def serve(mr, *, idle_timeout: float | None = DEFAULT_IDLE_TIMEOUT) -> int:
                         slab = _Slab(mr.renderer, cmd["spec"], rank, mr.size)
                     elif kind == "slices":
                         _, st = _step(comm, slab, mr.timeout,
-                                      lambda: slab.absorb(cmd["first"], cmd["data"]), "update")
+                                      lambda: slab.absorb(cmd["first"], cmd["data"]))
                         msg.timeout = mr.timeout
                         msg.to_root(st, 0, _TAG_STATS, "the statistics")
                     elif kind == "view":
                         _, st = _step(comm, slab, mr.timeout,
-                                      lambda: slab.set_view(cmd["view"]), "view")
+                                      lambda: slab.set_view(cmd["view"]))
                         msg.timeout = mr.timeout
                         msg.to_root(st, 0, _TAG_STATS, "the statistics")
                 except ClusterError as exc:

@@ -11,6 +11,7 @@
  *   LF(v, l), LI(v, l), LU(...)   lane l of a vector (an lvalue)
  *   LANE_INDEX                 (0, 1, ..., LANES-1) as floatL
  *   ANY(mask)                  some lane of a comparison mask is true
+ *   ALL_LANES                  the mask with every lane true
  *
  * Masks come from comparisons and are combined with &&, || and ! (component-wise on
  * vectors in OpenCL C), never with ~, so that scalar (1/0) and vector (-1/0) masks
@@ -57,6 +58,8 @@ typedef LSCEM_CAT(uint, LANES) uintL;
 #define LANE_INDEX ((floatL)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
 #endif
 #endif
+
+#define ALL_LANES ((intL)(0) == (intL)(0))
 
 /* Lane-wise minimum and maximum of an intL, as int. */
 inline int lanes_min(intL v)

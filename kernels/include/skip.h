@@ -72,4 +72,15 @@ inline floatL skip_standin(floatL v, intL skipped)
     return select(v, (floatL)(NAN), skipped);
 }
 
+/* The packet's samples at cells c, unless every lane that needs one is skipped: then no
+ * fetch at all.  Skipped lanes get the NaN stand-in.  Returns whether it fetched. */
+inline int fetch_unless_skipped(VOLUME_ARG, cellL c, intL skipped, intL need, int4 vd,
+                                int2 nb, floatL* v)
+{
+    int fetch = ANY(need && !skipped);
+    *v = fetch ? fetch_cell(vol, c, vd, nb) : (floatL)(0.0f);
+    *v = skip_standin(*v, skipped);
+    return fetch;
+}
+
 #endif /* LSCEM_SKIP_H */
