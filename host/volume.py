@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import math
 import threading
 from typing import Sequence
 
 import numpy as np
 
+from .io import SUPPORTED_DTYPES  # the dtypes the kernels read (one list for reader and kernels)
+from .io import check_spacing as _io_check_spacing
+
 __all__ = ["Volume", "VolumeError", "SUPPORTED_DTYPES", "check_spacing"]
-
-#: dtypes the kernels read.
-SUPPORTED_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.float32))
-
 
 class VolumeError(ValueError):
     """The array or spacing cannot be rendered."""
@@ -21,13 +19,9 @@ class VolumeError(ValueError):
 def check_spacing(spacing) -> tuple[float, float, float]:
     """Spacing as three positive finite floats (z, y, x) in µm, else VolumeError."""
     try:
-        sp = tuple(float(s) for s in spacing)
-    except (TypeError, ValueError):
-        raise VolumeError(f"spacing must be three numbers (z, y, x) in µm, got {spacing!r}") from None
-    if len(sp) != 3 or not all(math.isfinite(s) and s > 0 for s in sp):
-        raise VolumeError(f"spacing must be three positive finite numbers (z, y, x) in µm, "
-                          f"got {spacing!r}")
-    return sp
+        return _io_check_spacing(spacing)
+    except ValueError as e:
+        raise VolumeError(str(e)) from None
 
 
 def _check_array(a: np.ndarray, what: str) -> None:
