@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import weakref
 from typing import Any
 
 import numpy as np
@@ -233,10 +234,11 @@ class Renderer:
         self.base_params = _params.resolve(preset, LAYOUT=layout, **build)
         if not (self.rt.device.type & cl.device_type.CPU):
             self.base_params["PAIR_READS"] = 0      # misaligned reads: CPUs only
-        self._skip_tables: dict[tuple, tuple] = {}
-        self._volumes: dict[int, tuple[Any, _DeviceVolume]] = {}
+        # per-volume caches, dropped (with their device buffers) when the volume is
+        self._skip_tables: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+        self._volumes: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self._channels: dict[tuple, dict[str, EmulatedChannel]] = {}
-        self._thresholds: dict[tuple, float] = {}
+        self._thresholds: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self.last_access: dict | None = None
 
     @property
@@ -249,22 +251,22 @@ class Renderer:
         return _params.resolve(self.preset, **{**self.base_params, "MODE": mode, "VOXEL_TYPE": dt})
 
     def device_volume(self, vol: Volume) -> _DeviceVolume:
-        key = id(vol)
-        entry = self._volumes.get(key)
-        if entry is None or entry[0] is not vol:
-            dv = _DeviceVolume(self.rt, vol, self.layout, self.base_params["BRICK"])
-            self._volumes[key] = (vol, dv)
-            return dv
-        dv = entry[1]
-        dv.update(self.rt, vol)
+        """The volume's buffer on this device, created or brought up to date."""
+        dv = self._volumes.get(vol)
+        if dv is None:
+            dv = self._volumes[vol] = _DeviceVolume(self.rt, vol, self.layout,
+                                                    self.base_params["BRICK"])
+        else:
+            dv.update(self.rt, vol)
         return dv
 
     def default_threshold(self, vol: Volume) -> float:
         """Nearest-point threshold when none is given: Otsu's threshold of the volume."""
-        key = (id(vol), vol.version)
-        if key not in self._thresholds:
-            self._thresholds[key] = mode_defaults(subsample(vol.data), vol.spacing)["threshold"]
-        return self._thresholds[key]
+        cached = self._thresholds.get(vol)
+        if cached is None or cached[0] != vol.version:
+            cached = self._thresholds[vol] = (
+                vol.version, mode_defaults(subsample(vol.data), vol.spacing)["threshold"])
+        return cached[1]
 
     @staticmethod
     def default_tf(vol: Volume) -> TransferFunction:
@@ -375,23 +377,21 @@ class Renderer:
 
         vol, values = job.vol, job.values
         block = values["SKIP_BLOCK"]
-        rkey = ("ranges", id(vol), vol.version, vol.nz, block)
-        if rkey not in self._skip_tables:
-            for k in [k for k in self._skip_tables if k[1] == id(vol)]:
-                del self._skip_tables[k]
+        state = (vol.version, vol.nz, block)
+        tables = self._skip_tables.get(vol)
+        if tables is None or tables["state"] != state:
             data = vol.data if vol.nz >= 2 else np.concatenate([vol.data, vol.data])
-            self._skip_tables[rkey] = block_ranges(data, block)
-        lo, hi = self._skip_tables[rkey]
-        kkey = ("keys", id(vol), vol.version, vol.nz, block, job.mode, job.cp.tobytes(),
-                job.tf_table.tobytes() if job.mode == "alpha" else b"")
-        if kkey not in self._skip_tables:
+            tables = self._skip_tables[vol] = {"state": state, "ranges": block_ranges(data, block)}
+        lo, hi = tables["ranges"]
+        kkey = (job.mode, job.cp.tobytes(), job.tf_table.tobytes() if job.mode == "alpha" else b"")
+        if kkey not in tables:
             key = block_keys(job.mode, lo, hi, tf_table=job.tf_table, tf_lo=float(job.cp[0]),
                              tf_scale=float(job.cp[1]))
             buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
                             hostbuf=key)
             nbz, nby, nbx = key.shape
-            self._skip_tables[kkey] = (buf, np.array([nbx, nby, nbz, 0], np.int32))
-        return self._skip_tables[kkey]
+            tables[kkey] = (buf, np.array([nbx, nby, nbz, 0], np.int32))
+        return tables[kkey]
 
     def _counts(self, n_slots: int):
         """A zeroed counter buffer of n_slots x 4 ulong (COUNT_ACCESS), or a dummy."""

@@ -199,3 +199,21 @@ def test_access_counts_match_the_sample_count(runtime):
         assert words >= 8 * f.samples
         if lanes == 1:
             assert words == 8 * f.samples
+
+
+def test_renderer_releases_device_buffers_of_dropped_volumes(runtime):
+    """A renderer used on many volumes (a benchmark sweep, a session per patient) must not
+    keep their device buffers alive."""
+    import gc
+    import weakref
+
+    r = Renderer(runtime=runtime, layout="cubic")
+    refs = []
+    for seed in range(3):
+        vol = lscem.Volume(smooth_volume((6, 12, 12), np.uint16, seed=seed))
+        r.render(vol, lscem.View(size=(8, 8)), "nearest")
+        refs.append(weakref.ref(vol))
+        del vol
+    gc.collect()
+    assert all(ref() is None for ref in refs)
+    assert len(r._volumes) == 0 and len(r._thresholds) == 0
