@@ -68,12 +68,9 @@ void raycast(VOLUME_ARG, const int4 vd, const int2 nb,
     comp_init(&s);
     COUNTED(ulong fb_words = 0, tf_words = 0, fetched = 0;)
     if (acc == 1) {
-        for (int l = 0; l < nvalid; l++) {
-            float4 q = prev[pix + l];
-            comp_init_from(&s, l, q);
-            if (comp_is_final(q, cp))
-                LI(cnt, l) = 0;
-        }
+        partialL q = partial_load(prev + pix, nvalid);
+        comp_init_from_packet(&s, q);
+        cnt = select(cnt, (intL)(0), comp_is_final_packet(q, cp));
         COUNTED(fb_words += 4 * nvalid;)
     }
     intL nend = n0 + cnt;                               /* exclusive, per lane */
@@ -111,14 +108,12 @@ void raycast(VOLUME_ARG, const int4 vd, const int2 nb,
         z += dstep.z;
         n += 1;
     }
-    for (int l = 0; l < nvalid; l++) {
-        float4 r = comp_result(&s, l);
-        if (acc == 2) {
-            r = comp_over(r, prev[pix + l]);
-            COUNTED(fb_words += 4;)
-        }
-        out[pix + l] = r;
+    partialL r = comp_result_packet(&s);
+    if (acc == 2) {
+        r = comp_over_packet(r, partial_load(prev + pix, nvalid));
+        COUNTED(fb_words += 4 * nvalid;)
     }
+    partial_store(out + pix, r, nvalid);
 #if COUNT_ACCESS
     size_t wi = (size_t)get_global_id(1) * get_global_size(0) + get_global_id(0);
     counts[4 * wi + 0] = fetched * WORDS_PER_SAMPLE;

@@ -62,10 +62,9 @@ typedef struct {
     int first, steps, pixel, nvalid;
 } packet_t;
 
-/* A composited packet: the partial pixels' x, y, z, w per lane. */
+/* A composited packet: the lanes' partial pixels (composite.h), where they go. */
 typedef struct {
-    floatL a0, a1, a2, a3;
-    intL count;
+    partialL value;
     int pixel, nvalid, pad0, pad1;
 } pixels_t;
 
@@ -111,9 +110,8 @@ __kernel void ray_setup(const int4 vd, const float4 p00, const float4 du, const 
         pk.pixel = py * img.x + px0;
         pk.nvalid = min(LANES, img.x - px0);
         if (acc == 1)
-            for (int l = 0; l < pk.nvalid; l++)
-                if (comp_is_final(prev[pk.pixel + l], cp))
-                    LI(pk.count, l) = 0;
+            pk.count = select(pk.count, (intL)(0),
+                              comp_is_final_packet(partial_load(prev + pk.pixel, pk.nvalid), cp));
         int lo = lanes_min(select(pk.n0, (intL)(INT_MAX), pk.count <= 0));
         int hi = lanes_max(select(pk.n0 + pk.count, (intL)(INT_MIN), pk.count <= 0));
         pk.first = hi > lo ? lo : 0;
@@ -193,8 +191,7 @@ __kernel void composite(const float4 zr, const float4 cp, __constant const float
         comp_t s;
         comp_init(&s);
         if (acc == 1) {
-            for (int l = 0; l < pk.nvalid; l++)
-                comp_init_from(&s, l, prev[pk.pixel + l]);
+            comp_init_from_packet(&s, partial_load(prev + pk.pixel, pk.nvalid));
             COUNTED(fb_words += 4 * pk.nvalid;)
         }
         intL nend = pk.n0 + pk.count;
@@ -212,20 +209,12 @@ __kernel void composite(const float4 zr, const float4 cp, __constant const float
             n += 1;
         }
         pixels_t px;
-        px.a0 = s.a0;
-        px.a1 = s.a1;
-        px.a2 = s.a2;
-        px.a3 = s.a3;
-        px.count = s.count;
+        px.value = comp_result_packet(&s);
         px.pixel = pk.pixel;
         px.nvalid = pk.nvalid;
         px.pad0 = px.pad1 = 0;
         if (acc == 2) {
-            for (int l = 0; l < pk.nvalid; l++) {
-                float4 q = comp_over(comp_result(&s, l), prev[pk.pixel + l]);
-                LF(px.a0, l) = q.x; LF(px.a1, l) = q.y; LF(px.a2, l) = q.z; LF(px.a3, l) = q.w;
-                LI(px.count, l) = (int)q.y;
-            }
+            px.value = comp_over_packet(px.value, partial_load(prev + pk.pixel, pk.nvalid));
             COUNTED(fb_words += 4 * pk.nvalid;)
         }
         CHAN_WRITE(pixels, px);
@@ -250,14 +239,7 @@ __kernel void write_out(__global float4* restrict out, const int ray_begin, cons
     for (int r = share.x; r < share.y; r++) {              /* WRITE */
         pixels_t px;
         CHAN_READ(pixels, px);
-        comp_t s;
-        s.a0 = px.a0;
-        s.a1 = px.a1;
-        s.a2 = px.a2;
-        s.a3 = px.a3;
-        s.count = px.count;
-        for (int l = 0; l < px.nvalid; l++)
-            out[px.pixel + l] = comp_result(&s, l);
+        partial_store(out + px.pixel, px.value, px.nvalid);
     }
     CHAN_CLOSE_READ(pixels);
 }

@@ -3,8 +3,6 @@
  * lane-wise over a ray packet (lanes.h).
  *
  *   comp_init(&s)                     empty rays
- *   comp_init_from(&s, l, prev)       lane l continues from a partial pixel (accumulation:
- *                                     the new slab lies behind what is composited)
  *   comp_step(&s, v, upd, n, dt, cp, tf)
  *                                     add sample v to the lanes in mask upd (n: global
  *                                     sample index per lane); a NaN sample (skipped,
@@ -12,7 +10,7 @@
  *   comp_final(&s, cp)                lanes that nothing later can change (nearest: first
  *                                     hit found; alpha: opacity >= ert); they take no
  *                                     more samples (early ray termination)
- *   comp_result(&s, l)                lane l's pixel as float4, in the *partial* form that
+ *   comp_result_packet(&s)            the lanes' pixels in the *partial* form that
  *                                     compositing across slabs and ranks needs:
  *
  *   mode     x              y               z          w
@@ -22,9 +20,13 @@
  *   nearest  value at hit   depth n*dt (um; +inf: no hit)  1 if hit  0
  *   alpha    R              G               B          A      (premultiplied)
  *
- *   comp_is_final(p, cp)              a partial pixel that nothing behind can change
- *   comp_over(front, back)            partial pixel of front composited over back
- *                                     (accumulation looking from below)
+ * Accumulation (a slab composited onto the image of the volume before it), lane-wise:
+ *   partial_load / partial_store      a packet's partial pixels from / to memory
+ *   comp_init_from_packet(&s, q)      continue front-to-back from partial pixels (the
+ *                                     new slab lies behind): the same operations, in
+ *                                     the same order, as one ray through the volume
+ *   comp_is_final_packet(q, cp)       lanes nothing behind can change: skip the slab
+ *   comp_over_packet(front, back)     front composited over back (looking from below)
  *
  * Alpha: 1-D RGBA transfer function of TF_SIZE entries over u = (v - lo) * scale in
  * [0, 1], linearly interpolated; its alpha is already corrected on the host for the
@@ -61,18 +63,6 @@ inline void comp_init(comp_t* s)
     s->count = (intL)(0);
 }
 
-inline void comp_init_from(comp_t* s, int l, float4 prev)
-{
-    LF(s->a0, l) = prev.x;
-    LF(s->a1, l) = prev.y;
-    LF(s->a2, l) = prev.z;
-    LF(s->a3, l) = prev.w;
-#if defined(MODE_MIP) || defined(MODE_MINIP) || defined(MODE_AVERAGE)
-    LI(s->count, l) = (int)prev.y;
-    LF(s->a1, l) = 0.0f;
-#endif
-}
-
 /* Lane mask (comparison form) of finished lanes. */
 inline intL comp_final(const comp_t* s, float4 cp)
 {
@@ -82,32 +72,6 @@ inline intL comp_final(const comp_t* s, float4 cp)
     return s->a3 >= cp.w;
 #else
     return s->a0 != s->a0;   /* never: no NaN reaches the state */
-#endif
-}
-
-inline int comp_is_final(float4 p, float4 cp)
-{
-#if defined(MODE_NEAREST)
-    return p.z > 0.0f;
-#elif defined(MODE_ALPHA)
-    return p.w >= cp.w;
-#else
-    return 0;
-#endif
-}
-
-inline float4 comp_over(float4 front, float4 back)
-{
-#if defined(MODE_MIP)
-    return (float4)(back.x > front.x ? back.x : front.x, front.y + back.y, 0.0f, 0.0f);
-#elif defined(MODE_MINIP)
-    return (float4)(back.x < front.x ? back.x : front.x, front.y + back.y, 0.0f, 0.0f);
-#elif defined(MODE_AVERAGE)
-    return (float4)(front.x + back.x, front.y + back.y, 0.0f, 0.0f);
-#elif defined(MODE_NEAREST)
-    return front.z > 0.0f ? front : back;
-#else
-    return front + (1.0f - front.w) * back;
 #endif
 }
 
@@ -146,13 +110,125 @@ inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, float4 cp
 #endif
 }
 
-inline float4 comp_result(const comp_t* s, int l)
+/*
+ * A packet's partial pixels in memory are LANES consecutive float4 (x, y, z, w); the
+ * state keeps them per component.  Full packets of 8 move with four 8-float transfers
+ * and a transpose (AoS <-> SoA), others lane by lane.
+ */
+typedef struct {
+    floatL x, y, z, w;
+} partialL;
+
+inline partialL partial_load(__global const float4* restrict p, int nvalid)
 {
-#if defined(MODE_MIP) || defined(MODE_MINIP) || defined(MODE_AVERAGE)
-    return (float4)(LF(s->a0, l), (float)LI(s->count, l), 0.0f, 0.0f);
-#else
-    return (float4)(LF(s->a0, l), LF(s->a1, l), LF(s->a2, l), LF(s->a3, l));
+    partialL q;
+#if LANES == 8
+    if (nvalid == 8) {
+        __global const float* f = (__global const float*)p;
+        float8 a = vload8(0, f), b = vload8(1, f), c = vload8(2, f), d = vload8(3, f);
+        q.x = (float8)(a.s04, b.s04, c.s04, d.s04);
+        q.y = (float8)(a.s15, b.s15, c.s15, d.s15);
+        q.z = (float8)(a.s26, b.s26, c.s26, d.s26);
+        q.w = (float8)(a.s37, b.s37, c.s37, d.s37);
+        return q;
+    }
 #endif
+    q.x = q.y = q.z = q.w = (floatL)(0.0f);
+    for (int l = 0; l < nvalid; l++) {
+        float4 v = p[l];
+        LF(q.x, l) = v.x; LF(q.y, l) = v.y; LF(q.z, l) = v.z; LF(q.w, l) = v.w;
+    }
+    return q;
+}
+
+inline void partial_store(__global float4* restrict p, partialL q, int nvalid)
+{
+#if LANES == 8
+    if (nvalid == 8) {
+        __global float* f = (__global float*)p;
+        vstore8((float8)(q.x.s0, q.y.s0, q.z.s0, q.w.s0, q.x.s1, q.y.s1, q.z.s1, q.w.s1), 0, f);
+        vstore8((float8)(q.x.s2, q.y.s2, q.z.s2, q.w.s2, q.x.s3, q.y.s3, q.z.s3, q.w.s3), 1, f);
+        vstore8((float8)(q.x.s4, q.y.s4, q.z.s4, q.w.s4, q.x.s5, q.y.s5, q.z.s5, q.w.s5), 2, f);
+        vstore8((float8)(q.x.s6, q.y.s6, q.z.s6, q.w.s6, q.x.s7, q.y.s7, q.z.s7, q.w.s7), 3, f);
+        return;
+    }
+#endif
+    for (int l = 0; l < nvalid; l++)
+        p[l] = (float4)(LF(q.x, l), LF(q.y, l), LF(q.z, l), LF(q.w, l));
+}
+
+/* Every lane continues from its partial pixel (comp_init_from, lane-wise). */
+inline void comp_init_from_packet(comp_t* s, partialL q)
+{
+    s->a0 = q.x;
+    s->a1 = q.y;
+    s->a2 = q.z;
+    s->a3 = q.w;
+#if defined(MODE_MIP) || defined(MODE_MINIP) || defined(MODE_AVERAGE)
+    s->count = cvt_intL(q.y);
+    s->a1 = (floatL)(0.0f);
+#endif
+}
+
+/* Lanes whose partial pixel nothing behind can change (comp_is_final, lane-wise). */
+inline intL comp_is_final_packet(partialL q, float4 cp)
+{
+#if defined(MODE_NEAREST)
+    return q.z > 0.0f;
+#elif defined(MODE_ALPHA)
+    return q.w >= cp.w;
+#else
+    return q.x != q.x;   /* never */
+#endif
+}
+
+/* The lanes' results in partial form (comp_result, lane-wise). */
+inline partialL comp_result_packet(const comp_t* s)
+{
+    partialL q;
+    q.x = s->a0;
+#if defined(MODE_MIP) || defined(MODE_MINIP) || defined(MODE_AVERAGE)
+    q.y = cvt_floatL(s->count);
+    q.z = (floatL)(0.0f);
+    q.w = (floatL)(0.0f);
+#else
+    q.y = s->a1;
+    q.z = s->a2;
+    q.w = s->a3;
+#endif
+    return q;
+}
+
+/* front over back, lane-wise (comp_over). */
+inline partialL comp_over_packet(partialL f, partialL b)
+{
+    partialL q;
+#if defined(MODE_MIP)
+    q.x = select(f.x, b.x, b.x > f.x);
+    q.y = f.y + b.y;
+    q.z = q.w = (floatL)(0.0f);
+#elif defined(MODE_MINIP)
+    q.x = select(f.x, b.x, b.x < f.x);
+    q.y = f.y + b.y;
+    q.z = q.w = (floatL)(0.0f);
+#elif defined(MODE_AVERAGE)
+    q.x = f.x + b.x;
+    q.y = f.y + b.y;
+    q.z = q.w = (floatL)(0.0f);
+#elif defined(MODE_NEAREST)
+    intL hit = f.z > 0.0f;
+    q.x = select(b.x, f.x, hit);
+    q.y = select(b.y, f.y, hit);
+    q.z = select(b.z, f.z, hit);
+    q.w = select(b.w, f.w, hit);
+#else
+    floatL t = 1.0f - f.w;
+    q.x = f.x + t * b.x;
+    q.y = f.y + t * b.y;
+    q.z = f.z + t * b.z;
+    q.w = f.w + t * b.w;
+#endif
+    return q;
 }
 
 #endif /* LSCEM_COMPOSITE_H */
