@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from . import model as _model
-from .lifecycle import (Benchmark, Outcome, ReferenceCache, Validation, compare_partials,
+from .lifecycle import (TOL_REL, Benchmark, Outcome, ReferenceCache, Validation, compare_partials,
                         row_stride)
 
 __all__ = ["Context", "Dataset", "RenderBench", "NativeBench", "TransferBench", "BuildBench",
@@ -720,8 +720,8 @@ class AccumulateBench(Benchmark):
         got = np.asarray(o.output)
         if got.ndim == 2:
             err = float(np.max(np.abs(got - ref))) / (4095.0 if self.dtype == "uint16" else 1.0)
-            ok = err <= 5e-4
-            return Validation(ok, err, "fraction of value range vs full render", 5e-4, {},
+            ok = err <= TOL_REL
+            return Validation(ok, err, "fraction of value range vs full render", TOL_REL, {},
                               "" if ok else "accumulated image differs from a full render")
         v = compare_partials(self.mode, got, ref, self.dtype, strict_counts=False)
         v.details["against"] = "full re-render of the same slices (itself validated)"

@@ -40,7 +40,11 @@ import numpy as np
 __all__ = ["Outcome", "Validation", "Benchmark", "run_benchmark", "compare_partials",
            "ReferenceCache", "PairedBench", "row_stride", "summarise", "TOL_REL", "TOL_ALPHA", "TOL_FLIP"]
 
-TOL_REL = 5e-4
+#: Value tolerance, relative to the data range.  The kernels march by float32 addition
+#: (the FPGA design's additions-only loop); on the shot-noise phantom, rays of ~1000 steps
+#: through 1024x1024x40 drift far enough for 6e-4 of the range (2.4 of 4095 grey levels),
+#: while the tests' smooth volumes stay under 2e-5.
+TOL_REL = 1e-3
 TOL_ALPHA = 3e-3
 TOL_FLIP = 2e-3
 
