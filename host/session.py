@@ -351,10 +351,12 @@ class SliceRecord:
 
     @property
     def step_ms(self) -> float | None:
-        """Relay step after the slice: command to acknowledgement (host pacing)."""
-        if self.t_stepped is None or self.t_appended is None:
+        """Relay step after the slice (host pacing): from the slice being durable in the
+        recording, then handed to the render thread, to the relay's acknowledgement.
+        (Appending to the volume happens on the render thread, concurrently.)"""
+        if self.t_stepped is None or self.t_recorded is None:
             return None
-        return 1e3 * (self.t_stepped - self.t_appended)
+        return 1e3 * (self.t_stepped - self.t_recorded)
 
     @property
     def latency_ms(self) -> float | None:

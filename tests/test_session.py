@@ -101,6 +101,8 @@ def test_session_records_the_source_bit_exact(tmp_path, renderer, pacing):
         for k in ("capture_ms", "transfer_ms", "record_ms", "render_ms", "render_wall_ms"):
             assert r[k] is not None and r[k] >= 0
         assert (r["step_ms"] is not None) == (pacing == "host")
+        if r["step_ms"] is not None:
+            assert r["step_ms"] >= 0          # the step follows the slice's recording
     # every update's slices, in order, are every slice once
     absorbed = [k for u in rep["renders"]["log"] for k in u["slices"]]
     assert absorbed == list(range(12))
