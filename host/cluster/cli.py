@@ -119,7 +119,7 @@ def run_mpi(args) -> int:
     from ..runtime import NoDeviceError
     from ..view import ViewError
     from ..volume import VolumeError
-    from .compositing import abort_on_error
+    from .compositing import abort_job, abort_on_error
 
     user_errors = (CliError, StackError, VolumeError, ViewError, RenderError, NoDeviceError,
                    MemoryError)
@@ -136,7 +136,7 @@ def run_mpi(args) -> int:
                 return 2
             print(f"lscem: error on rank {rank}: {e}; calling MPI_Abort", file=sys.stderr,
                   flush=True)
-            comm.Abort(2)
+            abort_job(comm, 2)
     return 1  # not reached
 
 

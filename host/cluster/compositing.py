@@ -703,7 +703,7 @@ def composite(
         if not abort:
             raise
         print(f"lscem.cluster.ClusterError: {exc}; calling MPI_Abort", file=sys.stderr, flush=True)
-        comm.Abort(1)
+        abort_job(comm, 1)
         raise  # not reached
     stats.seconds = time.perf_counter() - t0
     return (result, stats) if return_stats else result
@@ -783,6 +783,23 @@ def _run(comm, src, work, op, order, root, timeout, plan, stats):
     return None
 
 
+#: Seconds a rank waits after printing its error before MPI_Abort: the launcher forwards
+#: stderr asynchronously, and an immediate abort can tear the job down before the message
+#: reaches the user (seen with MPICH's hydra on a loaded machine).
+ABORT_GRACE_S = 0.5
+
+
+def abort_job(comm, code: int = 1) -> None:
+    """``comm.Abort(code)``, after giving the launcher time to forward what was printed."""
+    try:
+        sys.stderr.flush()
+        sys.stdout.flush()
+    except Exception:  # noqa: BLE001 - aborting anyway
+        pass
+    time.sleep(ABORT_GRACE_S)
+    comm.Abort(code)
+
+
 @contextlib.contextmanager
 def abort_on_error(comm, errorcode: int = 1) -> Iterator[None]:
     """Call ``comm.Abort`` when the block raises, so that no peer waits forever.
@@ -804,8 +821,8 @@ def abort_on_error(comm, errorcode: int = 1) -> Iterator[None]:
         if exc.code in (0, None):
             raise
         print(f"rank {comm.Get_rank()}: exit {exc.code!r}; calling MPI_Abort", file=sys.stderr, flush=True)
-        comm.Abort(exc.code if isinstance(exc.code, int) else errorcode)
+        abort_job(comm, exc.code if isinstance(exc.code, int) else errorcode)
     except BaseException:
         traceback.print_exc()
         sys.stderr.flush()
-        comm.Abort(errorcode)
+        abort_job(comm, errorcode)

@@ -57,7 +57,7 @@ from ..accumulate import Accumulator, AccumUpdate
 from ..render import ERT_DEFAULT, RenderError, finish
 from ..view import View, ray_geometry
 from ..volume import Volume
-from .compositing import ClusterError, composite, empty_image
+from .compositing import ClusterError, abort_job, composite, empty_image
 from .decompose import slab_bounds, visibility_order
 from .render import OPERATOR_FOR_MODE, _Messenger
 
@@ -321,14 +321,14 @@ class OnlineRoot:
                   f"({self.failed}); the recording and outputs on rank 0 are complete",
                   file=sys.stderr, flush=True)
             time.sleep(0.2)  # let the healthy ranks read 'end'
-            self.comm.Abort(status or 1)
+            abort_job(self.comm, status or 1)
             os._exit(status or 1)
         try:
             self._send_all({r: {"cmd": "end", "status": int(status)}
                             for r in range(1, self.size)}, "the end of the session")
         except ClusterError as exc:
             print(f"lscem: error: {exc}; calling MPI_Abort", file=sys.stderr, flush=True)
-            self.comm.Abort(status or 1)
+            abort_job(self.comm, status or 1)
             os._exit(status or 1)
         return status
 
@@ -545,7 +545,7 @@ def serve(mr, *, idle_timeout: float | None = DEFAULT_IDLE_TIMEOUT) -> int:
             except ClusterError as exc:
                 print(f"lscem.cluster.ClusterError: {exc} (rank 0 hung?); calling MPI_Abort",
                       file=sys.stderr, flush=True)
-                comm.Abort(1)
+                abort_job(comm, 1)
                 os._exit(1)
             items = got["items"] if got["cmd"] == "batch" else [got]
             for cmd in items:
@@ -554,7 +554,7 @@ def serve(mr, *, idle_timeout: float | None = DEFAULT_IDLE_TIMEOUT) -> int:
                     status = int(cmd.get("status", 0))
                     if cmd.get("abort") or local_failure:
                         # a peer is hung: MPI_Finalize would wait for it forever
-                        comm.Abort(status or 1)
+                        abort_job(comm, status or 1)
                         os._exit(status or 1)
                     return status
                 if failed is not None:

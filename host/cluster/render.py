@@ -64,7 +64,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .compositing import DEFAULT_TIMEOUT, ClusterError, CompositeStats, composite
+from .compositing import DEFAULT_TIMEOUT, ClusterError, CompositeStats, abort_job, composite
 from .decompose import slab_bounds, visibility_order
 
 __all__ = [
@@ -193,7 +193,7 @@ class _Messenger:
         if not self.abort:
             raise ClusterError(msg)
         print(f"lscem.cluster.ClusterError: {msg}; calling MPI_Abort", file=sys.stderr, flush=True)
-        self.comm.Abort(1)
+        abort_job(self.comm, 1)
         os._exit(1)  # Abort may return before the process manager ends this process
 
     def _deadline(self, factor: float = 1.0):
