@@ -150,8 +150,25 @@ def cmd_devices(args) -> int:
     return 0
 
 
-def cmd_render(args) -> int:
+def write_render_outputs(args, image, depth) -> tuple[Path, dict]:
+    """Write the rendered PNG (``-o``, default lscem-out/render-MODE.png) and, for
+    nearest-point, the depth map beside it (0 = shallowest hit, white = deepest);
+    returns the image path and the extra JSON fields."""
     from .io import write_png
+
+    out = Path(args.output) if args.output else DEFAULT_OUT / f"render-{args.mode}.png"
+    write_png(out, image)
+    extra = {}
+    if depth is not None:
+        dpath = out.with_name(out.stem + "-depth.png")
+        hit = np.isfinite(depth)
+        hi = float(depth[hit].max()) if hit.any() else 0.0
+        write_png(dpath, np.where(hit, depth, 0.0), window=(0.0, hi if hi > 0 else 1.0))
+        extra["depth_png"] = str(dpath)
+    return out, extra
+
+
+def cmd_render(args) -> int:
     from .render import Renderer
 
     if args.repeat < 1:
@@ -166,14 +183,7 @@ def cmd_render(args) -> int:
         frames.append(r.render(vol, view, args.mode, threshold=args.threshold))
     wall = time.perf_counter() - t0
     f = frames[-1]
-    out = Path(args.output) if args.output else DEFAULT_OUT / f"render-{args.mode}.png"
-    write_png(out, f.image)
-    extra = {}
-    if f.depth is not None:
-        dpath = out.with_name(out.stem + "-depth.png")
-        d = np.where(np.isfinite(f.depth), f.depth, 0.0)
-        write_png(dpath, d, window=(0.0, float(np.nanmax(f.depth)) if np.isfinite(f.depth).any() else 1.0))
-        extra["depth_png"] = str(dpath)
+    out, extra = write_render_outputs(args, f.image, f.depth)
     ms = [x.kernel_ms for x in frames]
     if args.json:
         rec = {

@@ -15,7 +15,6 @@ how many rays decide differently in float64 (``ambiguous``), a sanity figure.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 from scipy import ndimage

@@ -85,3 +85,14 @@ def test_devices_lists_the_default(capsys):
     assert main(["devices"]) == 0
     out = capsys.readouterr().out
     assert "*" in out and "0:0" in out
+
+
+def test_nearest_with_every_hit_at_depth_zero(tmp_path, capsys):
+    """Every ray hits on the first slice: the depth map is all 0 and must still write."""
+    np.save(tmp_path / "s.npy", np.full((4, 8, 8), 100, np.uint8))
+    code = main(["render", str(tmp_path / "s.npy"), "--spacing", "1,1,1", "--mode", "nearest",
+                 "--threshold", "50", "--size", "8x8", "-o", str(tmp_path / "n.png")])
+    assert code == 0, capsys.readouterr().err
+    from skimage.io import imread
+
+    assert not imread(tmp_path / "n-depth.png").any()

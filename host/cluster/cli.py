@@ -142,7 +142,6 @@ def run_mpi(args) -> int:
 
 def _run(comm, args, state) -> int:
     from ..cli import CliError, view_from_args
-    from ..io import write_png
     from .render import MPIRenderer
 
     rank, size = comm.Get_rank(), comm.Get_size()
@@ -164,16 +163,9 @@ def _run(comm, args, state) -> int:
     if rank != 0:
         return 0
     f = frames[-1]
-    from ..cli import DEFAULT_OUT
+    from ..cli import write_render_outputs
 
-    out = Path(args.output) if args.output else DEFAULT_OUT / f"render-{args.mode}.png"
-    write_png(out, f.image)
-    extra = {}
-    if f.depth is not None:
-        dpath = out.with_name(out.stem + "-depth.png")
-        d = np.where(np.isfinite(f.depth), f.depth, 0.0)
-        write_png(dpath, d, window=(0.0, float(np.nanmax(f.depth)) if np.isfinite(f.depth).any() else 1.0))
-        extra["depth_png"] = str(dpath)
+    out, extra = write_render_outputs(args, f.image, f.depth)
     # critical path of a frame: the slowest rank's device time
     ms = [max(r["kernel_ms"] for r in fr.ranks) for fr in frames]
     frame_ms = [fr.frame_ms for fr in frames]

@@ -230,8 +230,6 @@ class _Messenger:
 
     def barrier(self, phase: str) -> None:
         """A barrier that gives up after the timeout."""
-        from mpi4py import MPI  # noqa: F401
-
         req = self.comm.Ibarrier()
         start, deadline, nap = time.monotonic(), self._deadline(), self.SLEEP_MIN_S
         while not req.Test():

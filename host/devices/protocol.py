@@ -465,3 +465,7 @@ class FrameHeader:
             raise ValueError(f"frame header CRC {hcrc:#010x} != computed {actual:#010x}")
         return cls(seq, flags, width, height, bits, sbytes, depth, plen, pcrc, ts)
 
+
+
+#: Bytes of a frame header (the first bulk transfer of a frame).
+HEADER_SIZE = FrameHeader.SIZE
