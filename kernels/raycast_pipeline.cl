@@ -2,8 +2,8 @@
  * raycast_pipeline.cl -- full ray casting as a pipeline of single work-item stages.
  *
  * The FPGA design.  Four stages, one kernel each, connected by channels; every stage is
- * replicated NUM_CU times (compute units) and replica c takes the c-th contiguous share
- * of the ray packets [ray_begin, ray_begin + ray_count).  A packet is LANES adjacent
+ * replicated NUM_CU times (compute units) and replica c takes every NUM_CU-th ray packet
+ * of [ray_begin, ray_begin + ray_count), starting with packet c.  A packet is LANES adjacent
  * pixels of a row (lanes.h), marched in lockstep over the union of their sample ranges:
  * the samples channel is LANES wide, i.e. LANES parallel sample pipelines per compute
  * unit on an FPGA, one SIMD vector on a CPU.
@@ -81,14 +81,12 @@ __kernel void channel_sizes(__global uint* restrict out)
     out[2] = sizeof(pixels_t);
 }
 
-/* The share of [begin, begin + count) that compute unit cu takes. */
-inline int2 cu_share(uint cu, int begin, int count)
-{
-    int chunk = (count + NUM_CU - 1) / NUM_CU;
-    int first = begin + (int)cu * chunk;
-    int last = min(first + chunk, begin + count);
-    return (int2)(first, max(last, first));
-}
+/* Compute unit cu takes every NUM_CU-th packet of [begin, begin + count), starting at
+ * begin + cu: neighbouring packets (rays of similar length) are spread over the
+ * replicas, so they finish together whatever the view (contiguous slabs of an oblique
+ * view's image hold very different sample counts). */
+#define FOR_CU_SHARE(r, cu, begin, count) \
+    for (int r = (begin) + (int)(cu); r < (begin) + (count); r += NUM_CU)
 
 TASK_KERNEL
 __kernel void ray_setup(const int4 vd, const float4 p00, const float4 du, const float4 dv,
@@ -100,9 +98,8 @@ __kernel void ray_setup(const int4 vd, const float4 p00, const float4 du, const 
     const uint cu = CU_ID();
     CHAN_OPEN_WRITE(packet_t, rays)
     const int per_row = (img.x + LANES - 1) / LANES;
-    int2 share = cu_share(cu, ray_begin, ray_count);
     PIPELINE_LOOP
-    for (int r = share.x; r < share.y; r++) {            /* SETUP_RAYS */
+    FOR_CU_SHARE(r, cu, ray_begin, ray_count) {          /* SETUP_RAYS */
         int py = r / per_row, px0 = (r % per_row) * LANES;
         pos3L p = ray_origin(p00, du, dv, px0, py);
         packet_t pk;
@@ -137,8 +134,7 @@ __kernel void sample_fetch(VOLUME_ARG, const int4 vd, const int2 nb, const float
     CHAN_OPEN_WRITE(packet_t, meta)
     CHAN_OPEN_WRITE(floatL, samples)
     COUNTED(ulong fetched = 0;)
-    int2 share = cu_share(cu, ray_begin, ray_count);
-    for (int r = share.x; r < share.y; r++) {
+    FOR_CU_SHARE(r, cu, ray_begin, ray_count) {
         packet_t pk;
         CHAN_READ(rays, pk);
         CHAN_WRITE(meta, pk);
@@ -184,8 +180,7 @@ __kernel void composite(const float4 zr, const float4 cp, __constant const float
     CHAN_OPEN_READ(floatL, samples)
     CHAN_OPEN_WRITE(pixels_t, pixels)
     COUNTED(ulong tf_words = 0, fb_words = 0;)
-    int2 share = cu_share(cu, ray_begin, ray_count);
-    for (int r = share.x; r < share.y; r++) {
+    FOR_CU_SHARE(r, cu, ray_begin, ray_count) {
         packet_t pk;
         CHAN_READ(meta, pk);
         comp_t s;
@@ -234,9 +229,8 @@ __kernel void write_out(__global float4* restrict out, const int ray_begin, cons
 {
     const uint cu = CU_ID();
     CHAN_OPEN_READ(pixels_t, pixels)
-    int2 share = cu_share(cu, ray_begin, ray_count);
     PIPELINE_LOOP
-    for (int r = share.x; r < share.y; r++) {              /* WRITE */
+    FOR_CU_SHARE(r, cu, ray_begin, ray_count) {            /* WRITE */
         pixels_t px;
         CHAN_READ(pixels, px);
         partial_store(out + px.pixel, px.value, px.nvalid);
