@@ -378,6 +378,12 @@ def _read_tiff(path: Path, meta: dict) -> tuple[np.ndarray, str, tuple, str | No
     size = path.stat().st_size
     try:
         with _catch_tifffile_log() as log, tifffile.TiffFile(path) as tif:
+            first = tif.pages.first.description or ""
+            if first.startswith('{"lscem_recording"'):
+                # an acquisition recording: its own reader (one page per slice, recovers a
+                # file cut short by a crash); tifffile's series detection would take the
+                # JSON descriptions for its "shaped" format
+                return _read_recording(path, meta)
             if not tif.series:
                 raise StackError(f"{path}: TIFF file holds no image")
             series = tif.series[0]  # the image; LSM thumbnails are later series
@@ -409,6 +415,16 @@ def _read_tiff(path: Path, meta: dict) -> tuple[np.ndarray, str, tuple, str | No
     except (tifffile.TiffFileError, ValueError, struct.error, OSError, EOFError, IndexError, KeyError) as exc:
         raise StackError(f"{path}: corrupt or unsupported TIFF file: {exc}") from None
     return data, axes, spacing, source
+
+
+def _read_recording(path: Path, meta: dict):
+    from .recording import read_recording
+
+    stack, spacing, depths, timestamps = read_recording(path)
+    meta["format"] = "lscem-recording"
+    meta["depths_um"] = list(depths)
+    meta["timestamps"] = list(timestamps)
+    return stack, "ZYX", tuple(spacing), "lscem-recording"
 
 
 def _read_npy(path: Path, meta: dict) -> tuple[np.ndarray, str]:

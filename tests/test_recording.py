@@ -323,3 +323,22 @@ def test_read_recording_errors(tmp_path):
     Recording(tmp_path / "none.tif", shape_yx=(4, 4), dtype=np.uint8, spacing=SPACING).close()
     with pytest.raises(RecordingError, match="no complete slice"):
         read_recording(tmp_path / "none.tif")
+
+
+def test_read_stack_reads_a_recording_whose_metadata_mentions_shape(tmp_path):
+    """A session's metadata holds keys named "shape"; tifffile would then take the JSON
+    page descriptions for its own "shaped" format and fail: read_stack must use the
+    recording's reader (regression: `lscem render lscem-out/recording.tif` failed)."""
+    from lscem.io import read_stack
+
+    rng = np.random.default_rng(3)
+    stack = rng.integers(0, 4096, (3, 6, 7)).astype(np.uint16)
+    path = tmp_path / "rec.tif"
+    with Recording(path, shape_yx=(6, 7), dtype=np.uint16, spacing=(2.0, 0.5, 0.5),
+                   metadata={"config": {"phantom_shape": [3, 6, 7], "shape": [6, 7]}}) as rec:
+        for k, s in enumerate(stack):
+            rec.append(s, depth_um=2.0 * k, timestamp=float(k))
+    st = read_stack(path)
+    np.testing.assert_array_equal(st.data, stack)
+    assert st.spacing == (2.0, 0.5, 0.5)
+    assert st.metadata["depths_um"] == [0.0, 2.0, 4.0]
