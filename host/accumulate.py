@@ -128,21 +128,34 @@ class Accumulator:
             self._kw["tf"] = self._job.transfer
 
     # ------------------------------------------------------------------ updates
+    def _span(self, first: int, nz: int) -> tuple[float, float, int]:
+        """(z_lo, z_hi, lo_open) in global z of the slices ``first .. nz-1`` of the volume:
+        the whole volume so far for first = 0 (its lower bound open when it is a slab of
+        a larger volume, z_offset > 0, as MPI slabs are), else the slab (first-1, nz-1]."""
+        z0 = self.volume.z_offset
+        if first == 0:
+            return float(z0), float(z0 + nz - 1), int(z0 > 0)
+        return float(z0 + first - 1), float(z0 + nz - 1), 1
+
+    def _renderable(self, nz: int) -> bool:
+        """A slab that starts above slice 0 renders nothing until it holds a cell."""
+        return nz >= (2 if self.volume.z_offset > 0 else 1)
+
     def update(self) -> AccumUpdate:
         """Composite every slice appended since the last update (one launch)."""
         with self._lock:
             nz = self.volume.nz
-            if nz == self.nz_done or nz == 0:
+            if nz == self.nz_done or not self._renderable(nz):
                 return self._result([], 0.0, False)
             self._prepare()
             first, self.nz_done = self.nz_done, nz
-            slices = list(range(first, nz))
-            job = self._job
+            z0 = self.volume.z_offset
+            slices = [z0 + k for k in range(first, nz)]
             if not self.exact or first == 0:
-                ms = self._launch(0.0, float(nz - 1), 0, acc=0)
+                ms = self._launch(*self._span(0, nz), acc=0)
                 return self._result(slices, ms, not self.exact)
-            behind = job.geometry.dstep[2] > 0
-            ms = self._launch(float(first - 1), float(nz - 1), 1, acc=1 if behind else 2)
+            behind = self._job.geometry.dstep[2] > 0
+            ms = self._launch(*self._span(first, nz), acc=1 if behind else 2)
             return self._result(slices, ms, False)
 
     def set_view(self, view: View) -> AccumUpdate:
@@ -154,12 +167,14 @@ class Accumulator:
             self.view = view
             self._job = None
             nz = self.volume.nz
-            self.nz_done = nz
-            if nz == 0:
+            if not self._renderable(nz):
+                self.nz_done = 0
                 return self._result([], 0.0, True)
+            self.nz_done = nz
             self._prepare()
-            ms = self._launch(0.0, float(nz - 1), 0, acc=0)
-            return self._result(list(range(nz)), ms, True)
+            ms = self._launch(*self._span(0, nz), acc=0)
+            z0 = self.volume.z_offset
+            return self._result([z0 + k for k in range(nz)], ms, True)
 
     def _launch(self, z_lo, z_hi, lo_open, acc) -> float:
         nxt = 1 - self._cur

@@ -82,54 +82,12 @@ def online_bounds(nz_total: int, size: int) -> list[tuple[int, int]]:
 # --------------------------------------------------------------------------- one slab
 
 
-class SlabAccumulator(Accumulator):
-    """:class:`lscem.Accumulator` on one rank's slab: a growing :class:`Volume` with
-    ``z_offset = z0 > 0`` takes the samples with global z in ``(z0, z0 + nz - 1]``
-    (the lower bound open, as a slab of :class:`lscem.cluster.MPIRenderer`); with
-    ``z_offset == 0`` it is exactly :class:`Accumulator`. Until the slab holds a cell
-    (two slices, for ``z0 > 0``) an update renders nothing and :attr:`nz_done` stays 0."""
-
-    def _span(self, first: int, nz: int):
-        z0 = self.volume.z_offset
-        if first == 0:
-            return float(z0), float(z0 + nz - 1), int(z0 > 0)
-        return float(z0 + first - 1), float(z0 + nz - 1), 1
-
-    def _renderable(self, nz: int) -> bool:
-        return nz >= (2 if self.volume.z_offset > 0 else 1)
-
-    def update(self) -> AccumUpdate:
-        with self._lock:
-            nz = self.volume.nz
-            if nz == self.nz_done or not self._renderable(nz):
-                return self._result([], 0.0, False)
-            self._prepare()
-            first, self.nz_done = self.nz_done, nz
-            z0 = self.volume.z_offset
-            slices = [z0 + k for k in range(first, nz)]
-            if not self.exact or first == 0:
-                ms = self._launch(*self._span(0, nz), acc=0)
-                return self._result(slices, ms, not self.exact)
-            behind = self._job.geometry.dstep[2] > 0
-            ms = self._launch(*self._span(first, nz), acc=1 if behind else 2)
-            return self._result(slices, ms, False)
-
-    def set_view(self, view: View) -> AccumUpdate:
-        with self._lock:
-            if view.size != self.view.size:
-                self._wait_readbacks()
-                self._alloc(view)
-            self.view = view
-            self._job = None
-            nz = self.volume.nz
-            if not self._renderable(nz):
-                self.nz_done = 0
-                return self._result([], 0.0, True)
-            self.nz_done = nz
-            self._prepare()
-            ms = self._launch(*self._span(0, nz), acc=0)
-            z0 = self.volume.z_offset
-            return self._result([z0 + k for k in range(nz)], ms, True)
+#: An :class:`lscem.Accumulator` on one rank's slab: a growing :class:`Volume` with
+#: ``z_offset = z0 > 0`` takes the samples with global z in ``(z0, z0 + nz - 1]`` (the
+#: lower bound open, as a slab of :class:`lscem.cluster.MPIRenderer`) and renders nothing
+#: until it holds a cell.  The Accumulator handles slabs itself; the name stays for
+#: readers of this module.
+SlabAccumulator = Accumulator
 
 
 class _Slab:
