@@ -13,6 +13,12 @@ See README.md for conventions (axes, angles, step) and the command line.
 
 __version__ = "0.1.0"
 
+# Before anything asks pyopencl for a platform: Intel's runtimes from lscem[intel] join
+# the ICD loader's list (lscem.icd).
+from . import icd as _icd  # noqa: E402
+
+_icd.register()
+
 from .params import PARAMS, PRESETS, MODES  # noqa: E402
 from .view import View, ray_geometry, rotation_matrix  # noqa: E402
 from .volume import Volume, VolumeError  # noqa: E402

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import sys
 import time
@@ -86,14 +87,25 @@ def add_render_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mode", choices=_params.MODES, default="mip", help="compositing mode (default mip)")
     g.add_argument("--threshold", type=float, default=None,
                    help="nearest-point threshold in data units (default: Otsu's threshold)")
-    g.add_argument("--variant", choices=("ndrange", "pipeline"), default="ndrange",
-                   help="kernel variant (default ndrange)")
-    g.add_argument("--layout", choices=("auto",) + _params.LAYOUTS, default="auto",
+    g.add_argument("--variant", choices=("ndrange", "pipeline"), default=None,
+                   help="kernel variant (default ndrange, or the --binary's); the pipeline runs "
+                        "with emulated channels on PoCL and as concurrent tasks with real "
+                        "channels on Intel's FPGA emulator")
+    g.add_argument("--layout", choices=("auto",) + _params.LAYOUTS, default=None,
                    help="volume layout (default auto: linear on CPUs, cubic-bricked elsewhere)")
     g.add_argument("--skip", action="store_true", help="empty-space skipping (same image, less work on sparse data)")
-    g.add_argument("--preset", choices=sorted(_params.PRESETS), default="pocl", help="build-parameter preset")
+    g.add_argument("--preset", choices=sorted(_params.PRESETS), default=None,
+                   help="build-parameter preset (default: pocl, or intel-fpga-emu on Intel's FPGA "
+                        "emulator)")
+    g.add_argument("--binary", default=None, metavar="FILE",
+                   help="load a prebuilt program (.aocx, .xclbin, or one `lscem build` saved) "
+                        "instead of compiling; its sidecar FILE.json fixes the build parameters")
+    g.add_argument("--watchdog", type=float, default=None, metavar="S",
+                   help="device pipeline (FPGA targets): seconds a frame may take before it "
+                        "counts as stalled (default: 60 s plus a margin per sample)")
     g.add_argument("--device", default=None,
-                   help="OpenCL device: 'P:D' indices or a name substring (default: PYOPENCL_CTX, else PoCL CPU)")
+                   help="OpenCL device: 'P:D' indices or a name substring, e.g. 'FPGA Emulation' "
+                        "(default: PYOPENCL_CTX, else PoCL CPU)")
 
 
 def add_input_args(p: argparse.ArgumentParser) -> None:
@@ -168,6 +180,15 @@ def write_render_outputs(args, image, depth) -> tuple[Path, dict]:
     return out, extra
 
 
+def renderer_from_args(args, **kw):
+    """The Renderer that --device, --variant, --layout, --preset, --skip, --binary ask for."""
+    from .render import Renderer
+
+    return Renderer(args.device, variant=args.variant, layout=args.layout, preset=args.preset,
+                    skip=getattr(args, "skip", False), binary=getattr(args, "binary", None),
+                    watchdog_s=getattr(args, "watchdog", None), **kw)
+
+
 def cmd_render(args) -> int:
     from .render import Renderer
 
@@ -175,8 +196,7 @@ def cmd_render(args) -> int:
         raise CliError("--repeat must be at least 1")
     vol, desc = load_input(args)
     view = view_from_args(args)
-    r = Renderer(args.device, variant=args.variant, layout=args.layout, preset=args.preset,
-                 skip=getattr(args, "skip", False))
+    r = renderer_from_args(args)
     frames = []
     t0 = time.perf_counter()
     for _ in range(args.repeat):
@@ -188,7 +208,7 @@ def cmd_render(args) -> int:
     if args.json:
         rec = {
             "device": r.device_info.device, "platform": r.device_info.platform_version,
-            "mode": args.mode, "variant": args.variant, "layout": r.layout,
+            "mode": args.mode, **r.describe(),
             "image": list(view.size), "samples": f.samples,
             "kernel_ms": {"median": statistics.median(ms), "min": min(ms), "max": max(ms),
                           "all": ms},
@@ -201,9 +221,56 @@ def cmd_render(args) -> int:
         print(json.dumps(rec))
     else:
         print(f"{desc['input']} {tuple(desc['shape'])} {desc['dtype']} -> {out} "
-              f"({args.mode}, {view.size[0]}x{view.size[1]}, {args.variant}/{r.layout}) on "
+              f"({args.mode}, {view.size[0]}x{view.size[1]}, {r.strategy.name}/{r.layout}) on "
               f"{r.device_info.device} [{r.device_info.platform_version}]: "
               f"{statistics.median(ms):.1f} ms/frame, {f.samples / (statistics.median(ms) * 1e3):.0f} Msamples/s")
+    return 0
+
+
+def cmd_build(args) -> int:
+    """``lscem build``: a program binary and its sidecar, or the sidecar alone."""
+    from . import binary as _binary
+
+    variant = args.variant or "pipeline"
+    overrides = {}
+    for item in args.param:
+        name, _, val = item.partition("=")
+        if not _:
+            raise CliError(f"--param takes NAME=VALUE, got {item!r}")
+        p = _params.PARAMS.get(name)
+        if p is None:
+            raise CliError(f"unknown build parameter {name!r}; known: {', '.join(_params.PARAMS)}")
+        if p.choices is None:
+            try:
+                val = int(val)
+            except ValueError:
+                raise CliError(f"--param {name} takes an integer, got {val!r}") from None
+        overrides[name] = val
+    if args.sidecar_only:
+        target = {"intel": "INTEL_FPGA", "xilinx": "XILINX_FPGA", "none": None}[args.target]
+        preset = args.preset or {"INTEL_FPGA": "stratix10", "XILINX_FPGA": "alveo-u280"}.get(
+            target, "pocl")
+        try:
+            values = _params.resolve(preset, MODE=args.mode, VOXEL_TYPE=args.dtype,
+                                     LAYOUT=args.layout or "cubic", **overrides)
+        except _params.ParamError as e:
+            raise CliError(str(e)) from None
+        sp = _binary.write_sidecar(args.output, variant=variant, values=values, target=target)
+        opts = " ".join(_params.build_options(values) + ([f"-D{target}"] if target else []))
+        tool = {"INTEL_FPGA": f"aoc {opts} -I <lscem kernels>/include "
+                              f"<lscem kernels>/{_binary.KERNEL_FILES[variant]} -o {args.output}",
+                "XILINX_FPGA": f"v++ -c {opts} -I <lscem kernels>/include "
+                               f"<lscem kernels>/{_binary.KERNEL_FILES[variant]} (then v++ -l "
+                               f"... -o {args.output})"}.get(target, opts)
+        print(f"wrote {sp}; build the binary with:\n  {tool}")
+        return 0
+    from .render import Renderer
+
+    r = Renderer(args.device, variant=variant, layout=args.layout, preset=args.preset, **overrides)
+    values = r.params_for(args.mode, args.dtype)
+    path, sp = _binary.save(r.rt, args.output, variant=variant, values=values)
+    print(f"wrote {path} ({path.stat().st_size} bytes, {r.strategy.kernel_file} for "
+          f"{r.rt.target or 'emulation'} on {r.device_info.device}) and {sp}")
     return 0
 
 
@@ -230,6 +297,28 @@ def build_parser() -> argparse.ArgumentParser:
     add_render_args(r)
     r.set_defaults(func=cmd_render)
 
+    b = sub.add_parser("build", help="build a kernel program and save its binary with a sidecar "
+                                     "(or write the sidecar for an offline aoc/v++ build)")
+    b.add_argument("-o", "--output", required=True, metavar="FILE",
+                   help="binary to write (FILE.json: its sidecar)")
+    b.add_argument("--mode", choices=_params.MODES, default="mip", help="compositing mode (default mip)")
+    b.add_argument("--dtype", choices=tuple(_params.VOXEL_TYPES), default="uint16",
+                   help="voxel type (default uint16)")
+    b.add_argument("--variant", choices=("ndrange", "pipeline"), default=None,
+                   help="kernel variant (default pipeline)")
+    b.add_argument("--layout", choices=("auto",) + _params.LAYOUTS, default=None,
+                   help="volume layout (default auto: linear on CPUs, cubic elsewhere)")
+    b.add_argument("--preset", choices=sorted(_params.PRESETS), default=None,
+                   help="build-parameter preset (default: the device's)")
+    b.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="override one build parameter (repeatable), e.g. NUM_CU=4")
+    b.add_argument("--device", default=None, help="OpenCL device to build on (as for render)")
+    b.add_argument("--sidecar-only", action="store_true",
+                   help="write only FILE.json and print the vendor compiler command that makes FILE")
+    b.add_argument("--target", choices=("intel", "xilinx", "none"), default="intel",
+                   help="with --sidecar-only: the vendor the binary is for (default intel)")
+    b.set_defaults(func=cmd_build)
+
     _optional_commands(sub)
     return p
 
@@ -253,9 +342,12 @@ def _optional_commands(sub) -> None:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from .binary import BinaryError
     from .io import StackError
+    from .launch import PipelineStall
+    from .params import ParamError
     from .render import RenderError
-    from .runtime import NoDeviceError
+    from .runtime import NoDeviceError, RuntimeBroken
     from .view import ViewError
     from .volume import VolumeError
 
@@ -265,9 +357,16 @@ def main(argv=None) -> int:
 
             return run_mpi(args)
         return args.func(args)
-    except (CliError, StackError, VolumeError, ViewError, RenderError, NoDeviceError, MemoryError) as e:
+    except (CliError, StackError, VolumeError, ViewError, RenderError, NoDeviceError, MemoryError,
+            BinaryError, ParamError) as e:
         print(f"lscem: error: {e}", file=sys.stderr)
         return 2
+    except (PipelineStall, RuntimeBroken) as e:
+        # the stalled tasks hold the device and cannot be cancelled: a normal exit would
+        # wait for them forever, so leave at once
+        print(f"lscem: error: {e}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(3)
 
 
 if __name__ == "__main__":

@@ -119,9 +119,10 @@ PARAMS: dict[str, Param] = {
         ),
         Param(
             "NUM_CU", 2,
-            "Compute units of each single work-item pipeline stage (replicas; each "
-            "takes a slab of the rays). On PoCL: the number of work-items launched.",
-            lambda v: isinstance(v, int) and 1 <= v <= 64, "1..64",
+            "Compute units (replicas) of each single work-item pipeline stage; replica c "
+            "takes every NUM_CU-th ray packet. FPGA builds emit NUM_CU kernels per stage "
+            "(`ray_setup_0`, ...); emulation launches NUM_CU work-items.",
+            lambda v: isinstance(v, int) and 1 <= v <= 16, "1..16",
         ),
         Param(
             "CHANNEL_DEPTH", 64,
@@ -172,6 +173,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "pocl-small-brick": {"BRICK": 4, "NUM_CU": 2, "PAIR_READS": 1},
     "pocl-large-brick": {"BRICK": 16, "NUM_CU": 2, "PAIR_READS": 1},
     "pocl-unbricked": {"BRICK": 1, "NUM_CU": 2, "PAIR_READS": 0},
+    # Intel's FPGA emulator (lscem[intel]): the INTEL_FPGA design, every stage replica a
+    # thread; NUM_CU measured (docs/fpga.md)
+    "intel-fpga-emu": {"BRICK": 8, "NUM_CU": 2, "CHANNEL_DEPTH": 512},
     "stratix10": {"BRICK": 16, "NUM_CU": 4, "CHANNEL_DEPTH": 512},
     # Vitis replicates compute units at link time (v++ --connectivity.nk), so the
     # kernel source is built with one

@@ -21,23 +21,23 @@ from typing import Any
 import numpy as np
 import pyopencl as cl
 
+from . import binary as _binary
+from . import frame as _frame
+from . import launch as _launch
 from . import params as _params
 from .layout import CubicBricked, cubic_from_stack
-from .runtime import EmulatedChannel, Runtime
+from .runtime import Runtime
 from .transfer import TransferFunction
 from .view import RayGeometry, View, ray_geometry
 from .volume import Volume
 
-__all__ = ["Renderer", "Frame", "RenderError", "VARIANTS", "ERT_DEFAULT", "finish"]
+__all__ = ["Renderer", "Frame", "RenderError", "VARIANTS", "ERT_DEFAULT", "finish",
+           "default_preset"]
 
 VARIANTS = ("ndrange", "pipeline")
 
 #: Early ray termination opacity: what is left after it (< 1/512) is below one 8-bit step.
 ERT_DEFAULT = 1.0 - 1.0 / 512
-
-#: Elements of the emulated sample channel per compute unit and tile (bounds its memory).
-SAMPLE_BUDGET = 1 << 21
-
 
 
 class RenderError(ValueError):
@@ -60,6 +60,7 @@ class Frame:
     layout: str
     params: dict
     access: dict | None = None   #: COUNT_ACCESS=1 builds: words read per buffer
+    strategy: str = ""           #: launch strategy (lscem.launch)
 
     @property
     def msamples_per_s(self) -> float:
@@ -191,6 +192,13 @@ class _Job:
     tf_table: np.ndarray
 
 
+def default_preset(rt: Runtime) -> str:
+    """The preset a device gets when none is asked for: ``intel-fpga-emu`` where the
+    kernels build for INTEL_FPGA (Intel's FPGA emulator; a board loads a binary whose
+    sidecar fixes every parameter), else ``pocl``."""
+    return "intel-fpga-emu" if rt.target == "INTEL_FPGA" else "pocl"
+
+
 class Renderer:
     """Ray casting of :class:`Volume` objects on one OpenCL device.
 
@@ -199,25 +207,45 @@ class Renderer:
     device : str, optional
         Device choice (see :mod:`lscem.runtime`); default the PoCL CPU device.
     variant : {"ndrange", "pipeline"}
-        NDRange (one work-item per pixel) or the single work-item pipeline with
-        replicated compute units and emulated channels.
+        NDRange (one work-item per ray packet) or the single work-item pipeline with
+        replicated compute units.  How the pipeline runs depends on the device
+        (:mod:`lscem.launch`): with emulated channels on PoCL and other plain devices,
+        as concurrent tasks joined by real channels where the kernels build for
+        INTEL_FPGA (Intel's FPGA emulator, a board).
     layout : {"auto", "cubic", "linear"}
         Volume layout on the device.  ``auto``: linear on CPU devices (measured about
         2x faster on PoCL: the cubic buffer is 8x larger and defeats the caches), cubic
         elsewhere (one wide read per sample: what cache-less FPGA memory wants).
-    preset : str
-        Build-parameter preset (:data:`lscem.params.PRESETS`).
+    preset : str, optional
+        Build-parameter preset (:data:`lscem.params.PRESETS`); default
+        :func:`default_preset` for the device.
     runtime : Runtime, optional
         Share a context and program cache with other renderers.
     skip : bool
         Empty-space skipping with a per-block table (build parameter ``SKIP``); the image
         is the same, the work less where blocks cannot matter (kernels/include/skip.h).
+    binary : path, optional
+        A prebuilt program (``.aocx``, ``.xclbin``, or one saved by ``lscem build``) to
+        load instead of compiling; its sidecar ``BINARY.json`` fixes variant, layout and
+        every build parameter, and a render it cannot serve is an error
+        (:mod:`lscem.binary`).
+    watchdog_s : float, optional
+        Device pipeline only: seconds a frame may take before it counts as stalled
+        (default: :data:`lscem.launch.WATCHDOG_MIN_S` plus a margin per sample).
     **build : parameter overrides, e.g. ``BRICK=16``.
     """
 
-    def __init__(self, device: str | None = None, *, variant: str = "ndrange",
-                 layout: str = "auto", preset: str = "pocl", runtime: Runtime | None = None,
-                 skip: bool = False, **build: Any):
+    def __init__(self, device: str | None = None, *, variant: str | None = None,
+                 layout: str | None = None, preset: str | None = None,
+                 runtime: Runtime | None = None, skip: bool = False, binary=None,
+                 watchdog_s: float | None = None, **build: Any):
+        if watchdog_s is not None and not (watchdog_s > 0 and math.isfinite(watchdog_s)):
+            raise RenderError(f"watchdog_s must be a positive number of seconds, got {watchdog_s!r}")
+        bin_ = _binary.load(binary) if binary is not None else None
+        if bin_ is not None:
+            variant, layout = self._binary_choices(bin_, variant, layout, preset, skip, build)
+        variant = variant or "ndrange"
+        layout = layout or "auto"
         if variant not in VARIANTS:
             raise RenderError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
         if layout not in _params.LAYOUTS + ("auto",):
@@ -228,18 +256,60 @@ class Renderer:
         self.rt = runtime or Runtime(device)
         if layout == "auto":
             layout = "linear" if self.rt.device.type & cl.device_type.CPU else "cubic"
-        self.variant, self.layout, self.preset = variant, layout, preset
-        if skip:
-            build["SKIP"] = 1
-        self.base_params = _params.resolve(preset, LAYOUT=layout, **build)
-        if not (self.rt.device.type & cl.device_type.CPU):
-            self.base_params["PAIR_READS"] = 0      # misaligned reads: CPUs only
+        self.binary = bin_
+        if bin_ is not None:
+            if bin_.target != self.rt.target:
+                raise _binary.BinaryError(
+                    f"{bin_.path} was built for {bin_.target or 'emulation'}, but the device "
+                    f"{self.rt.info.device!r} builds for {self.rt.target or 'emulation'}")
+            self.rt.use_binary(bin_)
+            preset = None
+        self.preset = preset or default_preset(self.rt)
+        self.variant, self.layout = variant, layout
+        if bin_ is not None:
+            self.base_params = {k: v for k, v in bin_.params.items()
+                                if k not in ("MODE", "VOXEL_TYPE")}
+        else:
+            if skip:
+                build["SKIP"] = 1
+            self.base_params = _params.resolve(self.preset, LAYOUT=layout, **build)
+            if not (self.rt.device.type & cl.device_type.CPU):
+                self.base_params["PAIR_READS"] = 0      # misaligned reads: CPUs only
+        try:
+            self.strategy = _launch.strategy_for(self.rt, variant, **(
+                {"watchdog_s": watchdog_s} if variant == "pipeline" and self.rt.target == "INTEL_FPGA"
+                else {}))
+        except NotImplementedError as e:
+            raise RenderError(str(e)) from None
+        self.frame_dtype = self.rt.frame_dtype()
         # per-volume caches, dropped (with their device buffers) when the volume is
         self._skip_tables: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self._volumes: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-        self._channels: dict[tuple, dict[str, EmulatedChannel]] = {}
         self._thresholds: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self.last_access: dict | None = None
+
+    @staticmethod
+    def _binary_choices(b, variant, layout, preset, skip, build):
+        """Variant and layout a binary fixes; asking for others is an error."""
+        asked = {"variant": (variant, b.variant), "layout": (layout, b.params["LAYOUT"])}
+        bad = [f"{k}={a!r} (the binary has {h!r})" for k, (a, h) in asked.items()
+               if a not in (None, "auto", h)]
+        if preset is not None:
+            bad.append(f"preset={preset!r} (a binary's sidecar fixes every parameter)")
+        if skip and b.params["SKIP"] != 1:
+            bad.append("skip=True (the binary was built with SKIP=0)")
+        bad += [f"{k}={v!r} (the binary has {b.params.get(k)!r})" for k, v in build.items()
+                if b.params.get(k) != v]
+        if bad:
+            raise _binary.BinaryError(f"{b.path} ({b.describe()}) cannot serve "
+                                      + ", ".join(bad))
+        return b.variant, b.params["LAYOUT"]
+
+    def describe(self) -> dict:
+        """How this renderer runs: strategy, build target define, preset, binary."""
+        return {**self.strategy.describe(), "variant": self.variant, "layout": self.layout,
+                "preset": None if self.binary is not None else self.preset,
+                "binary": str(self.binary.path) if self.binary is not None else None}
 
     @property
     def device_info(self):
@@ -248,7 +318,13 @@ class Renderer:
     # ------------------------------------------------------------------ helpers
     def params_for(self, mode: str, dtype) -> dict:
         dt = np.dtype(dtype).name
-        return _params.resolve(self.preset, **{**self.base_params, "MODE": mode, "VOXEL_TYPE": dt})
+        values = _params.resolve(None, **{**self.base_params, "MODE": mode, "VOXEL_TYPE": dt})
+        if self.binary is not None:
+            try:
+                self.binary.check_values(values)
+            except _binary.BinaryError as e:
+                raise RenderError(str(e)) from None
+        return values
 
     def device_volume(self, vol: Volume) -> _DeviceVolume:
         """The volume's buffer on this device, created or brought up to date."""
@@ -301,7 +377,8 @@ class Renderer:
         samples = int(sample_ranges(job.geometry, z_lo, z_hi, lo_open)[1].sum())
         return Frame(mode=mode, partial=partial, image=image, depth=depth, kernel_ms=ms,
                      samples=samples, geometry=job.geometry, view=view, variant=self.variant,
-                     layout=self.layout, params=job.values, access=self.last_access)
+                     layout=self.layout, params=job.values, access=self.last_access,
+                     strategy=self.strategy.name)
 
     def prepare(self, vol: Volume, view: View, mode: str, *, threshold=None, tf=None,
                 ert: float = ERT_DEFAULT) -> "_Job":
@@ -338,36 +415,39 @@ class Renderer:
                prev=None, acc: int = 0, wait_for=None) -> float:
         """Cast the rays of ``job`` through z in [z_lo, z_hi] (lower bound open if
         ``lo_open``) into the device buffer ``out``; ``prev``/``acc`` accumulate onto a
-        previous partial image (see raycast_ndrange.cl).  Returns kernel milliseconds."""
+        previous partial image (see kernels/include/frame.h).  Returns kernel
+        milliseconds."""
         vol = job.vol
         dv = self.device_volume(vol)
         w, h = job.view.size
-        g4 = job.geometry.as_float4()
+        g = job.geometry
         ny, nx = vol.shape[1:]
-        # the slices actually on the device: another thread may append meanwhile
-        vd = np.array([nx, ny, max(dv.nz, 2), vol.z_offset], np.int32)
-        nb = np.array([0, 0], np.int32)
+        nbx = nby = 0
         if self.layout == "cubic":
-            nb[:] = dv.host.nb[2], dv.host.nb[1]
-        img = np.array([w, h, lo_open, 0], np.int32)
-        zr = np.array([z_lo, z_hi, job.geometry.dt, 0.0], np.float32)
-        if prev is None:
-            prev = self._dummy()
-        keys, sb = self._skip_table(job) if job.values["SKIP"] else (self._dummy(), np.zeros(4, np.int32))
-        c = dict(vd=vd, nb=nb, img=img, zr=zr, cp=job.cp, tf=job.tf, out=out, prev=prev,
-                 acc=np.int32(acc), keys=keys, sb=sb, **g4)
+            nbx, nby = int(dv.host.nb[2]), int(dv.host.nb[1])
+        keys, sb = self._skip_table(job) if job.values["SKIP"] else (self._dummy(), (0, 0, 0))
+        # the slices actually on the device: another thread may append meanwhile
+        frame = _frame.pack(
+            p00=g.p00, du=g.du, dv=g.dv, dstep=g.dstep, cp=job.cp,
+            nx=nx, ny=ny, nz=max(dv.nz, 2), z0=vol.z_offset,
+            width=w, height=h, lo_open=lo_open, acc=acc,
+            z_lo=z_lo, z_hi=z_hi, dt=g.dt, nbx=nbx, nby=nby, sbx=sb[0], sby=sb[1], sbz=sb[2])
+        frame_buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                              hostbuf=frame)
         lanes = job.values["LANES"]
-        packets = -(-w // lanes)
         counting = job.values["COUNT_ACCESS"] == 1
-        if self.variant == "ndrange":
-            wx, wy = job.values["WG_X"], job.values["WG_Y"]
-            gs = (-(-packets // wx) * wx, -(-h // wy) * wy)
-            counts = self._counts(gs[0] * gs[1] if counting else 0)
-            ms = self._run_ndrange(job.values, dv, c, gs, counts, wait_for)
-        else:
-            counts = self._counts(job.values["NUM_CU"] if counting else 0)
-            steps = packet_steps(job.geometry, z_lo, z_hi, lo_open, lanes)
-            ms = self._run_pipeline(job.values, dv, c, packets * h, steps, counts, wait_for)
+        req = _launch.Launch(
+            values=job.values,
+            buffers={"vol": dv.buffer, "frame": frame_buf, "tf": job.tf, "keys": keys,
+                     "prev": prev if prev is not None else self._dummy(), "out": out},
+            width=w, height=h,
+            steps=packet_steps(g, z_lo, z_hi, lo_open, lanes)
+            if self.strategy.name == "emulated-pipeline" else 0,
+            samples=int(sample_ranges(g, z_lo, z_hi, lo_open)[1].sum())
+            if self.strategy.name == "device-pipeline" else 0,
+            wait_for=wait_for)
+        counts = self._counts(self.strategy.counter_slots(req) if counting else 0)
+        ms = self.strategy.run(req, counts)
         self.last_access = self._read_counts(counts, job.values) if counting else None
         return ms
 
@@ -390,7 +470,7 @@ class Renderer:
             buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
                             hostbuf=key)
             nbz, nby, nbx = key.shape
-            tables[kkey] = (buf, np.array([nbx, nby, nbz, 0], np.int32))
+            tables[kkey] = (buf, (nbx, nby, nbz))
         return tables[kkey]
 
     def _counts(self, n_slots: int):
@@ -398,7 +478,8 @@ class Renderer:
         if n_slots == 0:
             return self._dummy()
         buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=32 * n_slots)
-        cl.enqueue_fill_buffer(self.rt.queue, buf, np.uint64(0), 0, 32 * n_slots)
+        # waited for: the device pipeline's stages run on queues of their own
+        cl.enqueue_fill_buffer(self.rt.queue, buf, np.uint64(0), 0, 32 * n_slots).wait()
         return buf
 
     def _read_counts(self, buf, values) -> dict:
@@ -415,80 +496,6 @@ class Renderer:
         if not hasattr(self, "_dummy_buf"):
             self._dummy_buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY, size=16)
         return self._dummy_buf
-
-    def _run_ndrange(self, values, dv, c, gs, counts, wait_for=None) -> float:
-        wx, wy = values["WG_X"], values["WG_Y"]
-        knl = self.rt.kernel("raycast_ndrange.cl", values, "raycast")
-        ev = knl(self.rt.queue, gs, (wx, wy), dv.buffer, c["vd"], c["nb"], c["p00"], c["du"],
-                 c["dv"], c["dstep"], c["img"], c["zr"], c["cp"], c["tf"], c["prev"], c["acc"],
-                 c["out"], counts, c["keys"], c["sb"], wait_for=wait_for)
-        ev.wait()
-        return (ev.profile.end - ev.profile.start) * 1e-6
-
-    def _channel_sizes(self, values) -> tuple[int, int, int]:
-        """sizeof(packet_t), sizeof(floatL), sizeof(pixels_t), asked of the device."""
-        key = ("sizes", values["LANES"])
-        if key not in self._channels:
-            out = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, size=12)
-            self.rt.kernel("raycast_pipeline.cl", values, "channel_sizes")(
-                self.rt.queue, (1,), (1,), out)
-            host = np.empty(3, np.uint32)
-            cl.enqueue_copy(self.rt.queue, host, out).wait()
-            self._channels[key] = tuple(int(v) for v in host)
-        return self._channels[key]
-
-    def _channels_for(self, values, tile: int, steps: int) -> dict[str, EmulatedChannel]:
-        num_cu = values["NUM_CU"]
-        per_cu = -(-tile // num_cu)
-        key = (num_cu, values["LANES"], per_cu, steps)
-        ch = self._channels.get(key)
-        if ch is None:
-            for k in [k for k in self._channels if k[0] != "sizes"]:
-                del self._channels[k]
-            sp, ss, sx = self._channel_sizes(values)
-            ch = {
-                "rays": EmulatedChannel(self.rt, "rays", sp, per_cu, num_cu),
-                "meta": EmulatedChannel(self.rt, "meta", sp, per_cu, num_cu),
-                "samples": EmulatedChannel(self.rt, "samples", ss, per_cu * steps, num_cu),
-                "pixels": EmulatedChannel(self.rt, "pixels", sx, per_cu, num_cu),
-            }
-            self._channels[key] = ch
-        return ch
-
-    def _run_pipeline(self, values, dv, c, npackets: int, steps: int, counts,
-                      wait_for=None) -> float:
-        ncu = values["NUM_CU"]
-        tile = max(ncu, min(npackets, ncu * max(1, SAMPLE_BUDGET // max(steps, 1))))
-        tile = -(-tile // ncu) * ncu
-        ch = self._channels_for(values, tile, steps)
-        q = self.rt.queue
-        for x in ch.values():
-            x.reset(q)
-        gs, ls = (ncu,), (1,)
-        events = []
-        k_setup, k_sample, k_comp, k_write = (
-            self.rt.kernel("raycast_pipeline.cl", values, n)
-            for n in ("ray_setup", "sample_fetch", "composite", "write_out"))
-        for begin in range(0, npackets, tile):
-            count = np.int32(min(tile, npackets - begin))
-            b = np.int32(begin)
-            events.append(k_setup(q, gs, ls, c["vd"], c["p00"], c["du"], c["dv"], c["dstep"],
-                                  c["img"], c["zr"], c["cp"], c["prev"], c["acc"], b, count,
-                                  *ch["rays"].writer_args(),
-                                  wait_for=wait_for if begin == 0 else None))
-            k_sample(q, gs, ls, dv.buffer, c["vd"], c["nb"], c["dstep"], c["cp"], c["keys"],
-                     c["sb"], b, count, counts,
-                     *ch["rays"].reader_args(), *ch["meta"].writer_args(),
-                     *ch["samples"].writer_args())
-            k_comp(q, gs, ls, c["zr"], c["cp"], c["tf"], c["prev"], c["acc"], b, count, counts,
-                   *ch["meta"].reader_args(), *ch["samples"].reader_args(),
-                   *ch["pixels"].writer_args())
-            events.append(k_write(q, gs, ls, c["out"], b, count, *ch["pixels"].reader_args()))
-        events[-1].wait()
-        for name in ("rays", "meta", "pixels"):
-            ch[name].check(q, npackets)
-        ch["samples"].check(q)
-        return (events[-1].profile.end - events[0].profile.start) * 1e-6
 
 
 def sample_ranges(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int):

@@ -9,15 +9,29 @@ Device choice, the pyopencl way:
 3. else the PoCL CPU device.  Two PoCL builds can be installed at once (the
    ``pocl-binary-distribution`` wheel, PoCL 3.0, and Debian's ``pocl-opencl-icd``,
    PoCL 3.1); the highest PoCL version wins, ties going to the first platform listed,
-   so the choice is deterministic.  :func:`describe` says which was taken.
+   so the choice is deterministic.
+
+The device's platform decides the build target (:func:`platform_target`): Intel's FPGA
+platforms (the FPGA emulator from ``lscem[intel]``, a board's runtime) build the kernels
+with ``-DINTEL_FPGA``, AMD-Xilinx's with ``-DXILINX_FPGA``, every other device in
+emulation (no define).  :mod:`lscem.launch` picks the launch strategy to match.
+
+Build logs.  pyopencl reports a non-empty build log as a ``CompilerWarning``, which the
+test suite makes an error, so that a vendor attribute leaking into the PoCL build fails.
+Intel's runtimes always return a log ("Compilation started", vectorisation remarks, the
+options used); :meth:`Runtime.build_log_filter` drops the lines known to be benign on
+the platform at hand (:data:`BENIGN_LOG`) and re-issues the warning with whatever else
+the log said.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import re
 import threading
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +42,9 @@ from . import params as _params
 __all__ = [
     "NoDeviceError",
     "ChannelError",
+    "RuntimeBroken",
+    "BENIGN_LOG",
+    "platform_target",
     "DeviceInfo",
     "list_devices",
     "select_device",
@@ -48,6 +65,64 @@ class NoDeviceError(RuntimeError):
 
 class ChannelError(RuntimeError):
     """An emulated channel's producer and consumer counts disagree, or it overflowed."""
+
+
+class RuntimeBroken(RuntimeError):
+    """The runtime is unusable: a pipeline stage stalled and its task cannot be cancelled."""
+
+
+#: Build-log lines that carry no diagnostic, by platform-name pattern.  Intel's FPGA
+#: emulator and CPU runtime log their build phases, the options used and loop
+#: vectorisation remarks for every build.
+BENIGN_LOG = {
+    r"^Intel\(R\) (OpenCL|FPGA)": [
+        r"Compilation (started|done)\.?",
+        r"Linking (started|done)\.?",
+        r"Device build (started|done)\.?",
+        r"Options used by backend compiler: .*",
+        r"Kernel [<\"]\w+[>\"] was (successfully vectorized.*|not vectorized.*)",
+        r"Done\.",
+        r"Reload Program Binary Object\.",
+        r"remark: .*(vectoriz|Vectoriz).*",
+        r"remark: <unknown>:\d+:\d+: \d+ instructions in function",
+    ],
+}
+
+# pyopencl's own framing of build logs in its warnings
+_PYOPENCL_FRAMING = [
+    r"Build on <pyopencl\.Device .*> succeeded, but said:",
+    r"Built kernel retrieved from cache\. Original from-source build had warnings:",
+    r"(From-source |From-binary |From-IL )?[Bb]uild succeeded, but resulted in non-empty logs:",
+    r"Non-empty compiler output encountered\. Set the environment variable "
+    r"PYOPENCL_COMPILER_OUTPUT=1 to see more\.",
+    r"_{5,}",
+]
+
+
+def platform_target(platform_name: str) -> str | None:
+    """The kernels' build target on a platform: ``"INTEL_FPGA"`` for Intel's FPGA
+    platforms (the FPGA emulator, a board's runtime), ``"XILINX_FPGA"`` for
+    AMD-Xilinx's, else None (emulation: channels as buffers)."""
+    n = platform_name.lower()
+    if "fpga" in n and ("intel" in n or "altera" in n):
+        return "INTEL_FPGA"
+    if "xilinx" in n:
+        return "XILINX_FPGA"
+    return None
+
+
+def _meaningful_log(text: str, platform_name: str) -> str:
+    """``text`` less pyopencl's framing and the platform's benign lines."""
+    pats = [re.compile(p) for p in _PYOPENCL_FRAMING]
+    for plat, lines in BENIGN_LOG.items():
+        if re.search(plat, platform_name):
+            pats += [re.compile(p) for p in lines]
+    keep = []
+    for line in text.splitlines():
+        t = line.strip()
+        if t and not any(p.fullmatch(t) for p in pats):
+            keep.append(line)
+    return "\n".join(keep)
 
 
 def kernel_dir() -> Path:
@@ -159,39 +234,128 @@ class Runtime:
     """A context and in-order profiling queue on one device, with a program cache.
 
     Programs are cached per (file, build options); PoCL adds its own on-disk cache of
-    the compiled code.
+    the compiled code, pyopencl one for other platforms.  A prebuilt binary registered
+    with :meth:`use_binary` replaces the build of its kernel file (a board cannot
+    compile at run time).
+
+    After a pipeline stall (:class:`lscem.launch.PipelineStall`) the runtime is
+    *broken*: the stalled tasks cannot be cancelled and hold the device's queues, so
+    every later use raises :class:`RuntimeBroken`; only a new process recovers.
     """
 
     def __init__(self, device: str | None = None):
         self.info, self.device = select_device(device)
+        self.target = platform_target(self.device.platform.name)
         self.context = cl.Context([self.device])
         self.queue = cl.CommandQueue(
             self.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
         self._programs: dict[tuple, cl.Program] = {}
         self._kernels: dict[tuple, cl.Kernel] = {}
+        self._queues: dict[tuple, cl.CommandQueue] = {}
         self._lock = threading.Lock()
+        self.binaries: dict[str, object] = {}     # kernel file -> lscem.binary.Binary
+        self.broken: str | None = None
+
+    @property
+    def target_define(self) -> str | None:
+        """``-DINTEL_FPGA``, ``-DXILINX_FPGA`` or None (emulation)."""
+        return f"-D{self.target}" if self.target else None
+
+    def options(self, values: dict) -> list[str]:
+        """Every build option for parameter ``values`` on this device (without -I)."""
+        opts = list(_params.build_options(values))
+        if self.target:
+            opts.append(self.target_define)
+        return opts
+
+    def check_usable(self) -> None:
+        if self.broken:
+            raise RuntimeBroken(f"this OpenCL runtime is unusable: {self.broken}; "
+                                f"start a new process")
+
+    @contextlib.contextmanager
+    def build_log_filter(self):
+        """Build inside this to have the platform's benign build-log lines dropped; a
+        log with anything else left is re-issued as a ``pyopencl.CompilerWarning``."""
+        saved = os.environ.get("PYOPENCL_COMPILER_OUTPUT")
+        os.environ["PYOPENCL_COMPILER_OUTPUT"] = "1"      # the log in the warning's text
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", cl.CompilerWarning)
+                yield
+        finally:
+            if saved is None:
+                os.environ.pop("PYOPENCL_COMPILER_OUTPUT", None)
+            else:
+                os.environ["PYOPENCL_COMPILER_OUTPUT"] = saved
+        for w in caught:
+            if issubclass(w.category, cl.CompilerWarning):
+                rest = _meaningful_log(str(w.message), self.device.platform.name)
+                if rest:
+                    warnings.warn(f"build on {self.info.device} [{self.info.platform}] said:\n"
+                                  f"{rest}", cl.CompilerWarning, stacklevel=3)
+            else:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+
+    def use_binary(self, binary) -> None:
+        """Load ``binary`` (:class:`lscem.binary.Binary`) for its kernel file instead of
+        building that file from source."""
+        self.binaries[binary.kernel_file] = binary
 
     def program(self, filename: str, values: dict) -> cl.Program:
-        """Build (or fetch from the cache) ``kernels/filename`` with parameter ``values``."""
-        opts = tuple(_params.build_options(values))
+        """Build (or fetch from the cache) ``kernels/filename`` with parameter ``values``,
+        or load the binary registered for it (whose parameters must be ``values``)."""
+        self.check_usable()
+        opts = tuple(self.options(values))
         key = (filename, opts)
         with self._lock:
             prg = self._programs.get(key)
             if prg is None:
-                kd = kernel_dir()
-                src = (kd / filename).read_text()
-                prg = cl.Program(self.context, src).build(
-                    options=list(opts) + ["-I", str(kd / "include")])
+                binary = self.binaries.get(filename)
+                with self.build_log_filter():
+                    if binary is not None:
+                        binary.check_values(values, self)
+                        prg = cl.Program(self.context, [self.device], [binary.data]).build()
+                    else:
+                        kd = kernel_dir()
+                        src = (kd / filename).read_text()
+                        prg = cl.Program(self.context, src).build(
+                            options=list(opts) + ["-I", str(kd / "include")])
                 self._programs[key] = prg
             return prg
 
     def kernel(self, filename: str, values: dict, name: str) -> cl.Kernel:
         """The kernel ``name`` of :meth:`program` (cached: one object per build and name)."""
-        key = (filename, tuple(_params.build_options(values)), name)
+        key = (filename, tuple(self.options(values)), name)
         k = self._kernels.get(key)
         if k is None:
-            k = self._kernels[key] = cl.Kernel(self.program(filename, values), name)
+            prg = self.program(filename, values)
+            names = prg.get_info(cl.program_info.KERNEL_NAMES).split(";")
+            if name not in names:
+                raise KeyError(f"{filename} built for {self.target or 'emulation'} has no kernel "
+                               f"{name!r}; it has {', '.join(sorted(n for n in names if n))}")
+            k = self._kernels[key] = cl.Kernel(prg, name)
         return k
+
+    def stage_queue(self, stage: str, replica: int) -> cl.CommandQueue:
+        """A profiling in-order queue of its own for a pipeline stage's replica: task
+        kernels joined by real channels must run concurrently, so each gets a queue."""
+        key = (stage, replica)
+        q = self._queues.get(key)
+        if q is None:
+            q = self._queues[key] = cl.CommandQueue(
+                self.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
+        return q
+
+    def frame_dtype(self):
+        """frame_t's dtype, checked against this device once (lscem.frame)."""
+        from . import frame as _frame
+
+        if self.binaries:
+            for b in self.binaries.values():
+                b.check_frame_layout()
+            return _frame.frame_dtype()
+        return _frame.check_device(self)
 
     def check_alloc(self, nbytes: int, what: str) -> None:
         """Raise MemoryError naming ``what`` if a buffer of nbytes cannot fit the device."""

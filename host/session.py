@@ -1067,7 +1067,8 @@ def replay_accumulation(renderer, data, spacing, capacity: int, view: View, mode
 def _render_info(r) -> dict:
     info = r.device_info
     d = info.as_dict() if hasattr(info, "as_dict") else {"device": str(info)}
-    d.update({"variant": r.variant, "layout": r.layout, "preset": r.preset})
+    d.update(r.describe() if hasattr(r, "describe") else
+             {"variant": r.variant, "layout": r.layout, "preset": r.preset})
     return _json_safe(d)
 
 

@@ -325,8 +325,7 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
     except ValueError as exc:
         raise _cli.CliError(str(exc)) from None
     if renderer is None:
-        renderer = Renderer(args.device, variant=args.variant, layout=args.layout,
-                            preset=args.preset)
+        renderer = _cli.renderer_from_args(args)
     try:
         if usb:
             rig = open_usb()

@@ -3,36 +3,45 @@
  *
  * The FPGA design.  Four stages, one kernel each, connected by channels; every stage is
  * replicated NUM_CU times (compute units) and replica c takes every NUM_CU-th ray packet
- * of [ray_begin, ray_begin + ray_count), starting with packet c.  A packet is LANES adjacent
- * pixels of a row (lanes.h), marched in lockstep over the union of their sample ranges:
- * the samples channel is LANES wide, i.e. LANES parallel sample pipelines per compute
- * unit on an FPGA, one SIMD vector on a CPU.
+ * of [ray_begin, ray_begin + ray_count), starting with packet c, through channels of its
+ * own.  A packet is LANES adjacent pixels of a row (lanes.h), marched in lockstep over
+ * the union of their sample ranges: the samples channel is LANES wide, i.e. LANES
+ * parallel sample pipelines per compute unit on an FPGA, one SIMD vector on a CPU.
  *
  *   ray_setup --rays--> sample_fetch --meta----> composite --pixels--> write_out
- *   (entry/exit,        (march, one wide --samples-->  (one operator     (store the
- *    one per ray)        cubic read per sample)        per -DMODE_*)      pixel)
+ *   (packet_setup:      (MARCH: one wide --samples-->  (march_takes,    (store the
+ *    entry/exit,         cubic read per sample)        comp_step per     pixels)
+ *    one per packet)                                   -DMODE_*)
+ *
+ * The march is march.h's, shared with raycast_ndrange.cl: the two variants differ only
+ * in schedule, and give identical images.
  *
  * The stage graph is acyclic: no stage waits on a later one.  That is why early ray
  * termination cannot stop sample_fetch (it would need a channel backwards, which
  * deadlocks or depends on FIFO depth): composite only stops *updating* after the first
- * hit or opaque alpha and drains the rest; the NDRange twin does stop marching.
+ * hit or opaque alpha and drains the rest; the NDRange twin does stop marching.  Each
+ * stage reads and writes one element per packet (rays, meta, pixels) or per step
+ * (samples), in the same order, so any FIFO depth >= 1 works: CHANNEL_DEPTH only sets
+ * how far the stages may drift apart.
  *
  * Loops and their target II (one new sample per clock per compute unit):
- *   SETUP_RAYS   II 1   no loop-carried dependency (ray index only)
+ *   SETUP_RAYS   II 1   no loop-carried dependency (packet index only)
  *   MARCH        II 1   pos += dstep (a float add per axis; the only loop-carried value)
  *   COMPOSITE    II 1 for mip/minip/average (one compare or add), nearest; alpha carries
  *                two multiply-adds through A and needs II of the FMA latency unless
  *                interleaved over rays (future work)
  *   WRITE        II 1
  *
- * On PoCL (emulation) the stages run one after another, per tile of rays, and the
- * channels are buffers whose counts the host checks (target.h).  On an FPGA the host
- * launches each stage once for the whole image and the channels are on-chip FIFOs of
- * CHANNEL_DEPTH.
+ * Kernels emitted (target.h, "Replicas"): on FPGA targets ray_setup_<c>,
+ * sample_fetch_<c>, composite_<c> and write_out_<c> for c = 0 .. NUM_CU-1, task kernels
+ * the host enqueues once per frame (or accumulation update) each, on command queues of
+ * their own, over the whole image; in emulation ray_setup, sample_fetch, composite and
+ * write_out, launched as NUM_CU work-items one after another per tile of packets, the
+ * channels being buffers whose counts the host checks.
  *
- * Accumulation (prev, acc as in raycast_ndrange.cl): ray_setup drops the samples of rays
- * that prev already finalises (acc = 1), composite starts from or composites over prev;
- * both read prev forwards, so the graph stays acyclic.
+ * Accumulation (frame.acc as in raycast_ndrange.cl): ray_setup drops the samples of
+ * rays that prev already finalises (acc = 1), composite starts from or composites over
+ * prev; both read prev forwards, so the graph stays acyclic.
  *
  * Empty-space skipping (SKIP=1, skip.h): sample_fetch skips the fetch where the block
  * table says no sample of the block can matter whatever the compositing state
@@ -40,27 +49,24 @@
  * sends NaN, which composite counts but does not composite: on an FPGA, DDR bursts
  * saved.  MIP's dynamic test needs the running maximum, which lives downstream.
  *
+ * Access counts (COUNT_ACCESS=1): slots (stage * NUM_CU + cu) * 4 + k of counts, k =
+ * volume words, volume reads, transfer-function words, framebuffer words read; each
+ * stage and replica has slots of its own (the stages run concurrently on FPGAs).
+ *
  * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, LANES, NUM_CU,
  * CHANNEL_DEPTH, SKIP, SKIP_BLOCK, COUNT_ACCESS (and, checked but unused here, WG_X,
- * WG_Y).
- * Geometry and compositing arguments as in raycast_ndrange.cl.
+ * WG_Y).  Arguments as in raycast_ndrange.cl, plus ray_begin, ray_count: the packets
+ * (row-major, LANES pixels each) of this launch.
  */
 #include "target.h"
 #include "params.h"
 #include "lanes.h"
+#include "frame.h"
 #include "ray.h"
 #include "sample.h"
 #include "composite.h"
 #include "skip.h"
-
-/* A ray packet as the stages pass it on: positions of sample `first` in the buffer's
- * frame, each lane's range [n0, n0 + count), the union's first sample and length,
- * the pixel of lane 0 and the number of lanes inside the image. */
-typedef struct {
-    floatL x, y, z;
-    intL n0, count;
-    int first, steps, pixel, nvalid;
-} packet_t;
+#include "march.h"
 
 /* A composited packet: the lanes' partial pixels (composite.h), where they go. */
 typedef struct {
@@ -73,13 +79,16 @@ CHANNEL(packet_t, meta)
 CHANNEL(floatL, samples)
 CHANNEL(pixels_t, pixels)
 
-/* Element sizes of the channels, for the host's emulated-channel buffers. */
+#if defined(LSCEM_EMULATION)
+/* Element sizes of the channels, for the host's emulated-channel buffers (emulation
+ * only: an FPGA build has no use for it, and would synthesise it). */
 __kernel void channel_sizes(__global uint* restrict out)
 {
     out[0] = sizeof(packet_t);
     out[1] = sizeof(floatL);
     out[2] = sizeof(pixels_t);
 }
+#endif
 
 /* Compute unit cu takes every NUM_CU-th packet of [begin, begin + count), starting at
  * begin + cu: neighbouring packets (rays of similar length) are spread over the
@@ -88,94 +97,83 @@ __kernel void channel_sizes(__global uint* restrict out)
 #define FOR_CU_SHARE(r, cu, begin, count) \
     for (int r = (begin) + (int)(cu); r < (begin) + (count); r += NUM_CU)
 
-TASK_KERNEL
-__kernel void ray_setup(const int4 vd, const float4 p00, const float4 du, const float4 dv,
-                        const float4 dstep, const int4 img, const float4 zr, const float4 cp,
-                        __global const float4* restrict prev, const int acc,
-                        const int ray_begin, const int ray_count
-                        CHAN_OUT(packet_t, rays))
+/* Slot k of stage st's access counters for compute unit cu. */
+#define COUNT_SLOT(st, cu, k) (((st) * NUM_CU + (cu)) * 4 + (k))
+
+/* ------------------------------------------------------------------ ray_setup */
+#define ray_setup_PARAMS FRAME_ARG, __global const float4* restrict prev, \
+    const int ray_begin, const int ray_count, __global ulong* restrict counts \
+    CHAN_OUT(packet_t, rays)
+#define ray_setup_ARGS frame, prev, ray_begin, ray_count, counts CHAN_PASS(rays)
+
+static inline void ray_setup_body(const uint cu, ray_setup_PARAMS)
 {
-    const uint cu = CU_ID();
+    const frame_t f = *frame;
     CHAN_OPEN_WRITE(packet_t, rays)
-    const int per_row = (img.x + LANES - 1) / LANES;
+    COUNTED(ulong fb_words = 0;)
+    const int per_row = (f.width + LANES - 1) / LANES;
     PIPELINE_LOOP
     FOR_CU_SHARE(r, cu, ray_begin, ray_count) {          /* SETUP_RAYS */
-        int py = r / per_row, px0 = (r % per_row) * LANES;
-        pos3L p = ray_origin(p00, du, dv, px0, py);
-        packet_t pk;
-        ray_samples(p, dstep, vd.x, vd.y, zr.x, zr.y, img.z, px0, img.x, &pk.n0, &pk.count);
-        pk.pixel = py * img.x + px0;
-        pk.nvalid = min(LANES, img.x - px0);
-        if (acc == 1)
-            pk.count = select(pk.count, (intL)(0),
-                              comp_is_final_packet(partial_load(prev + pk.pixel, pk.nvalid), cp));
-        int lo = lanes_min(select(pk.n0, (intL)(INT_MAX), pk.count <= 0));
-        int hi = lanes_max(select(pk.n0 + pk.count, (intL)(INT_MIN), pk.count <= 0));
-        pk.first = hi > lo ? lo : 0;
-        pk.steps = hi > lo ? hi - lo : 0;
-        pk.x = p.x + (float)pk.first * dstep.x;
-        pk.y = p.y + (float)pk.first * dstep.y;
-        pk.z = p.z + (float)pk.first * dstep.z - (float)vd.w;
+        partialL q;
+        packet_t pk = packet_setup(&f, (r % per_row) * LANES, r / per_row, prev, &q);
+        COUNTED(fb_words += f.acc == 1 ? 4 * pk.nvalid : 0;)
         CHAN_WRITE(rays, pk);
     }
     CHAN_CLOSE_WRITE(rays);
+#if COUNT_ACCESS
+    counts[COUNT_SLOT(0, cu, 3)] += fb_words;
+#endif
 }
+STAGE_KERNELS(ray_setup)
 
-TASK_KERNEL
-__kernel void sample_fetch(VOLUME_ARG, const int4 vd, const int2 nb, const float4 dstep,
-                           const float4 cp, __global const float* restrict keys, const int4 sb,
-                           const int ray_begin, const int ray_count,
-                           __global ulong* restrict counts
-                           CHAN_IN(packet_t, rays) CHAN_OUT(packet_t, meta)
-                           CHAN_OUT(floatL, samples))
+/* --------------------------------------------------------------- sample_fetch */
+#define sample_fetch_PARAMS VOLUME_ARG, FRAME_ARG, __global const float* restrict keys, \
+    const int ray_begin, const int ray_count, __global ulong* restrict counts \
+    CHAN_IN(packet_t, rays) CHAN_OUT(packet_t, meta) CHAN_OUT(floatL, samples)
+#define sample_fetch_ARGS vol, frame, keys, ray_begin, ray_count, counts \
+    CHAN_PASS(rays) CHAN_PASS(meta) CHAN_PASS(samples)
+
+static inline void sample_fetch_body(const uint cu, sample_fetch_PARAMS)
 {
-    const uint cu = CU_ID();
+    const frame_t f = *frame;
     CHAN_OPEN_READ(packet_t, rays)
     CHAN_OPEN_WRITE(packet_t, meta)
     CHAN_OPEN_WRITE(floatL, samples)
-    COUNTED(ulong fetched = 0;)
+    ulong fetched = 0;
     FOR_CU_SHARE(r, cu, ray_begin, ray_count) {
         packet_t pk;
         CHAN_READ(rays, pk);
         CHAN_WRITE(meta, pk);
-        floatL x = pk.x, y = pk.y, z = pk.z;
+        pos3L at = packet_start(&pk);
         PIPELINE_LOOP
         for (int i = 0; i < pk.steps; i++) {              /* MARCH */
-#if SKIP
-            cellL c = locate(x, y, z, vd);
-            intL skipped = skip_static(skip_key(keys, c.i, c.j, c.k, sb), cp);
-            floatL v;
-            int f_ = fetch_unless_skipped(vol, c, skipped, ALL_LANES, vd, nb, &v);
-            COUNTED(fetched += f_ ? LANES : 0;)
-            (void)f_;
-#else
-            floatL v = fetch_sample(vol, x, y, z, vd, nb);
-            COUNTED(fetched += LANES;)
-#endif
+            floatL v = march_fetch(vol, at, &f, keys, NO_STATE, ALL_LANES, &fetched);
             CHAN_WRITE(samples, v);
-            x += dstep.x;
-            y += dstep.y;
-            z += dstep.z;
+            march_advance(&at, &f);
         }
     }
     CHAN_CLOSE_READ(rays);
     CHAN_CLOSE_WRITE(meta);
     CHAN_CLOSE_WRITE(samples);
 #if COUNT_ACCESS
-    counts[4 * cu + 0] += fetched * WORDS_PER_SAMPLE;
-    counts[4 * cu + 1] += fetched * READS_PER_SAMPLE;
+    counts[COUNT_SLOT(1, cu, 0)] += fetched * WORDS_PER_SAMPLE;
+    counts[COUNT_SLOT(1, cu, 1)] += fetched * READS_PER_SAMPLE;
 #endif
+    (void)fetched;
 }
+STAGE_KERNELS(sample_fetch)
 
-TASK_KERNEL
-__kernel void composite(const float4 zr, const float4 cp, __constant const float4* restrict tf,
-                        __global const float4* restrict prev, const int acc,
-                        const int ray_begin, const int ray_count,
-                        __global ulong* restrict counts
-                        CHAN_IN(packet_t, meta) CHAN_IN(floatL, samples)
-                        CHAN_OUT(pixels_t, pixels))
+/* ------------------------------------------------------------------ composite */
+#define composite_PARAMS FRAME_ARG, __constant const float4* restrict tf, \
+    __global const float4* restrict prev, const int ray_begin, const int ray_count, \
+    __global ulong* restrict counts \
+    CHAN_IN(packet_t, meta) CHAN_IN(floatL, samples) CHAN_OUT(pixels_t, pixels)
+#define composite_ARGS frame, tf, prev, ray_begin, ray_count, counts \
+    CHAN_PASS(meta) CHAN_PASS(samples) CHAN_PASS(pixels)
+
+static inline void composite_body(const uint cu, composite_PARAMS)
 {
-    const uint cu = CU_ID();
+    const frame_t f = *frame;
     CHAN_OPEN_READ(packet_t, meta)
     CHAN_OPEN_READ(floatL, samples)
     CHAN_OPEN_WRITE(pixels_t, pixels)
@@ -185,49 +183,44 @@ __kernel void composite(const float4 zr, const float4 cp, __constant const float
         CHAN_READ(meta, pk);
         comp_t s;
         comp_init(&s);
-        if (acc == 1) {
+        if (f.acc == 1)
             comp_init_from_packet(&s, partial_load(prev + pk.pixel, pk.nvalid));
-            COUNTED(fb_words += 4 * pk.nvalid;)
-        }
-        intL nend = pk.n0 + pk.count;
+        COUNTED(fb_words += f.acc != 0 ? 4 * pk.nvalid : 0;)
         intL n = (intL)(pk.first);
         PIPELINE_LOOP
         for (int i = 0; i < pk.steps; i++) {              /* COMPOSITE */
             floatL v;
             CHAN_READ(samples, v);
-            intL upd = (n >= pk.n0) && (n < nend);
-#if defined(MODE_NEAREST) || defined(MODE_ALPHA)
-            upd = upd && !comp_final(&s, cp);
-            COUNTED(tf_words += 8 * LANES;)
-#endif
-            comp_step(&s, v, upd, n, zr.z, cp, tf);
+            int live;
+            intL upd = march_takes(&pk, n, &s, &f, &live);
+            comp_step(&s, v, upd, n, f.dt, f.cp, tf);
+            COUNTED(tf_words += COMP_TF_WORDS;)
             n += 1;
         }
         pixels_t px;
-        px.value = comp_result_packet(&s);
+        px.value = packet_result(&s, &pk, &f, prev);
         px.pixel = pk.pixel;
         px.nvalid = pk.nvalid;
         px.pad0 = px.pad1 = 0;
-        if (acc == 2) {
-            px.value = comp_over_packet(px.value, partial_load(prev + pk.pixel, pk.nvalid));
-            COUNTED(fb_words += 4 * pk.nvalid;)
-        }
         CHAN_WRITE(pixels, px);
     }
     CHAN_CLOSE_READ(meta);
     CHAN_CLOSE_READ(samples);
     CHAN_CLOSE_WRITE(pixels);
 #if COUNT_ACCESS
-    counts[4 * cu + 2] += tf_words;
-    counts[4 * cu + 3] += fb_words;
+    counts[COUNT_SLOT(2, cu, 2)] += tf_words;
+    counts[COUNT_SLOT(2, cu, 3)] += fb_words;
 #endif
 }
+STAGE_KERNELS(composite)
 
-TASK_KERNEL
-__kernel void write_out(__global float4* restrict out, const int ray_begin, const int ray_count
-                        CHAN_IN(pixels_t, pixels))
+/* ------------------------------------------------------------------ write_out */
+#define write_out_PARAMS __global float4* restrict out, const int ray_begin, \
+    const int ray_count CHAN_IN(pixels_t, pixels)
+#define write_out_ARGS out, ray_begin, ray_count CHAN_PASS(pixels)
+
+static inline void write_out_body(const uint cu, write_out_PARAMS)
 {
-    const uint cu = CU_ID();
     CHAN_OPEN_READ(pixels_t, pixels)
     PIPELINE_LOOP
     FOR_CU_SHARE(r, cu, ray_begin, ray_count) {            /* WRITE */
@@ -237,3 +230,4 @@ __kernel void write_out(__global float4* restrict out, const int ray_begin, cons
     }
     CHAN_CLOSE_READ(pixels);
 }
+STAGE_KERNELS(write_out)

@@ -24,7 +24,7 @@ pytestmark = pytest.mark.skipif(CLANG is None, reason="clang not installed (apt-
 
 # vendor syntax clang does not know, and only that
 ALLOWED = [
-    r"unknown attribute '(max_global_work_dim|num_compute_units|depth|xcl_reqd_pipe_depth|xcl_pipeline_loop)' ignored",
+    r"unknown attribute '(max_global_work_dim|depth|xcl_reqd_pipe_depth|xcl_pipeline_loop)' ignored",
     r"unknown pragma ignored",                       # Intel's #pragma ii
     r"unknown OpenCL extension 'cl_intel_channels'",
 ]

@@ -137,9 +137,9 @@ def test_single_plane_renders_as_thin_slab(renderers):
 
 def test_pipeline_with_one_compute_unit_and_small_tiles(runtime, monkeypatch):
     """Many tiles, one compute unit: channels reset and counts add up across tiles."""
-    import lscem.render as render_mod
+    import lscem.launch as launch_mod
 
-    monkeypatch.setattr(render_mod, "SAMPLE_BUDGET", 200)
+    monkeypatch.setattr(launch_mod, "SAMPLE_BUDGET", 200)
     stack = smooth_volume((12, 21, 19), np.uint16, seed=5)
     vol = lscem.Volume(stack, spacing=(1.0, 1.0, 1.0))
     view = lscem.View(rotate=(20, 30, 0), size=(19, 21))

@@ -184,7 +184,7 @@ def _run(comm, args, state) -> int:
                              **med})
         rec = {
             "device": info.device, "platform": info.platform_version,
-            "mode": args.mode, "variant": args.variant, "layout": args.layout,
+            "mode": args.mode, **mr.renderer.describe(),
             "image": list(view.size), "samples": f.samples,
             "kernel_ms": {"median": statistics.median(ms), "min": min(ms), "max": max(ms),
                           "all": ms},
@@ -208,7 +208,8 @@ def _run(comm, args, state) -> int:
         print(json.dumps(rec), flush=True)
     else:
         print(f"{dv.description.get('input')} {tuple(dv.global_shape)} {dv.dtype} -> {out} "
-              f"({args.mode}, {view.size[0]}x{view.size[1]}, {args.variant}/{args.layout}) on "
+              f"({args.mode}, {view.size[0]}x{view.size[1]}, {mr.renderer.strategy.name}/"
+              f"{mr.renderer.layout}) on "
               f"{size} MPI ranks x {info.device} [{info.platform_version}]: "
               f"{statistics.median(frame_ms):.1f} ms/frame (slowest rank's kernel "
               f"{statistics.median(ms):.1f} ms, compositing "

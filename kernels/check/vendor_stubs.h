@@ -12,7 +12,6 @@
 #define channel __global
 #define read_channel_intel(ch) (ch)
 #define write_channel_intel(ch, v) ((ch) = (v))
-#define get_compute_id(d) 0
 #elif defined(XILINX_FPGA)
 #define pipe __global
 #define read_pipe_block(p, ptr) (*(ptr) = (p))

@@ -44,7 +44,7 @@ typedef struct {
     intL count;              /* samples taken (mip, minip, average) */
 } comp_t;
 
-inline void comp_init(comp_t* s)
+static inline void comp_init(comp_t* s)
 {
 #if defined(MODE_MIP)
     s->a0 = (floatL)(-INFINITY);
@@ -64,7 +64,7 @@ inline void comp_init(comp_t* s)
 }
 
 /* Lane mask (comparison form) of finished lanes. */
-inline intL comp_final(const comp_t* s, float4 cp)
+static inline intL comp_final(const comp_t* s, float4 cp)
 {
 #if defined(MODE_NEAREST)
     return s->a2 > 0.5f;
@@ -75,7 +75,15 @@ inline intL comp_final(const comp_t* s, float4 cp)
 #endif
 }
 
-inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, float4 cp,
+/* Transfer-function words one comp_step reads, per packet (the instrumented build's
+ * count, COUNT_ACCESS=1): two float4 table rows per lane, alpha only. */
+#if defined(MODE_ALPHA)
+#define COMP_TF_WORDS (8 * LANES)
+#else
+#define COMP_TF_WORDS 0
+#endif
+
+static inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, float4 cp,
                       __constant const float4* restrict tf)
 {
     s->count += select((intL)(0), (intL)(1), upd);
@@ -119,7 +127,7 @@ typedef struct {
     floatL x, y, z, w;
 } partialL;
 
-inline partialL partial_load(__global const float4* restrict p, int nvalid)
+static inline partialL partial_load(__global const float4* restrict p, int nvalid)
 {
     partialL q;
 #if LANES == 8
@@ -141,7 +149,7 @@ inline partialL partial_load(__global const float4* restrict p, int nvalid)
     return q;
 }
 
-inline void partial_store(__global float4* restrict p, partialL q, int nvalid)
+static inline void partial_store(__global float4* restrict p, partialL q, int nvalid)
 {
 #if LANES == 8
     if (nvalid == 8) {
@@ -158,7 +166,7 @@ inline void partial_store(__global float4* restrict p, partialL q, int nvalid)
 }
 
 /* Every lane continues from its partial pixel (comp_init_from, lane-wise). */
-inline void comp_init_from_packet(comp_t* s, partialL q)
+static inline void comp_init_from_packet(comp_t* s, partialL q)
 {
     s->a0 = q.x;
     s->a1 = q.y;
@@ -171,7 +179,7 @@ inline void comp_init_from_packet(comp_t* s, partialL q)
 }
 
 /* Lanes whose partial pixel nothing behind can change (comp_is_final, lane-wise). */
-inline intL comp_is_final_packet(partialL q, float4 cp)
+static inline intL comp_is_final_packet(partialL q, float4 cp)
 {
 #if defined(MODE_NEAREST)
     return q.z > 0.0f;
@@ -183,7 +191,7 @@ inline intL comp_is_final_packet(partialL q, float4 cp)
 }
 
 /* The lanes' results in partial form (comp_result, lane-wise). */
-inline partialL comp_result_packet(const comp_t* s)
+static inline partialL comp_result_packet(const comp_t* s)
 {
     partialL q;
     q.x = s->a0;
@@ -200,7 +208,7 @@ inline partialL comp_result_packet(const comp_t* s)
 }
 
 /* front over back, lane-wise (comp_over). */
-inline partialL comp_over_packet(partialL f, partialL b)
+static inline partialL comp_over_packet(partialL f, partialL b)
 {
     partialL q;
 #if defined(MODE_MIP)

@@ -15,13 +15,10 @@
  *
  * Masks come from comparisons and are combined with &&, || and ! (component-wise on
  * vectors in OpenCL C), never with ~, so that scalar (1/0) and vector (-1/0) masks
- * behave alike under select().
+ * behave alike under select().  LSCEM_CAT comes from target.h, included first.
  */
 #ifndef LSCEM_LANES_H
 #define LSCEM_LANES_H
-
-#define LSCEM_CAT_(a, b) a##b
-#define LSCEM_CAT(a, b) LSCEM_CAT_(a, b)
 
 #if LANES == 1
 typedef float floatL;
@@ -62,7 +59,7 @@ typedef LSCEM_CAT(uint, LANES) uintL;
 #define ALL_LANES ((intL)(0) == (intL)(0))
 
 /* Lane-wise minimum and maximum of an intL, as int. */
-inline int lanes_min(intL v)
+static inline int lanes_min(intL v)
 {
     int m = LI(v, 0);
     for (int l = 1; l < LANES; l++)
@@ -70,7 +67,7 @@ inline int lanes_min(intL v)
     return m;
 }
 
-inline int lanes_max(intL v)
+static inline int lanes_max(intL v)
 {
     int m = LI(v, 0);
     for (int l = 1; l < LANES; l++)

@@ -44,8 +44,8 @@
 
 #ifndef NUM_CU
 #error "NUM_CU (compute units per pipeline stage) is required"
-#elif NUM_CU < 1 || NUM_CU > 64
-#error "NUM_CU must be in 1..64"
+#elif NUM_CU < 1 || NUM_CU > 16
+#error "NUM_CU must be in 1..16"
 #endif
 
 #ifndef CHANNEL_DEPTH

@@ -1,7 +1,8 @@
 /*
  * ray.h -- parallel-projection ray set-up, shared by every kernel variant.
  *
- * Geometry (computed in float64 by host/view.py, handed over as float32):
+ * Geometry (computed in float64 by host/view.py, handed over as float32 in the
+ * frame struct, frame.h):
  *   all positions are in *index space* of the whole volume: x, y, z are voxel indices
  *   along the array's last, middle and first axis, voxel centres at integers.
  *   Pixel (px, py) has its ray's sample 0 at    P = p00 + px * du + py * dv
@@ -32,7 +33,7 @@ typedef struct {
 
 /* Admissible sample indices n along one axis: lo (<) <= p + n d <= hi.  Returns the
  * bounds through nmin/nmax (floatL, clamped to +-LSCEM_NBIG). */
-inline void n_range_axis(floatL p, float d, float lo, float hi, int lo_open,
+static inline void n_range_axis(floatL p, float d, float lo, float hi, int lo_open,
                          floatL* nmin, floatL* nmax)
 {
     floatL a = (lo - p) / d, b = (hi - p) / d;
@@ -56,28 +57,28 @@ inline void n_range_axis(floatL p, float d, float lo, float hi, int lo_open,
 }
 
 /* Sample-0 positions of the packet starting at pixel (px0, py). */
-inline pos3L ray_origin(float4 p00, float4 du, float4 dv, int px0, int py)
+static inline pos3L ray_origin(const frame_t* f, int px0, int py)
 {
     floatL fpx = (float)px0 + LANE_INDEX;
     float fpy = (float)py;
     pos3L p;
-    p.x = (p00.x + fpx * du.x) + fpy * dv.x;
-    p.y = (p00.y + fpx * du.y) + fpy * dv.y;
-    p.z = (p00.z + fpx * du.z) + fpy * dv.z;
+    p.x = (f->p00.x + fpx * f->du.x) + fpy * f->dv.x;
+    p.y = (f->p00.y + fpx * f->du.y) + fpy * f->dv.y;
+    p.z = (f->p00.z + fpx * f->du.z) + fpy * f->dv.z;
     return p;
 }
 
-/* First sample index and sample count of each lane's ray (count 0: the ray misses).
- * Lanes at or beyond `width` (past the image's right edge) get count 0. */
-inline void ray_samples(pos3L p, float4 d, int nx, int ny, float z_lo, float z_hi,
-                        int lo_open, int px0, int width, intL* n0, intL* count)
+/* First sample index and sample count of each lane's ray (count 0: the ray misses)
+ * inside x in [0, nx-1], y in [0, ny-1], z in [z_lo, z_hi] (lower bound open if
+ * lo_open).  Lanes at or beyond the image's right edge get count 0. */
+static inline void ray_samples(pos3L p, const frame_t* f, int px0, intL* n0, intL* count)
 {
     floatL nmin = (floatL)(-LSCEM_NBIG), nmax = (floatL)(LSCEM_NBIG);
-    n_range_axis(p.x, d.x, 0.0f, (float)(nx - 1), 0, &nmin, &nmax);
-    n_range_axis(p.y, d.y, 0.0f, (float)(ny - 1), 0, &nmin, &nmax);
-    n_range_axis(p.z, d.z, z_lo, z_hi, lo_open, &nmin, &nmax);
+    n_range_axis(p.x, f->dstep.x, 0.0f, (float)(f->nx - 1), 0, &nmin, &nmax);
+    n_range_axis(p.y, f->dstep.y, 0.0f, (float)(f->ny - 1), 0, &nmin, &nmax);
+    n_range_axis(p.z, f->dstep.z, f->z_lo, f->z_hi, f->lo_open, &nmin, &nmax);
     floatL inside = select((floatL)(0.0f), (floatL)(1.0f),
-                           (nmax >= nmin) && ((float)px0 + LANE_INDEX < (float)width));
+                           (nmax >= nmin) && ((float)px0 + LANE_INDEX < (float)f->width));
     *n0 = cvt_intL(nmin);
     *count = cvt_intL(select((floatL)(0.0f), nmax - nmin + 1.0f, inside > 0.5f));
 }

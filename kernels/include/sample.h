@@ -54,10 +54,10 @@ typedef floatL gatherL;
 
 #define BRICK_CELLS (BRICK * BRICK * BRICK)
 
-inline floatL lerpL(floatL a, floatL b, floatL t) { return a * (1.0f - t) + b * t; }
+static inline floatL lerpL(floatL a, floatL b, floatL t) { return a * (1.0f - t) + b * t; }
 
 /* Address, in cells, of cell (i, j, k) of the cubic-bricked layout. */
-inline uintL cubic_cell_index(uintL i, uintL j, uintL k, uint nbx, uint nby)
+static inline uintL cubic_cell_index(uintL i, uintL j, uintL k, uint nbx, uint nby)
 {
     uintL brick = ((k / BRICK) * nby + (j / BRICK)) * nbx + (i / BRICK);
     uintL inner = ((k % BRICK) * BRICK + (j % BRICK)) * BRICK + (i % BRICK);
@@ -84,25 +84,25 @@ typedef struct {
 
 /*
  * The cells at local index-space positions (x, y, z) (z relative to the buffer's first
- * slice); vd = (nx, ny, nz of the buffer, unused).
+ * slice) of the buffer of f->nx, f->ny, f->nz voxels.
  */
-inline cellL locate(floatL x, floatL y, floatL z, int4 vd)
+static inline cellL locate(floatL x, floatL y, floatL z, const frame_t* f)
 {
-    x = clamp(x, 0.0f, (float)(vd.x - 1));
-    y = clamp(y, 0.0f, (float)(vd.y - 1));
-    z = clamp(z, 0.0f, (float)(vd.z - 1));
+    x = clamp(x, 0.0f, (float)(f->nx - 1));
+    y = clamp(y, 0.0f, (float)(f->ny - 1));
+    z = clamp(z, 0.0f, (float)(f->nz - 1));
     cellL c;
-    c.i = min(cvt_intL(x), vd.x - 2);
-    c.j = min(cvt_intL(y), vd.y - 2);
-    c.k = min(cvt_intL(z), vd.z - 2);
+    c.i = min(cvt_intL(x), f->nx - 2);
+    c.j = min(cvt_intL(y), f->ny - 2);
+    c.k = min(cvt_intL(z), f->nz - 2);
     c.fx = x - cvt_floatL(c.i);
     c.fy = y - cvt_floatL(c.j);
     c.fz = z - cvt_floatL(c.k);
     return c;
 }
 
-/* The samples in cells c; nb = bricks along x and y (cubic only). */
-inline floatL fetch_cell(VOLUME_ARG, cellL c, int4 vd, int2 nb)
+/* The samples in cells c (the cubic layout has f->nbx, f->nby bricks along x, y). */
+static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
 {
     gatherL g0, g1, g2, g3, g4, g5, g6, g7;
 #if defined(VOXEL_TYPE_FLOAT32)
@@ -112,7 +112,7 @@ inline floatL fetch_cell(VOLUME_ARG, cellL c, int4 vd, int2 nb)
 #endif
 #if defined(LAYOUT_CUBIC)
     uintL cell = cubic_cell_index(cvt_uintL(c.i), cvt_uintL(c.j), cvt_uintL(c.k),
-                                  (uint)nb.x, (uint)nb.y);
+                                  (uint)f->nbx, (uint)f->nby);
     for (int l = 0; l < LANES; l++) {
         voxel8_t w = vol[LU(cell, l)];
         PUT(g0, w.s0); PUT(g1, w.s1); PUT(g2, w.s2); PUT(g3, w.s3);
@@ -130,8 +130,8 @@ inline floatL fetch_cell(VOLUME_ARG, cellL c, int4 vd, int2 nb)
     typedef uint pair_t;
     const uint mask = 0xffffu, shift = 16u;
 #endif
-    const int sy = vd.x, sz = vd.x * vd.y;
-    intL b = (c.k * vd.y + c.j) * vd.x + c.i;
+    const int sy = f->nx, sz = f->nx * f->ny;
+    intL b = (c.k * f->ny + c.j) * f->nx + c.i;
     uintL w0, w1, w2, w3;
     for (int l = 0; l < LANES; l++) {
         __global const voxel_t* q = vol + LI(b, l);
@@ -145,8 +145,8 @@ inline floatL fetch_cell(VOLUME_ARG, cellL c, int4 vd, int2 nb)
     g4 = as_intL(w2 & mask); g5 = as_intL(w2 >> shift);
     g6 = as_intL(w3 & mask); g7 = as_intL(w3 >> shift);
 #else
-    const int sy = vd.x, sz = vd.x * vd.y;
-    intL b = (c.k * vd.y + c.j) * vd.x + c.i;
+    const int sy = f->nx, sz = f->nx * f->ny;
+    intL b = (c.k * f->ny + c.j) * f->nx + c.i;
     for (int l = 0; l < LANES; l++) {
         int o = LI(b, l);
         PUT(g0, vol[o]);           PUT(g1, vol[o + 1]);
@@ -161,9 +161,9 @@ inline floatL fetch_cell(VOLUME_ARG, cellL c, int4 vd, int2 nb)
     return lerpL(lerpL(c0, c1, c.fy), lerpL(c2, c3, c.fy), c.fz);
 }
 
-inline floatL fetch_sample(VOLUME_ARG, floatL x, floatL y, floatL z, int4 vd, int2 nb)
+static inline floatL fetch_sample(VOLUME_ARG, floatL x, floatL y, floatL z, const frame_t* f)
 {
-    return fetch_cell(vol, locate(x, y, z, vd), vd, nb);
+    return fetch_cell(vol, locate(x, y, z, f), f);
 }
 
 #endif /* LSCEM_SAMPLE_H */

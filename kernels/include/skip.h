@@ -23,16 +23,17 @@
  * way a skipped lane's sample becomes NaN (skip_standin), which comp_step counts but
  * does not composite.
  *
- * The table is indexed like the cells: block (i/S, j/S, k/S), x fastest;
- * sb = (blocks along x, blocks along y, blocks along z, 0).
+ * The table is indexed like the cells: block (i/S, j/S, k/S), x fastest, with
+ * f->sbx, f->sby, f->sbz blocks along x, y, z (frame.h).
  */
 #ifndef LSCEM_SKIP_H
 #define LSCEM_SKIP_H
 
 /* Key of each lane's block at cell (i, j, k). */
-inline floatL skip_key(__global const float* restrict keys, intL i, intL j, intL k, int4 sb)
+static inline floatL skip_key(__global const float* restrict keys, intL i, intL j, intL k,
+                              const frame_t* f)
 {
-    intL b = ((k / SKIP_BLOCK) * sb.y + (j / SKIP_BLOCK)) * sb.x + (i / SKIP_BLOCK);
+    intL b = ((k / SKIP_BLOCK) * f->sby + (j / SKIP_BLOCK)) * f->sbx + (i / SKIP_BLOCK);
     floatL key;
     for (int l = 0; l < LANES; l++)
         LF(key, l) = keys[LI(b, l)];
@@ -40,7 +41,7 @@ inline floatL skip_key(__global const float* restrict keys, intL i, intL j, intL
 }
 
 /* Lanes whose sample cannot change the result given the state (dynamic test). */
-inline intL skip_dynamic(floatL key, const comp_t* s, float4 cp)
+static inline intL skip_dynamic(floatL key, const comp_t* s, float4 cp)
 {
 #if defined(MODE_MIP)
     return key <= s->a0;
@@ -54,7 +55,7 @@ inline intL skip_dynamic(floatL key, const comp_t* s, float4 cp)
 }
 
 /* Lanes skippable whatever the state (the pipeline's fetch stage). */
-inline intL skip_static(floatL key, float4 cp)
+static inline intL skip_static(floatL key, float4 cp)
 {
 #if defined(MODE_MIP) || defined(MODE_MINIP)
     return key != key;           /* never */
@@ -67,18 +68,18 @@ inline intL skip_static(floatL key, float4 cp)
 
 /* A skipped lane's sample is NaN: comp_step counts it but takes no value from it
  * (real data never holds NaN: the host rejects it). */
-inline floatL skip_standin(floatL v, intL skipped)
+static inline floatL skip_standin(floatL v, intL skipped)
 {
     return select(v, (floatL)(NAN), skipped);
 }
 
 /* The packet's samples at cells c, unless every lane that needs one is skipped: then no
  * fetch at all.  Skipped lanes get the NaN stand-in.  Returns whether it fetched. */
-inline int fetch_unless_skipped(VOLUME_ARG, cellL c, intL skipped, intL need, int4 vd,
-                                int2 nb, floatL* v)
+static inline int fetch_unless_skipped(VOLUME_ARG, cellL c, intL skipped, intL need,
+                                       const frame_t* f, floatL* v)
 {
     int fetch = ANY(need && !skipped);
-    *v = fetch ? fetch_cell(vol, c, vd, nb) : (floatL)(0.0f);
+    *v = fetch ? fetch_cell(vol, c, f) : (floatL)(0.0f);
     *v = skip_standin(*v, skipped);
     return fetch;
 }

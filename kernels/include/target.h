@@ -9,15 +9,33 @@
  * suite treats a compiler warning as an error.
  *
  *   TASK_KERNEL            attributes of a single work-item pipeline stage
- *   CU_ID()                which replica (compute unit) of a stage this is
- *   CHANNEL(type, name)    declare an inter-stage channel (file scope)
- *   CHAN_IN / CHAN_OUT     extra kernel parameters a channel needs (emulation only)
+ *   CHANNEL(type, name)    declare an inter-stage channel (file scope): NUM_CU of them,
+ *                          one per compute unit
+ *   CHAN_IN / CHAN_OUT     extra parameters a channel end needs (emulation only), and
+ *   CHAN_PASS(name)        the matching arguments, to hand them on to a stage body
  *   CHAN_OPEN_READ/WRITE   per-invocation set-up of a channel end
  *   CHAN_READ(ch, var)     blocking read into the variable var
  *   CHAN_WRITE(ch, var)    blocking write of the variable var (an lvalue: Vitis pipes
  *                          take its address)
  *   CHAN_CLOSE_READ/WRITE  report the element count (emulation only)
+ *   STAGE_KERNELS(s)       the kernels of stage s (see "Replicas")
  *   PIPELINE_LOOP          placed before a loop that must pipeline at II = 1
+ *   LSCEM_EMULATION        defined when neither vendor is
+ *
+ * Replicas.  A stage is written once, as `static inline void s_body(const uint cu, ...)`
+ * with its parameter list in the macro `s_PARAMS` and the matching argument list in
+ * `s_ARGS`; STAGE_KERNELS(s) emits its kernels:
+ *
+ *   FPGA targets   NUM_CU task kernels s_0, s_1, ..., s_<NUM_CU-1>, kernel c calling
+ *                  s_body with the literal c: every channel index and every share of
+ *                  the packets is a compile-time constant.  (get_compute_id() and the
+ *                  num_compute_units attribute would replicate one kernel, but the
+ *                  Intel SDK allows get_compute_id() only in autorun kernels, which
+ *                  take no arguments, and the emulator's compiler crashes on it.)
+ *                  The host enqueues each replica once per frame, on a command queue
+ *                  of its own, so that all stages run concurrently.
+ *   emulation      one kernel s, launched as NUM_CU work-items: work-item c is
+ *                  compute unit c.
  *
  * Emulated channels.  On the CPU the stages of a pipeline run one after the other, so a
  * channel is a global buffer that holds a whole tile of the stream, one segment per
@@ -26,7 +44,8 @@
  * consumer read exactly what its producer wrote and that no segment overflowed (a write
  * past the capacity is dropped and counted, never stored out of bounds).  FIFO depth is
  * not exercised in emulation: the stage graph is kept acyclic so that a design cannot
- * depend on a FIFO being shallow or deep.  The hardware depth is CHANNEL_DEPTH.
+ * depend on a FIFO being shallow or deep (Intel's FPGA emulator, which has real FIFOs
+ * of CHANNEL_DEPTH, is where depth is exercised).
  */
 #ifndef LSCEM_TARGET_H
 #define LSCEM_TARGET_H
@@ -37,15 +56,17 @@
 
 #pragma OPENCL FP_CONTRACT OFF
 
+#define LSCEM_CAT_(a, b) a##b
+#define LSCEM_CAT(a, b) LSCEM_CAT_(a, b)
+
 /* ------------------------------------------------------------------ Intel FPGA */
 #if defined(INTEL_FPGA)
 #pragma OPENCL EXTENSION cl_intel_channels : enable
-#define TASK_KERNEL __attribute__((max_global_work_dim(0))) \
-                    __attribute__((num_compute_units(NUM_CU)))
-#define CU_ID() ((uint)get_compute_id(0))
+#define TASK_KERNEL __attribute__((max_global_work_dim(0)))
 #define CHANNEL(type, name) channel type name[NUM_CU] __attribute__((depth(CHANNEL_DEPTH)));
 #define CHAN_IN(type, name)
 #define CHAN_OUT(type, name)
+#define CHAN_PASS(name)
 #define CHAN_OPEN_READ(type, name)
 #define CHAN_OPEN_WRITE(type, name)
 #define CHAN_READ(name, var) ((var) = read_channel_intel(name[cu]))
@@ -62,10 +83,10 @@
 #error "XILINX_FPGA builds take NUM_CU=1; replicate with v++ --connectivity.nk"
 #endif
 #define TASK_KERNEL __attribute__((reqd_work_group_size(1, 1, 1)))
-#define CU_ID() 0u
 #define CHANNEL(type, name) pipe type name __attribute__((xcl_reqd_pipe_depth(CHANNEL_DEPTH)));
 #define CHAN_IN(type, name)
 #define CHAN_OUT(type, name)
+#define CHAN_PASS(name)
 #define CHAN_OPEN_READ(type, name)
 #define CHAN_OPEN_WRITE(type, name)
 #define CHAN_READ(name, var) read_pipe_block(name, &(var))
@@ -76,13 +97,14 @@
 
 /* ------------------------------------------------------------------- emulation */
 #else
+#define LSCEM_EMULATION 1
 #define TASK_KERNEL __attribute__((reqd_work_group_size(1, 1, 1)))
-#define CU_ID() ((uint)get_global_id(0))
 #define CHANNEL(type, name)
 #define CHAN_IN(type, name) , __global const type* restrict name##_buf, \
                               __global uint* restrict name##_cnt, const uint name##_cap
 #define CHAN_OUT(type, name) , __global type* restrict name##_buf, \
                                __global uint* restrict name##_cnt, const uint name##_cap
+#define CHAN_PASS(name) , name##_buf, name##_cnt, name##_cap
 #define CHAN_OPEN_READ(type, name) \
     __global const type* restrict name##_seg = name##_buf + (size_t)cu * name##_cap; \
     uint name##_n = 0;
@@ -99,6 +121,33 @@
         name##_cnt[NUM_CU + cu] = max(name##_cnt[NUM_CU + cu], name##_n); } while (0)
 #define CHAN_CLOSE_WRITE(name) CHAN_CLOSE_READ(name)
 #define PIPELINE_LOOP
+#endif
+
+/* ------------------------------------------------------------------- replicas */
+#if defined(LSCEM_EMULATION)
+#define STAGE_KERNELS(s) \
+    TASK_KERNEL __kernel void s(s##_PARAMS) { s##_body((uint)get_global_id(0), s##_ARGS); }
+#else
+#define REPLICA_(s, c) \
+    TASK_KERNEL __kernel void s##_##c(s##_PARAMS) { s##_body(c##u, s##_ARGS); }
+#define REPLICA(s, c) REPLICA_(s, c)
+#define REPLICAS_1(s) REPLICA(s, 0)
+#define REPLICAS_2(s) REPLICAS_1(s) REPLICA(s, 1)
+#define REPLICAS_3(s) REPLICAS_2(s) REPLICA(s, 2)
+#define REPLICAS_4(s) REPLICAS_3(s) REPLICA(s, 3)
+#define REPLICAS_5(s) REPLICAS_4(s) REPLICA(s, 4)
+#define REPLICAS_6(s) REPLICAS_5(s) REPLICA(s, 5)
+#define REPLICAS_7(s) REPLICAS_6(s) REPLICA(s, 6)
+#define REPLICAS_8(s) REPLICAS_7(s) REPLICA(s, 7)
+#define REPLICAS_9(s) REPLICAS_8(s) REPLICA(s, 8)
+#define REPLICAS_10(s) REPLICAS_9(s) REPLICA(s, 9)
+#define REPLICAS_11(s) REPLICAS_10(s) REPLICA(s, 10)
+#define REPLICAS_12(s) REPLICAS_11(s) REPLICA(s, 11)
+#define REPLICAS_13(s) REPLICAS_12(s) REPLICA(s, 12)
+#define REPLICAS_14(s) REPLICAS_13(s) REPLICA(s, 13)
+#define REPLICAS_15(s) REPLICAS_14(s) REPLICA(s, 14)
+#define REPLICAS_16(s) REPLICAS_15(s) REPLICA(s, 15)
+#define STAGE_KERNELS(s) LSCEM_CAT(REPLICAS_, NUM_CU)(s)
 #endif
 
 #endif /* LSCEM_TARGET_H */

@@ -1,0 +1,134 @@
+/*
+ * march.h -- the one march, shared by both kernel variants: a packet's set-up and the
+ * per-sample step.  The variants differ only in schedule: the NDRange kernel runs
+ * set-up, fetch and compositing in one loop per work-item; the pipeline runs
+ * packet_setup in ray_setup, march_fetch in sample_fetch and march_takes/comp_step in
+ * composite, joined by channels.  So whatever one variant computes, the other does
+ * with the same operations in the same order: their images are identical.
+ *
+ *   packet_setup(f, px0, py, prev, &q)
+ *                          the packet_t of pixels px0 .. px0 + LANES - 1 of row py: each
+ *                          lane's sample range (ray.h), with accumulation behind
+ *                          (acc = 1) the lanes that the image so far finalises emptied
+ *                          (q: their partial pixels, loaded for that test), the union
+ *                          range [first, first + steps) the packet steps through, and
+ *                          the position of sample `first` in the buffer's frame
+ *   march_fetch(vol, q, f, keys, s, need, &fetched)
+ *                          the packet's samples at positions q.  SKIP=1: lanes whose
+ *                          block cannot change their result get NaN (skip.h), and the
+ *                          fetch is left out when no lane in `need` wants a sample:
+ *                          the dynamic test when the compositing state s is at hand
+ *                          (NDRange), the static one when s is NO_STATE (the
+ *                          pipeline's fetch stage cannot see the state downstream)
+ *   march_advance(&q, f)   q += dstep: additions only, the loop-carried value of MARCH
+ *   march_takes(pk, n, s, f, &live)
+ *                          lanes that composite global sample n: inside their own range
+ *                          and not finished (nearest: first hit found; alpha: opacity
+ *                          past early termination); live: some lane can still take a
+ *                          later sample (the NDRange loop stops when none can)
+ *   packet_result(s, pk, f, prev)
+ *                          the lanes' partial pixels; accumulation in front (acc = 2)
+ *                          composites them over the image so far
+ *
+ * -D parameters read: MODE_*, SKIP, COUNT_ACCESS, LANES (through the headers it uses).
+ */
+#ifndef LSCEM_MARCH_H
+#define LSCEM_MARCH_H
+
+/* A ray packet as set up: what the MARCH loop needs, and where its pixels go.  Also
+ * the element of the pipeline's rays and meta channels. */
+typedef struct {
+    floatL x, y, z;      /* sample `first`, in the buffer's frame (z relative to z0) */
+    intL n0, nend;       /* each lane's samples [n0, nend), global sample indices */
+    int first, steps;    /* the union of the lanes' ranges: [first, first + steps) */
+    int pixel, nvalid;   /* the pixel of lane 0; lanes inside the image */
+} packet_t;
+
+#define NO_STATE ((const comp_t*)0)
+
+static inline packet_t packet_setup(const frame_t* f, int px0, int py,
+                                    __global const float4* restrict prev, partialL* q)
+{
+    pos3L p = ray_origin(f, px0, py);
+    intL n0, cnt;
+    ray_samples(p, f, px0, &n0, &cnt);
+    packet_t pk;
+    pk.pixel = py * f->width + px0;
+    pk.nvalid = min(LANES, f->width - px0);
+    if (f->acc == 1) {
+        *q = partial_load(prev + pk.pixel, pk.nvalid);
+        cnt = select(cnt, (intL)(0), comp_is_final_packet(*q, f->cp));
+    }
+    int lo = lanes_min(select(n0, (intL)(INT_MAX), cnt <= 0));
+    int hi = lanes_max(select(n0 + cnt, (intL)(INT_MIN), cnt <= 0));
+    pk.first = hi > lo ? lo : 0;
+    pk.steps = hi > lo ? hi - lo : 0;
+    pk.n0 = n0;
+    pk.nend = n0 + cnt;
+    pk.x = p.x + (float)pk.first * f->dstep.x;
+    pk.y = p.y + (float)pk.first * f->dstep.y;
+    pk.z = p.z + (float)pk.first * f->dstep.z - (float)f->z0;   /* into the buffer's frame */
+    return pk;
+}
+
+static inline pos3L packet_start(const packet_t* pk)
+{
+    pos3L q;
+    q.x = pk->x;
+    q.y = pk->y;
+    q.z = pk->z;
+    return q;
+}
+
+static inline floatL march_fetch(VOLUME_ARG, pos3L q, const frame_t* f,
+                                 __global const float* restrict keys, const comp_t* s,
+                                 intL need, ulong* fetched)
+{
+#if SKIP
+    cellL c = locate(q.x, q.y, q.z, f);
+    floatL key = skip_key(keys, c.i, c.j, c.k, f);
+    intL skipped = s != NO_STATE ? skip_dynamic(key, s, f->cp) : skip_static(key, f->cp);
+    floatL v;
+    int did = fetch_unless_skipped(vol, c, skipped, need, f, &v);
+    COUNTED(*fetched += did ? LANES : 0;)
+    (void)did;
+    return v;
+#else
+    (void)keys; (void)s; (void)need;
+    COUNTED(*fetched += LANES;)
+    return fetch_sample(vol, q.x, q.y, q.z, f);
+#endif
+}
+
+static inline void march_advance(pos3L* q, const frame_t* f)
+{
+    q->x += f->dstep.x;
+    q->y += f->dstep.y;
+    q->z += f->dstep.z;
+}
+
+static inline intL march_takes(const packet_t* pk, intL n, const comp_t* s, const frame_t* f,
+                               int* live)
+{
+    intL upd = (n >= pk->n0) && (n < pk->nend);
+#if defined(MODE_NEAREST) || defined(MODE_ALPHA)
+    intL fin = comp_final(s, f->cp);
+    *live = ANY((n < pk->nend) && !fin);
+    return upd && !fin;
+#else
+    (void)s; (void)f;
+    *live = 1;
+    return upd;
+#endif
+}
+
+static inline partialL packet_result(const comp_t* s, const packet_t* pk, const frame_t* f,
+                                     __global const float4* restrict prev)
+{
+    partialL r = comp_result_packet(s);
+    if (f->acc == 2)
+        r = comp_over_packet(r, partial_load(prev + pk->pixel, pk->nvalid));
+    return r;
+}
+
+#endif /* LSCEM_MARCH_H */

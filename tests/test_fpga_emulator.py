@@ -1,0 +1,309 @@
+"""The FPGA design executed: the -DINTEL_FPGA pipeline on Intel's FPGA emulator.
+
+Intel's FPGA emulator (``pip install 'lscem[intel]'``, registered by lscem.icd) runs every
+task kernel on a thread of its own and its channels are real FIFOs of the declared depth,
+so the design is exercised as a board would run it: NUM_CU replicas per stage, each on a
+command queue of its own, blocking on full and empty channels.  Each test renders on the
+emulator and compares with the NDRange kernel on PoCL at the same view.
+
+Reference and tolerance: both builds run the same operations in the same order (one
+march, kernels/include/march.h; FP_CONTRACT OFF), so the images agree to float32
+rounding: within TOL (1e-5) of the value range for the scalar modes, 1e-5 per RGBA
+channel for alpha; nearest's depth maps agree to 1e-4 µm where both hit.  (Measured:
+identical in every case here.)  Odd image and volume sizes leave partial ray packets
+and partial bricks.  Each parameter value is covered at least once, not the cross
+product, so that the tier stays well under 10 minutes on two cores.
+
+Skipped, with the reason, where the emulator cannot load.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pyopencl as cl
+import pytest
+
+import lscem
+from lscem.accumulate import Accumulator
+from lscem.binary import BinaryError
+from lscem.runtime import NoDeviceError, Runtime, platform_target
+
+from conftest import smooth_volume, value_range
+
+EMU = "FPGA Emulation"
+TOL = 1e-5
+SHAPE = (9, 37, 45)                  # z, y, x: odd, partial bricks of 8
+SIZE = (43, 29)                      # image: partial packets of 8
+SPACING = (2.0, 0.7, 0.6)
+OBLIQUE = (30.0, 20.0, 0.0)
+
+
+@pytest.fixture(scope="module")
+def emu():
+    try:
+        rt = Runtime(EMU)
+    except NoDeviceError as e:
+        pytest.skip(f"Intel's FPGA emulator is not available: pip install 'lscem[intel]' ({e})")
+    assert rt.target == "INTEL_FPGA"
+    return rt
+
+
+@pytest.fixture(scope="module")
+def vol():
+    return lscem.Volume(smooth_volume(SHAPE, np.uint16, seed=3), SPACING)
+
+
+def _tf():
+    return lscem.TransferFunction.ramp(800, 3500, opacity=0.4, unit=0.6)
+
+
+def _kw(mode):
+    return {"tf": _tf()} if mode == "alpha" else {"threshold": 2200.0} if mode == "nearest" else {}
+
+
+def _reference(runtime, vol, view, mode, layout="cubic", **build):
+    r = lscem.Renderer(runtime=runtime, variant="ndrange", layout=layout, **build)
+    return r.render(vol, view, mode, **_kw(mode))
+
+
+def _assert_same(got, ref, vol):
+    scale = 1.0 if got.mode == "alpha" else value_range(vol.dtype)
+    diff = np.abs(got.image.astype(np.float64) - ref.image) / scale
+    assert np.nanmax(diff) <= TOL, f"max |emulator - PoCL| = {np.nanmax(diff) * scale:g}"
+    if got.mode == "nearest":
+        hit = np.isfinite(got.depth)
+        assert np.array_equal(hit, np.isfinite(ref.depth))
+        np.testing.assert_allclose(got.depth[hit], ref.depth[hit], atol=1e-4)
+    assert got.samples == ref.samples
+
+
+def _emu_renderer(emu, **kw):
+    r = lscem.Renderer(runtime=emu, variant="pipeline", **kw)
+    assert r.strategy.name == "device-pipeline"
+    return r
+
+
+def test_the_intel_fpga_build_is_what_runs(emu, vol):
+    """The emulator runs the replicated task kernels of the -DINTEL_FPGA build."""
+    r = _emu_renderer(emu)
+    assert r.describe()["target"] == "-DINTEL_FPGA" and r.preset == "intel-fpga-emu"
+    f = r.render(vol, lscem.View(size=SIZE), "mip")
+    values = f.params
+    prg = emu.program("raycast_pipeline.cl", values)
+    names = set(prg.get_info(cl.program_info.KERNEL_NAMES).split(";"))
+    want = {f"{s}_{c}" for s in ("ray_setup", "sample_fetch", "composite", "write_out")
+            for c in range(values["NUM_CU"])}
+    assert want == names, names                  # no emulation kernels (channel_sizes, ray_setup)
+    assert f.strategy == "device-pipeline"
+    assert "-DINTEL_FPGA" in emu.options(values)
+
+
+@pytest.mark.parametrize("mode", lscem.MODES)
+def test_every_mode_matches_pocl(emu, runtime, vol, mode):
+    view = lscem.View(rotate=OBLIQUE, size=SIZE)
+    got = _emu_renderer(emu).render(vol, view, mode, **_kw(mode))
+    _assert_same(got, _reference(runtime, vol, view, mode), vol)
+
+
+@pytest.mark.parametrize("mode", ["mip", "alpha"])
+def test_linear_layout(emu, runtime, vol, mode):
+    view = lscem.View(rotate=(-25.0, 40.0, 10.0), size=SIZE)
+    got = _emu_renderer(emu, layout="linear").render(vol, view, mode, **_kw(mode))
+    assert got.params["PAIR_READS"] == 0 and got.layout == "linear"
+    _assert_same(got, _reference(runtime, vol, view, mode, layout="linear"), vol)
+
+
+@pytest.mark.parametrize("mode", ["alpha", "nearest", "mip"])
+def test_skipping_on(emu, runtime, mode):
+    data = smooth_volume(SHAPE, np.uint16, seed=5)
+    data[:, :, : SHAPE[2] // 2] = 0                     # empty half: blocks to skip
+    v = lscem.Volume(data, SPACING)
+    view = lscem.View(rotate=OBLIQUE, size=SIZE)
+    got = _emu_renderer(emu, skip=True).render(v, view, mode, **_kw(mode))
+    assert got.params["SKIP"] == 1
+    _assert_same(got, _reference(runtime, v, view, mode), v)
+
+
+@pytest.mark.parametrize("lanes,num_cu,mode", [(1, 1, "mip"), (8, 4, "alpha"), (4, 2, "average")])
+def test_lanes_and_replicas(emu, runtime, vol, lanes, num_cu, mode):
+    view = lscem.View(rotate=(10.0, -35.0, 0.0), size=SIZE)
+    got = _emu_renderer(emu, LANES=lanes, NUM_CU=num_cu).render(vol, view, mode, **_kw(mode))
+    assert (got.params["LANES"], got.params["NUM_CU"]) == (lanes, num_cu)
+    _assert_same(got, _reference(runtime, vol, view, mode, LANES=lanes), vol)
+
+
+@pytest.mark.parametrize("depth", [1, 512])
+def test_channel_depth_extremes(emu, runtime, depth):
+    """Depth 1 (the smallest legal FIFO: every element hands over between threads) and
+    512 both work: the design does not depend on FIFO depth.  Depth 1 is slow on the
+    emulator (a thread switch per element), so its frame is small."""
+    v = lscem.Volume(smooth_volume((5, 19, 21), np.uint16, seed=9), SPACING)
+    view = lscem.View(rotate=OBLIQUE, size=(17, 13))
+    got = _emu_renderer(emu, CHANNEL_DEPTH=depth).render(v, view, "alpha", tf=_tf())
+    assert got.params["CHANNEL_DEPTH"] == depth
+    _assert_same(got, _reference(runtime, v, view, "alpha"), v)
+
+
+@pytest.mark.parametrize("mode,rotate", [("mip", (20.0, 30.0, 0.0)),        # slab behind
+                                         ("alpha", (160.0, 20.0, 0.0))])    # slab in front
+def test_accumulation_through_the_device_pipeline(emu, runtime, mode, rotate):
+    """After every slice the accumulated image equals PoCL's full render of the slices
+    so far (behind: rays continue from the image; in front: the slab goes over it;
+    tolerances as tests/test_accumulate.py: the march starts at P + n0*D rather than
+    adding D n0 times, and 'over' rounds)."""
+    stack = smooth_volume((6, 27, 33), np.uint16, seed=11)
+    view = lscem.View(rotate=rotate, size=(31, 23))
+    below = lscem.ray_geometry(view, stack.shape, SPACING).dstep[2] < 0
+    assert below == (mode == "alpha")
+    kw = {"tf": _tf(), "ert": 2.0} if mode == "alpha" else {}
+    r = _emu_renderer(emu)
+    live = lscem.Volume.growing(stack.shape[1:], len(stack), stack.dtype, SPACING)
+    acc = Accumulator(r, live, view, mode, **kw)
+    ref_r = lscem.Renderer(runtime=runtime, variant="ndrange", layout=r.layout)
+    for k, s in enumerate(stack):
+        live.append(s)
+        up = acc.update()
+        assert up.slices == [k]
+        if k == 0:
+            continue
+        assert not up.full_render
+        part = lscem.Volume(stack[: k + 1], SPACING, global_nz=len(stack))
+        full = ref_r.render(part, view, mode, **kw)
+        if mode == "alpha":
+            np.testing.assert_allclose(up.partial, full.partial, rtol=0, atol=1e-5)
+        else:
+            np.testing.assert_allclose(up.image, full.image, rtol=1e-5,
+                                       atol=1e-5 * value_range(stack.dtype))
+            np.testing.assert_array_equal(up.partial[..., 1], full.partial[..., 1])
+    acc.close()
+
+
+def test_binary_saved_and_reloaded(emu, runtime, vol, tmp_path):
+    from lscem import binary
+
+    r = _emu_renderer(emu)
+    values = r.params_for("mip", vol.dtype)
+    path, side = binary.save(emu, tmp_path / "design.aocx", variant="pipeline", values=values)
+    meta = json.loads(side.read_text())
+    assert meta["target"] == "INTEL_FPGA" and meta["params"]["MODE"] == "mip"
+    rt2 = Runtime(EMU)                                    # a fresh context: no program cache
+    rb = lscem.Renderer(runtime=rt2, binary=path)
+    assert rb.variant == "pipeline" and rb.describe()["binary"] == str(path)
+    view = lscem.View(rotate=OBLIQUE, size=SIZE)
+    _assert_same(rb.render(vol, view, "mip"), _reference(runtime, vol, view, "mip"), vol)
+    assert rt2.binaries["raycast_pipeline.cl"].path == path
+    with pytest.raises(lscem.RenderError, match="MODE: binary 'mip', requested 'alpha'"):
+        rb.render(vol, view, "alpha", tf=_tf())
+    with pytest.raises(lscem.RenderError, match="VOXEL_TYPE"):
+        rb.render(lscem.Volume(vol.data.astype(np.float32), SPACING), view, "mip")
+    with pytest.raises(BinaryError, match="variant='ndrange'"):
+        lscem.Renderer(runtime=rt2, binary=path, variant="ndrange")
+    with pytest.raises(BinaryError, match="built for INTEL_FPGA"):
+        lscem.Renderer(runtime=runtime, binary=path)      # PoCL builds for emulation
+
+
+_STALL = textwrap.dedent("""
+    import sys, time, os
+    import numpy as np
+    import lscem
+    from lscem.launch import PipelineStall
+    from lscem.runtime import RuntimeBroken
+    vol = lscem.Volume(lscem.phantom((6, 32, 32)), (3.0, 0.5, 0.5))
+    r = lscem.Renderer("FPGA Emulation", variant="pipeline", watchdog_s=float(sys.argv[2]))
+    view = lscem.View(size=(32, 32))
+    r.render(vol, view, "mip")                       # fine
+    r.strategy.fault = {sys.argv[1]: 1}              # one packet more than its neighbour sends
+    t = time.monotonic()
+    try:
+        r.render(vol, view, "mip")
+    except PipelineStall as e:
+        print("STALL", round(time.monotonic() - t, 1), e, flush=True)
+    try:
+        r.render(vol, view, "mip")
+    except RuntimeBroken as e:
+        print("BROKEN", e, flush=True)
+    os._exit(0)                                      # blocked tasks: no normal exit
+""")
+
+
+@pytest.mark.parametrize("stage,named", [("composite", "composite"), ("write_out", "write_out"),
+                                         ("sample_fetch", "sample_fetch")])
+def test_a_stalled_stage_is_an_error_naming_it(emu, stage, named):
+    """A stage that waits for one packet more than its producer sends never finishes;
+    the watchdog names it and the runtime refuses further work.  In a subprocess: the
+    blocked tasks cannot be cancelled."""
+    r = subprocess.run([sys.executable, "-c", _STALL, stage, "3"], capture_output=True,
+                       text=True, timeout=180)
+    out = r.stdout
+    assert r.returncode == 0, r.stderr[-2000:]
+    line = next(line for line in out.splitlines() if line.startswith("STALL"))
+    assert f"stage {named} did not finish within 3 s" in line, out
+    assert "start a new process" in line
+    assert float(line.split()[1]) >= 3.0
+    assert any(line.startswith("BROKEN") and "unusable" in line for line in out.splitlines())
+
+
+def test_cli_render_json_names_the_device_pipeline(emu, tmp_path):
+    """The issue's acceptance command."""
+    out = tmp_path / "emu.png"
+    r = subprocess.run([sys.executable, "-m", "lscem.cli", "render", "--phantom-shape", "16x64x64",
+                        "--size", "64x64", "--variant", "pipeline", "--device", EMU, "--json",
+                        "-o", str(out)], capture_output=True, text=True, timeout=300,
+                       cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    rec = json.loads(r.stdout.strip().splitlines()[-1])
+    assert rec["strategy"] == "device-pipeline" and rec["target"] == "-DINTEL_FPGA"
+    assert rec["preset"] == "intel-fpga-emu" and rec["platform"].startswith("OpenCL 1.2 Intel(R) FPGA")
+    assert out.is_file() and rec["samples"] > 0
+
+
+_CLI_STALL = textwrap.dedent("""
+    import sys
+    import lscem.launch as L
+    init = L.DevicePipeline.__init__
+    def faulty(self, *a, **k):
+        init(self, *a, **k)
+        self.fault = {"composite": 1}
+    L.DevicePipeline.__init__ = faulty
+    from lscem.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def test_cli_stall_exits_with_a_message(emu, tmp_path):
+    """`lscem render` on a stalled pipeline prints the error and exits (status 3) rather
+    than hanging on the blocked tasks at interpreter exit."""
+    r = subprocess.run([sys.executable, "-c", _CLI_STALL, "render", "--phantom-shape", "6x32x32",
+                        "--size", "32x32", "--variant", "pipeline", "--device", EMU,
+                        "--watchdog", "2", "-o", str(tmp_path / "x.png")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 3, (r.returncode, r.stderr)
+    assert "stage composite did not finish within 2 s" in r.stderr
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_cli_acquire_accumulates_through_the_device_pipeline(emu, tmp_path):
+    out = tmp_path / "session"
+    r = subprocess.run([sys.executable, "-m", "lscem.cli", "acquire", "--device", EMU,
+                        "--variant", "pipeline", "--phantom-shape", "6x48x48", "--size", "48x48",
+                        "--overview-size", "48x48", "--interval", "0", "--out", str(out),
+                        "--quiet"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((out / "session.json").read_text())
+    text = json.dumps(rep)
+    assert '"strategy": "device-pipeline"' in text and '"-DINTEL_FPGA"' in text
+    assert len(list((out / "slices").glob("acc-*.png"))) == 6
+
+
+def test_platform_targets():
+    assert platform_target("Intel(R) FPGA Emulation Platform for OpenCL(TM)") == "INTEL_FPGA"
+    assert platform_target("Intel(R) FPGA SDK for OpenCL(TM)") == "INTEL_FPGA"
+    assert platform_target("Intel(R) OpenCL") is None
+    assert platform_target("Portable Computing Language") is None
+    assert platform_target("Xilinx") == "XILINX_FPGA"
