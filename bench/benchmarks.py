@@ -262,7 +262,13 @@ class RenderBench(Benchmark):
     """One frame of a Renderer configuration; kernel time from profiling events."""
 
     kind = "render"
-    label = POCL_LABEL
+
+    @property
+    def label(self) -> str:
+        """What the figure is: CPU emulation on PoCL, or on another runtime (named)."""
+        platform = self.ctx.rt.info.platform
+        return POCL_LABEL if "Portable Computing Language" in platform else \
+            f"CPU emulation ({platform})"
 
     def __init__(self, ctx: Context, *, variant="ndrange", layout="cubic", mode="mip",
                  dtype="uint16", shape=(32, 256, 256), size=(256, 256), rotate=(30, 20, 0),
@@ -346,6 +352,7 @@ class RenderBench(Benchmark):
 
         entry["samples"] = int(f.samples)
         entry["rays"] = int(self.size[0] * self.size[1])
+        entry["launch"] = self.r.describe()
         entry["defines"] = dict(f.params)
         entry["build_options"] = P.build_options(f.params)
         g = f.geometry

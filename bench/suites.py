@@ -6,6 +6,11 @@ and returns one record.  The suites:
 
 ``quick`` (under 2 minutes on 2 cores): phantom 32x256x256, 256x256 images.
 ``full``: phantom 64x512x512 and 40x1024x1024, 512x512 and 1024x1024 images.
+``emulator`` (``lscem bench --emulator``, device "FPGA Emulation" unless --device says
+otherwise): the INTEL_FPGA device pipeline on Intel's FPGA emulator, NUM_CU 1, 2, 4 x
+CHANNEL_DEPTH 16, 64, 512, 2048 (every replica of every stage a blocking task on its
+own thread), depth 1 on a small frame, and the NDRange kernel on the same device;
+emulator timings say what the emulator costs, not what a board would do.
 
 Both contain: the matrix variant (ndrange, pipeline) x layout (cubic, linear) x mode x
 view (axis-aligned, 30/20 degrees oblique) [x dtype in the full suite], a dtype sweep,
@@ -62,7 +67,12 @@ SUITES = {
     "full": SuiteConfig("full", (64, 512, 512), (512, 512), (40, 1024, 1024), (1024, 1024),
                         ("uint8", "uint16", "float32"), (256, 512, 1024), (8, 16, 24, 32, 40),
                         1, 7, 2, 4_000_000),
+    "emulator": SuiteConfig("emulator", (32, 128, 128), (128, 128), None, None, ("uint16",),
+                            (), (), 1, 7, 1, 500_000),
 }
+
+#: The emulator suite's device when --device is not given.
+EMULATOR_DEVICE = "FPGA Emulation"
 
 
 @dataclass
@@ -279,6 +289,32 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
     return items
 
 
+def build_emulator_suite(ctx: Context, cfg: SuiteConfig) -> list[Item]:
+    """What replicas and channel depth cost on Intel's FPGA emulator (see the module
+    docstring)."""
+    items: list[Item] = []
+    S, W = cfg.main_shape, cfg.main_size
+    preset = "intel-fpga-emu"
+
+    def add(**kw):
+        b = RenderBench(ctx, preset=preset, shape=kw.pop("shape", S), size=kw.pop("size", W), **kw)
+        items.append(Item(b.name, make=lambda b=b: b))
+
+    for mode in ("mip", "alpha"):
+        for depth in (16, 64, 512, 2048):
+            for cu in (1, 2, 4):
+                add(variant="pipeline", layout="cubic", mode=mode,
+                    overrides={"NUM_CU": cu, "CHANNEL_DEPTH": depth}, group="emulator-cu",
+                    series=f"{mode} CHANNEL_DEPTH={depth}", x=cu,
+                    x_label="NUM_CU (replicas per stage)")
+        add(variant="ndrange", layout="cubic", mode=mode, group="emulator-ndrange")
+    small = ((8, 32, 32), (32, 32))
+    for depth in (1, 512):
+        add(variant="pipeline", layout="cubic", mode="mip", shape=small[0], size=small[1],
+            overrides={"NUM_CU": 2, "CHANNEL_DEPTH": depth}, group="emulator-depth1")
+    return items
+
+
 def _subprocess_entry(item: Item, ctx: Context, reps: int, warmup: int, budget: int) -> dict:
     env = dict(os.environ, **item.env)
     spec = dict(item.subprocess_spec, reps=reps, warmup=warmup, device=ctx.device,
@@ -319,13 +355,20 @@ def run_suite(suite: str = "quick", *, device: str | None = None, only: list[str
     cfg = SUITES[suite]
     say = progress or (lambda s: None)
     t0 = time.perf_counter()
+    if suite == "emulator" and device is None:
+        device = EMULATOR_DEVICE
     ctx = ctx or Context(device, validate_budget=cfg.validate_budget, progress=say)
     reps = cfg.reps if reps is None else reps
     warmup = cfg.warmup if warmup is None else warmup
-    features = feature_support(ctx)
-    if not native:
-        features["native"] = "disabled (--no-native)"
-    items = build_suite(ctx, cfg, features)
+    if suite == "emulator":
+        native = False
+        features = {"native": "not part of the emulator suite"}
+        items = build_emulator_suite(ctx, cfg)
+    else:
+        features = feature_support(ctx)
+        if not native:
+            features["native"] = "disabled (--no-native)"
+        items = build_suite(ctx, cfg, features)
     if only:
         items = [it for it in items if any(o in it.name for o in only)]
     rec = records.new_record(suite, device=records.device_info(ctx.rt),

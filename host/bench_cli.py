@@ -26,6 +26,9 @@ __all__ = ["add_bench_parser", "build_parser", "cmd_bench", "main"]
 
 def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--full", action="store_true", help="run the full suite instead of the quick one")
+    p.add_argument("--emulator", action="store_true",
+                   help="run the emulator suite: the INTEL_FPGA device pipeline on Intel's FPGA "
+                        "emulator (lscem[intel]), NUM_CU x CHANNEL_DEPTH")
     p.add_argument("--only", nargs="+", metavar="TEXT", default=None,
                    help="run only benchmarks whose name contains one of these")
     p.add_argument("--reps", type=int, default=None, help="timed repetitions (default: suite's)")
@@ -103,8 +106,12 @@ def cmd_bench(args) -> int:
     from lscem.bench.suites import run_suite
 
     say = _say(args.quiet)
-    suite = "full" if args.full else "quick"
-    say(f"lscem bench: {suite} suite (PoCL figures are CPU emulation, not FPGA performance)")
+    if args.full and args.emulator:
+        print("lscem bench: error: --full and --emulator are two suites; choose one", file=sys.stderr)
+        return 2
+    suite = "emulator" if args.emulator else "full" if args.full else "quick"
+    say(f"lscem bench: {suite} suite (PoCL and FPGA-emulator figures are CPU emulation, not "
+        f"FPGA performance)")
     rec = run_suite(suite, device=args.device, only=args.only, reps=args.reps,
                     warmup=args.warmup, progress=say, native=not args.no_native)
     path = records.write_record(rec, args.output if args.plot is None else None)

@@ -38,7 +38,6 @@ with the kernel's name rather than with a wrong image.
 from __future__ import annotations
 
 import dataclasses
-import threading
 import time
 from typing import Any
 
@@ -252,7 +251,6 @@ class DevicePipeline(Strategy):
     def __init__(self, rt, *, watchdog_s: float | None = None):
         super().__init__(rt)
         self.watchdog_s = watchdog_s
-        self._lock = threading.Lock()
         #: fault injection for tests: stage -> packets added to its ray_count, so that
         #: it waits for (or leaves behind) elements its neighbour never sends (or takes)
         self.fault: dict[str, int] = {}
@@ -266,7 +264,12 @@ class DevicePipeline(Strategy):
         return WATCHDOG_MIN_S + WATCHDOG_S_PER_MSAMPLE * launch.samples / 1e6
 
     def run(self, launch, counts):
-        self.rt.check_usable()
+        # one frame at a time per runtime: frames of the same program share its channels
+        with self.rt.device_pipeline_lock:
+            self.rt.check_usable()
+            return self._run(launch, counts)
+
+    def _run(self, launch, counts):
         v = launch.values
         ncu = v["NUM_CU"]
         count = launch.packets
@@ -281,10 +284,9 @@ class DevicePipeline(Strategy):
                 knl = self.rt.kernel(self.kernel_file, v, f"{stage}_{c}")
                 _check_arity(knl, stage, args)
                 q = self.rt.stage_queue(stage, c)
-                with self._lock:        # the arguments are captured at enqueue
-                    knl.set_args(*args)
-                    events[(stage, c)] = cl.enqueue_nd_range_kernel(
-                        q, knl, (1,), (1,), wait_for=launch.wait_for)
+                knl.set_args(*args)     # captured at enqueue (under the runtime's lock)
+                events[(stage, c)] = cl.enqueue_nd_range_kernel(
+                    q, knl, (1,), (1,), wait_for=launch.wait_for)
                 q.flush()
         self._watch(events, self.deadline_s(launch))
         return _ms(events.values())

@@ -174,8 +174,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "pocl-large-brick": {"BRICK": 16, "NUM_CU": 2, "PAIR_READS": 1},
     "pocl-unbricked": {"BRICK": 1, "NUM_CU": 2, "PAIR_READS": 0},
     # Intel's FPGA emulator (lscem[intel]): the INTEL_FPGA design, every stage replica a
-    # thread; NUM_CU measured (docs/fpga.md)
-    "intel-fpga-emu": {"BRICK": 8, "NUM_CU": 2, "CHANNEL_DEPTH": 512},
+    # thread.  Measured (docs/fpga.md): one replica per stage and deep FIFOs are fastest
+    # there (fewer blocked threads on 2 cores); 1024 is the deepest its compiler takes
+    # without a "large channel" warning
+    "intel-fpga-emu": {"BRICK": 8, "NUM_CU": 1, "CHANNEL_DEPTH": 1024},
     "stratix10": {"BRICK": 16, "NUM_CU": 4, "CHANNEL_DEPTH": 512},
     # Vitis replicates compute units at link time (v++ --connectivity.nk), so the
     # kernel source is built with one

@@ -255,6 +255,9 @@ class Runtime:
         self._lock = threading.Lock()
         self.binaries: dict[str, object] = {}     # kernel file -> lscem.binary.Binary
         self.broken: str | None = None
+        #: held by a device pipeline for a whole frame: frames of one program share its
+        #: channels, so they must not interleave (lscem.launch.DevicePipeline)
+        self.device_pipeline_lock = threading.Lock()
 
     @property
     def target_define(self) -> str | None:

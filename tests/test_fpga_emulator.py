@@ -91,9 +91,10 @@ def _emu_renderer(emu, **kw):
 
 def test_the_intel_fpga_build_is_what_runs(emu, vol):
     """The emulator runs the replicated task kernels of the -DINTEL_FPGA build."""
-    r = _emu_renderer(emu)
+    r = _emu_renderer(emu, NUM_CU=3)
     assert r.describe()["target"] == "-DINTEL_FPGA" and r.preset == "intel-fpga-emu"
     f = r.render(vol, lscem.View(size=SIZE), "mip")
+    assert f.params["NUM_CU"] == 3
     values = f.params
     prg = emu.program("raycast_pipeline.cl", values)
     names = set(prg.get_info(cl.program_info.KERNEL_NAMES).split(";"))
@@ -107,7 +108,7 @@ def test_the_intel_fpga_build_is_what_runs(emu, vol):
 @pytest.mark.parametrize("mode", lscem.MODES)
 def test_every_mode_matches_pocl(emu, runtime, vol, mode):
     view = lscem.View(rotate=OBLIQUE, size=SIZE)
-    got = _emu_renderer(emu).render(vol, view, mode, **_kw(mode))
+    got = _emu_renderer(emu, NUM_CU=2).render(vol, view, mode, **_kw(mode))
     _assert_same(got, _reference(runtime, vol, view, mode), vol)
 
 
@@ -307,3 +308,44 @@ def test_platform_targets():
     assert platform_target("Intel(R) OpenCL") is None
     assert platform_target("Portable Computing Language") is None
     assert platform_target("Xilinx") == "XILINX_FPGA"
+
+
+_FIFO_SRC = """
+#pragma OPENCL EXTENSION cl_intel_channels : enable
+channel int c __attribute__((depth(DEPTH)));
+__attribute__((max_global_work_dim(0))) __kernel void produce(int n)
+{ for (int i = 0; i < n; i++) write_channel_intel(c, i); }
+__attribute__((max_global_work_dim(0))) __kernel void consume(int n, __global int* out)
+{ int s = 0; for (int i = 0; i < n; i++) s += read_channel_intel(c) == i; out[0] = s; }
+"""
+
+
+@pytest.mark.parametrize("depth", [4, 512])
+def test_the_emulator_honours_channel_depth(emu, depth):
+    """The premise of the depth tests: a producer alone fills exactly `depth` elements
+    and then blocks until a consumer drains the channel (so a design that needs deeper
+    FIFOs deadlocks here as on hardware)."""
+    import time
+
+    with emu.build_log_filter():
+        prg = cl.Program(emu.context, _FIFO_SRC).build(options=[f"-DDEPTH={depth}"])
+    produce, consume = cl.Kernel(prg, "produce"), cl.Kernel(prg, "consume")
+    qp, qc = emu.stage_queue("fifo-p", depth), emu.stage_queue("fifo-c", depth)
+    out = cl.Buffer(emu.context, cl.mem_flags.READ_WRITE, size=4)
+    fits = produce(qp, (1,), (1,), np.int32(depth))
+    qp.flush()
+    fits.wait()                                         # depth elements fit: it finishes
+    drain = consume(qc, (1,), (1,), np.int32(depth), out)
+    drain.wait()
+    n = depth + 16
+    ev = produce(qp, (1,), (1,), np.int32(n))
+    qp.flush()
+    time.sleep(1.0)
+    assert ev.command_execution_status != cl.command_execution_status.COMPLETE
+    done = consume(qc, (1,), (1,), np.int32(n), out)
+    qc.flush()
+    done.wait()
+    ev.wait()
+    got = np.empty(1, np.int32)
+    cl.enqueue_copy(qc, got, out).wait()
+    assert got[0] == n                                  # every element, in order

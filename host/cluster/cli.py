@@ -151,7 +151,8 @@ def _run(comm, args, state) -> int:
     view = view_from_args(args)
     device = args.device.split(",") if args.device and "," in args.device else args.device
     mr = MPIRenderer(comm, device, timeout=timeout, variant=args.variant, layout=args.layout,
-                     preset=args.preset)
+                     preset=args.preset, skip=args.skip, binary=args.binary,
+                     watchdog_s=args.watchdog)
     data, spacing, desc = _source(args, rank, mr.msg)
     state["collective"] = False  # a slab's own error (e.g. NaN) is seen by one rank
     dv = mr.distribute(data, spacing, description=desc)

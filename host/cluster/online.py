@@ -587,7 +587,8 @@ def run_acquire_mpi(args) -> int:
             idle = _idle_timeout(timeout)
             device = args.device.split(",") if args.device and "," in args.device else args.device
             mr = MPIRenderer(comm, device, timeout=timeout, abort=False, variant=args.variant,
-                             layout=args.layout, preset=args.preset)
+                             layout=args.layout, preset=args.preset, binary=args.binary,
+                             watchdog_s=args.watchdog)
             if rank != 0:
                 eight = getattr(args, "bits", None) == 8 or (
                     getattr(args, "source", "phantom") == "phantom" and args.dtype == "uint8")
