@@ -868,6 +868,8 @@ class Session:
 
                     with self._cond:
                         self._render_failed = True
+                        if self.render_error is not None:   # keep the first: the cause
+                            continue
                         self.render_error = {"type": type(exc).__name__,
                                              "message": str(exc).splitlines()[0] if str(exc)
                                              else type(exc).__name__,

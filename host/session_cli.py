@@ -437,10 +437,11 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
             _write_gif(gif, [acc_u8[c] for c in counts], args.frame_ms)
             outputs["animation"] = str(gif)
         if cfg.overview_view is not None and nz >= 2:
-            if session.overview_nz < nz:
+            if session.overview_nz < nz and session.render_error is None:
                 fr = session.render()
                 _write_u8_png(out / "overview.png", _to_u8(fr.image, window))
-            outputs["overview"] = str(out / "overview.png")
+            if (out / "overview.png").is_file():
+                outputs["overview"] = str(out / "overview.png")
     extra = {"source": desc, "backfilled": backfilled, "interrupted": interrupted}
     if report_extra is not None:
         extra.update(report_extra())
@@ -460,7 +461,12 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
     if session.render_error is not None:
         print(f"lscem: error: rendering failed: {session.render_error['type']}: "
               f"{session.render_error['message']} -- all {nz} slices are in {rec_path}",
-              file=sys.stderr)
+              file=sys.stderr, flush=True)
+        if getattr(getattr(renderer, "rt", None), "broken", None):
+            # a stalled device pipeline: its blocked tasks would keep a normal exit
+            # waiting forever; everything is written, so leave at once
+            sys.stdout.flush()
+            os._exit(1)
         return 1
     if interrupted:
         print(f"lscem: interrupted after {nz} of {n} slices (kept in {rec_path})",

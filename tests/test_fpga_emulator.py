@@ -289,6 +289,29 @@ def test_cli_stall_exits_with_a_message(emu, tmp_path):
     assert not (tmp_path / "x.png").exists()
 
 
+def test_cli_acquire_keeps_everything_when_the_pipeline_stalls(emu, tmp_path):
+    """A stall during acquisition: every slice is still recorded, the report names the
+    stall, and the process exits (status 1, a render error) instead of hanging."""
+    import tifffile
+
+    out = tmp_path / "s"
+    r = subprocess.run([sys.executable, "-c", _CLI_STALL, "acquire", "--device", EMU,
+                        "--variant", "pipeline", "--phantom-shape", "6x32x32", "--size", "32x32",
+                        "--overview-size", "32x32", "--interval", "0", "--watchdog", "2",
+                        "--out", str(out), "--quiet"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 1, (r.returncode, r.stderr)
+    assert "stage composite did not finish" in r.stderr and "all 6 slices are in" in r.stderr
+    rep = json.loads((out / "session.json").read_text())
+    assert rep["totals"]["slices"] == 6
+    # the session's kernel warm-up stalls first (and is not fatal); the live render then
+    # finds the runtime broken, with the stall's message
+    assert rep["render_error"]["type"] in ("PipelineStall", "RuntimeBroken")
+    assert "stage composite did not finish" in rep["render_error"]["message"]
+    with tifffile.TiffFile(out / "recording.tif") as t:
+        assert len(t.pages) == 6
+
+
 def test_cli_acquire_accumulates_through_the_device_pipeline(emu, tmp_path):
     out = tmp_path / "session"
     r = subprocess.run([sys.executable, "-m", "lscem.cli", "acquire", "--device", EMU,
