@@ -372,3 +372,19 @@ def test_the_emulator_honours_channel_depth(emu, depth):
     got = np.empty(1, np.int32)
     cl.enqueue_copy(qc, got, out).wait()
     assert got[0] == n                                  # every element, in order
+
+
+@pytest.mark.parametrize("variant", ["ndrange", "pipeline"])
+def test_intels_cpu_runtime_renders_what_pocl_does(runtime, vol, variant):
+    """The other runtime lscem[intel] brings: an ordinary CPU device (emulated channels),
+    its benign build logs filtered under the strict warning rules."""
+    try:
+        rt = Runtime("Intel(R) OpenCL")
+    except NoDeviceError as e:
+        pytest.skip(f"Intel's CPU runtime is not available: pip install 'lscem[intel]' ({e})")
+    assert rt.target is None
+    view = lscem.View(rotate=OBLIQUE, size=SIZE)
+    r = lscem.Renderer(runtime=rt, variant=variant)
+    for mode in ("mip", "alpha"):
+        got = r.render(vol, view, mode, **_kw(mode))
+        _assert_same(got, _reference(runtime, vol, view, mode, layout=r.layout), vol)
