@@ -300,21 +300,24 @@ class DevicePipeline(Strategy):
             failed = {k: s for k, s in status.items() if s < 0}
             if failed:
                 (stage, c), s = next(iter(failed.items()))
-                raise PipelineStall(f"pipeline stage {stage}_{c} failed on "
-                                    f"{self.rt.info.device!r} (OpenCL status {s})")
+                msg = (f"pipeline stage {stage}_{c} failed on {self.rt.info.device!r} "
+                       f"(OpenCL status {s})")
+                if not all(x == complete or x < 0 for x in status.values()):
+                    self.rt.broken = msg + "; the other stages may wait on it forever"
+                raise PipelineStall(msg)
             if all(s == complete for s in status.values()):
                 return
             if time.monotonic() > t_end:
                 break
             time.sleep(nap)
-            nap = min(nap * 2, 0.02)
+            nap = min(nap * 2, 0.005)
         running = [f"{s}_{c}" for s in STAGES for (st, c) in sorted(events) if st == s
                    and status[(st, c)] != complete]
         done = [f"{s}_{c}" for s in STAGES for (st, c) in sorted(events) if st == s
                 and status[(st, c)] == complete]
         first = running[0].rsplit("_", 1)[0]
         msg = (f"pipeline stalled on {self.rt.info.device!r}: stage {first} did not finish "
-               f"within {deadline_s:.0f} s (still running: {', '.join(running)}; finished: "
+               f"within {deadline_s:g} s (still running: {', '.join(running)}; finished: "
                f"{', '.join(done) or 'none'}); {first} waits on a channel that its neighbour "
                f"never fills or drains")
         self.rt.broken = msg + " (its tasks cannot be cancelled)"

@@ -197,6 +197,24 @@ def list_devices() -> list[tuple[DeviceInfo, object]]:
     return out
 
 
+def _intel_hint(spec: str, devs) -> str:
+    """Why an Intel device asked for by name may be missing."""
+    from . import icd
+
+    if not re.search(r"intel|fpga|emulat", spec, re.I):
+        return ""
+    if any("Intel(R) FPGA" in i.platform or i.platform == "Intel(R) OpenCL" for i, _ in devs):
+        return ""
+    if not icd.intel_libraries():
+        return (". Intel's FPGA emulator and CPU runtime come with `pip install "
+                "'lscem[intel]'`")
+    if os.environ.get("LSCEM_NO_INTEL_ICD", "") not in ("", "0"):
+        return ". Intel's runtimes are installed but LSCEM_NO_INTEL_ICD is set"
+    return (". Intel's runtimes are installed but not listed: the ICD loader had already "
+            "read its list when lscem registered them (import lscem before the first OpenCL "
+            "call), or they failed to load (OCL_ICD_DEBUG=15 tells)")
+
+
 def select_device(spec: str | None = None):
     """The device to use, by the rules in the module docstring; returns (info, device)."""
     devs = list_devices()
@@ -218,7 +236,8 @@ def select_device(spec: str | None = None):
             if spec.lower() in f"{info.platform} / {info.device}".lower():
                 return info, d
         raise NoDeviceError(f"no OpenCL device matches {spec!r}; visible: "
-                            + "; ".join(f"{i.index} {i.platform} / {i.device}" for i, _ in devs))
+                            + "; ".join(f"{i.index} {i.platform} / {i.device}" for i, _ in devs)
+                            + _intel_hint(spec, devs))
     pocl = []
     for order, (info, d) in enumerate(devs):
         v = _pocl_version(d.platform)

@@ -271,3 +271,20 @@ def test_kernel_files_and_headers_ship(runtime):
     inc = kernel_dir() / "include"
     for h in ("frame.h", "march.h", "target.h"):
         assert (inc / h).is_file()
+
+
+def test_a_missing_intel_device_says_why(monkeypatch):
+    from lscem import runtime as rtm
+
+    pocl_only = [(i, d) for i, d in rtm.list_devices() if "Portable" in i.platform]
+    monkeypatch.setattr(rtm, "list_devices", lambda: pocl_only)
+    monkeypatch.setattr(icd, "intel_libraries", lambda: [])
+    with pytest.raises(rtm.NoDeviceError, match=r"pip install 'lscem\[intel\]'"):
+        rtm.select_device("FPGA Emulation")
+    monkeypatch.setattr(icd, "intel_libraries", lambda: [Path("/x/libintelocl_emu.so")])
+    monkeypatch.delenv("LSCEM_NO_INTEL_ICD", raising=False)
+    with pytest.raises(rtm.NoDeviceError, match="import lscem before the first OpenCL call"):
+        rtm.select_device("FPGA Emulation")
+    with pytest.raises(rtm.NoDeviceError) as e:
+        rtm.select_device("no such board")
+    assert "lscem[intel]" not in str(e.value)
