@@ -136,7 +136,7 @@ def check_device(rt) -> np.dtype:
     fields = frame_fields()
     with rt.build_log_filter():
         prg = cl.Program(rt.context, probe_source()).build(
-            options=["-I", str(kernel_dir() / "include")])
+            options=rt.platform_options() + ["-I", str(kernel_dir() / "include")])
     out = cl.Buffer(rt.context, cl.mem_flags.WRITE_ONLY, size=4 * (len(fields) + 1))
     prg.frame_layout(rt.queue, (1,), (1,), out)
     res = np.empty(len(fields) + 1, np.uint32)

@@ -44,6 +44,7 @@ __all__ = [
     "ChannelError",
     "RuntimeBroken",
     "BENIGN_LOG",
+    "PLATFORM_OPTIONS",
     "platform_target",
     "DeviceInfo",
     "list_devices",
@@ -86,6 +87,13 @@ BENIGN_LOG = {
         r"remark: .*(vectoriz|Vectoriz).*",
         r"remark: <unknown>:\d+:\d+: \d+ instructions in function",
     ],
+}
+
+#: Build options a platform needs, by platform-name pattern, with the reason.
+PLATFORM_OPTIONS = {
+    # Oclgrind 21.10 aborts on the LLVM intrinsic llvm.experimental.noalias.scope.decl,
+    # which clang's optimiser emits for restrict pointers; unoptimised code has none
+    r"^Oclgrind$": ["-cl-opt-disable"],
 }
 
 # pyopencl's own framing of build logs in its warnings
@@ -288,7 +296,12 @@ class Runtime:
         opts = list(_params.build_options(values))
         if self.target:
             opts.append(self.target_define)
-        return opts
+        return opts + self.platform_options()
+
+    def platform_options(self) -> list[str]:
+        """The options this device's platform needs (:data:`PLATFORM_OPTIONS`)."""
+        return [o for plat, extra in PLATFORM_OPTIONS.items()
+                if re.search(plat, self.device.platform.name) for o in extra]
 
     def check_usable(self) -> None:
         if self.broken:

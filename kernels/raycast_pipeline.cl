@@ -71,7 +71,8 @@
 /* A composited packet: the lanes' partial pixels (composite.h), where they go. */
 typedef struct {
     partialL value;
-    int pixel, nvalid, pad0, pad1;
+    int pixel, nvalid;
+    int pad[2 + LANES_TAIL_PAD];   /* to the struct's alignment; zeroed (lanes.h) */
 } pixels_t;
 
 CHANNEL(packet_t, rays)
@@ -201,7 +202,8 @@ static inline void composite_body(const uint cu, composite_PARAMS)
         px.value = packet_result(&s, &pk, &f, prev);
         px.pixel = pk.pixel;
         px.nvalid = pk.nvalid;
-        px.pad0 = px.pad1 = 0;
+        for (int k = 0; k < 2 + LANES_TAIL_PAD; k++)
+            px.pad[k] = 0;
         CHAN_WRITE(pixels, px);
     }
     CHAN_CLOSE_READ(meta);

@@ -102,7 +102,7 @@ static inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, fl
 #else /* MODE_ALPHA */
     v = select(v, (floatL)(cp.x), v != v);
     floatL u = clamp((v - cp.x) * cp.y, 0.0f, 1.0f) * (float)(TF_SIZE - 1);
-    intL i = min(cvt_intL(u), TF_SIZE - 2);
+    intL i = min(cvt_intL(u), (intL)(TF_SIZE - 2));      /* (intL): see locate() */
     floatL f = u - cvt_floatL(i);
     floatL r, g, b, a;
     for (int l = 0; l < LANES; l++) {

@@ -58,6 +58,19 @@ typedef LSCEM_CAT(uint, LANES) uintL;
 
 #define ALL_LANES ((intL)(0) == (intL)(0))
 
+/* Ints that pad four trailing ints of a struct of floatL fields to the struct's
+ * alignment, sizeof(floatL): none up to LANES 4, 4 for LANES 8, 12 for LANES 16.  The
+ * channel structs make this padding an explicit, zeroed field: a channel moves whole
+ * structs, and uninitialised padding travelling with them is what a checker (Oclgrind's
+ * uninitialised-value plugin) rightly reports. */
+#if LANES == 8
+#define LANES_TAIL_PAD 4
+#elif LANES == 16
+#define LANES_TAIL_PAD 12
+#else
+#define LANES_TAIL_PAD 0
+#endif
+
 /* Lane-wise minimum and maximum of an intL, as int. */
 static inline int lanes_min(intL v)
 {

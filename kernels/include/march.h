@@ -42,6 +42,9 @@ typedef struct {
     intL n0, nend;       /* each lane's samples [n0, nend), global sample indices */
     int first, steps;    /* the union of the lanes' ranges: [first, first + steps) */
     int pixel, nvalid;   /* the pixel of lane 0; lanes inside the image */
+#if LANES_TAIL_PAD
+    int pad[LANES_TAIL_PAD];   /* zeroed (lanes.h) */
+#endif
 } packet_t;
 
 #define NO_STATE ((const comp_t*)0)
@@ -68,6 +71,10 @@ static inline packet_t packet_setup(const frame_t* f, int px0, int py,
     pk.x = p.x + (float)pk.first * f->dstep.x;
     pk.y = p.y + (float)pk.first * f->dstep.y;
     pk.z = p.z + (float)pk.first * f->dstep.z - (float)f->z0;   /* into the buffer's frame */
+#if LANES_TAIL_PAD
+    for (int i = 0; i < LANES_TAIL_PAD; i++)
+        pk.pad[i] = 0;
+#endif
     return pk;
 }
 

@@ -92,9 +92,11 @@ static inline cellL locate(floatL x, floatL y, floatL z, const frame_t* f)
     y = clamp(y, 0.0f, (float)(f->ny - 1));
     z = clamp(z, 0.0f, (float)(f->nz - 1));
     cellL c;
-    c.i = min(cvt_intL(x), f->nx - 2);
-    c.j = min(cvt_intL(y), f->ny - 2);
-    c.k = min(cvt_intL(z), f->nz - 2);
+    /* (intL) on the scalar: Oclgrind 21.10 reads the scalar of an integer
+     * min(vector, scalar) lane-wise, out of bounds (the vector form means the same) */
+    c.i = min(cvt_intL(x), (intL)(f->nx - 2));
+    c.j = min(cvt_intL(y), (intL)(f->ny - 2));
+    c.k = min(cvt_intL(z), (intL)(f->nz - 2));
     c.fx = x - cvt_floatL(c.i);
     c.fy = y - cvt_floatL(c.j);
     c.fz = z - cvt_floatL(c.k);
@@ -120,26 +122,35 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
     }
 #elif PAIR_READS && !defined(VOXEL_TYPE_FLOAT32)
     /* PAIR_READS (CPU builds): the two x-neighbours of a row are adjacent, so one read
-     * of twice the voxel width gets both, packed: four reads per sample instead of
-     * eight, split lane-wise afterwards.  The read is misaligned for odd x, which x86
-     * tolerates; other targets build with PAIR_READS=0. */
+     * of twice the voxel width gets both, packed (first voxel in the low bits on a
+     * little-endian device): four reads per sample instead of eight, split lane-wise
+     * afterwards.  The pair starts at any x, so the wide word is read through a type
+     * aligned like one voxel (pair_t): a plain cast to uint/ushort would be a misaligned
+     * access, undefined behaviour in OpenCL C (Oclgrind reports it, tests/test_oclgrind.py).
+     * On x86 it is one unaligned load either way.  vload2 says the same thing but PoCL 3.0
+     * turns it into two narrow loads: 2.2-2.5x slower MIP on the 512^2 oblique bench. */
+#if !defined(__ENDIAN_LITTLE__)
+#error "PAIR_READS=1 assumes a little-endian device; build with PAIR_READS=0"
+#endif
 #if defined(VOXEL_TYPE_UINT8)
-    typedef ushort pair_t;
+    typedef ushort __attribute__((aligned(1))) pair_t;
     const uint mask = 0xffu, shift = 8u;
 #else
-    typedef uint pair_t;
+    typedef uint __attribute__((aligned(2))) pair_t;
     const uint mask = 0xffffu, shift = 16u;
 #endif
+#define PAIR_WORD(p) (*(__global const pair_t*)(p))
     const int sy = f->nx, sz = f->nx * f->ny;
     intL b = (c.k * f->ny + c.j) * f->nx + c.i;
     uintL w0, w1, w2, w3;
     for (int l = 0; l < LANES; l++) {
         __global const voxel_t* q = vol + LI(b, l);
-        LU(w0, l) = *(__global const pair_t*)q;
-        LU(w1, l) = *(__global const pair_t*)(q + sy);
-        LU(w2, l) = *(__global const pair_t*)(q + sz);
-        LU(w3, l) = *(__global const pair_t*)(q + sz + sy);
+        LU(w0, l) = PAIR_WORD(q);
+        LU(w1, l) = PAIR_WORD(q + sy);
+        LU(w2, l) = PAIR_WORD(q + sz);
+        LU(w3, l) = PAIR_WORD(q + sz + sy);
     }
+#undef PAIR_WORD
     g0 = as_intL(w0 & mask); g1 = as_intL(w0 >> shift);
     g2 = as_intL(w1 & mask); g3 = as_intL(w1 >> shift);
     g4 = as_intL(w2 & mask); g5 = as_intL(w2 >> shift);
