@@ -29,6 +29,7 @@ __all__ = [
     "VOXEL_TYPES",
     "MODES",
     "LAYOUTS",
+    "MARCHES",
     "ParamError",
     "resolve",
     "validate",
@@ -51,6 +52,9 @@ MODES = ("mip", "minip", "average", "nearest", "alpha")
 
 #: Volume layouts.
 LAYOUTS = ("linear", "cubic")
+
+#: Ray march arithmetic.
+MARCHES = ("float", "fixed")
 
 
 def _pow2(v: int) -> bool:
@@ -99,6 +103,21 @@ PARAMS: dict[str, Param] = {
             "addressing uses shifts and masks.",
             lambda v: isinstance(v, int) and _pow2(v) and v <= 64,
             "power of two, 1..64",
+        ),
+        Param(
+            "MARCH", "float",
+            "Ray march arithmetic: `float` (positions += dstep in float32) or `fixed` "
+            "(integer positions with FIX_BITS fractional bits: the march's only "
+            "loop-carried value is an integer add, II 1 on an FPGA; sample n lies at "
+            "exactly P0 + n*D in every slab).",
+            lambda v: v in MARCHES, "one of " + ", ".join(MARCHES),
+            choices=MARCHES,
+        ),
+        Param(
+            "FIX_BITS", 16,
+            "Fractional bits of the fixed-point march (MARCH=fixed): positions up to "
+            "2^(30 - FIX_BITS) voxels, trilinear weights in steps of 2^-FIX_BITS.",
+            lambda v: isinstance(v, int) and 8 <= v <= 20, "8..20",
         ),
         Param(
             "MODE", "mip",
@@ -177,11 +196,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     # thread.  Measured (docs/fpga.md): one replica per stage and deep FIFOs are fastest
     # there (fewer blocked threads on 2 cores); 1024 is the deepest its compiler takes
     # without a "large channel" warning
-    "intel-fpga-emu": {"BRICK": 8, "NUM_CU": 1, "CHANNEL_DEPTH": 1024},
-    "stratix10": {"BRICK": 16, "NUM_CU": 4, "CHANNEL_DEPTH": 512},
+    "intel-fpga-emu": {"BRICK": 8, "NUM_CU": 1, "CHANNEL_DEPTH": 1024, "MARCH": "fixed"},
+    "stratix10": {"BRICK": 16, "NUM_CU": 4, "CHANNEL_DEPTH": 512, "MARCH": "fixed"},
     # Vitis replicates compute units at link time (v++ --connectivity.nk), so the
     # kernel source is built with one
-    "alveo-u280": {"BRICK": 8, "NUM_CU": 1, "CHANNEL_DEPTH": 256},
+    "alveo-u280": {"BRICK": 8, "NUM_CU": 1, "CHANNEL_DEPTH": 256, "MARCH": "fixed"},
 }
 
 

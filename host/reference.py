@@ -9,8 +9,13 @@ Which samples a ray takes is decided the way the kernels specify it, in float32:
 ray's sample-0 position ``p00 + px*du + py*dv`` and the bounds ``(lo - p) / d`` are
 evaluated in float32 arithmetic (NumPy float32, no fused multiply-add), so that a sample
 lying within rounding of the volume's faces is in or out for both alike.  The values are
-then taken at the float64 positions ``P + n * D``.  :func:`reference_render` also returns
-how many rays decide differently in float64 (``ambiguous``), a sanity figure.
+then taken at the float64 positions ``P + n * D`` (``march="float"``: the kernel adds D
+in float32, so the two differ in the last bits), or, for the fixed-point march
+(``march="fixed"``, build parameter ``MARCH``), at exactly the positions the kernel
+takes: ``(P0 + n * D0) / 2**fix_bits`` with ``P0 = rint(P * 2**fix_bits)`` and
+``D0 = rint(D * 2**fix_bits)`` from the float32 values, in int64.
+:func:`reference_render` also returns how many rays decide differently in float64
+(``ambiguous``), a sanity figure.
 """
 
 from __future__ import annotations
@@ -74,8 +79,30 @@ def _ranges(p, d, bounds, dtype):
     return np.where(ok, nmin, 0).astype(np.int64), np.where(ok, cnt, 0).astype(np.int64)
 
 
+def _ranges_exact(p, d, bounds):
+    """Sample index range per ray for integer positions p + n*d (the fixed-point march):
+    lo (<) <= p + n*d <= hi exactly, by Python's floor division."""
+    nmin = np.full(p.shape[:-1], -(10 ** 9), np.int64)
+    nmax = np.full(p.shape[:-1], 10 ** 9, np.int64)
+    for a, (lo, hi, lopen) in enumerate(bounds):
+        da, pa = int(d[a]), p[..., a]
+        if da > 0:
+            nmin = np.maximum(nmin, (lo - pa) // da + 1 if lopen else -((pa - lo) // da))
+            nmax = np.minimum(nmax, (hi - pa) // da)
+        elif da < 0:
+            nmax = np.minimum(nmax, -((pa - lo) // da) - 1 if lopen else (lo - pa) // da)
+            nmin = np.maximum(nmin, -((pa - hi) // da))
+        else:
+            inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
+            nmin = np.where(inside, nmin, 10 ** 9)
+            nmax = np.where(inside, nmax, -(10 ** 9))
+    ok = nmax >= nmin
+    return np.where(ok, nmin, 0), np.where(ok, nmax - nmin + 1, 0)
+
+
 def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert=None,
-                     tf_size=256, z_offset=0, global_nz=None, geometry=None):
+                     tf_size=256, z_offset=0, global_nz=None, geometry=None, march="float",
+                     fix_bits=16):
     """Render ``stack`` (z, y, x) in float64; returns (partial (H, W, 4), info dict).
 
     ``stack`` may be one part of a larger volume: its first slice has global index
@@ -84,8 +111,11 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
 
     ``geometry`` = (p00, du, dv, dstep, dt) overrides :func:`reference_geometry`, so that
     a test can hand both sides bit-identical float32 ray parameters (after checking
-    separately that the two geometries agree).
+    separately that the two geometries agree).  ``march``/``fix_bits``: the kernel's
+    MARCH and FIX_BITS (see the module docstring).
     """
+    if march not in ("float", "fixed"):
+        raise ValueError(f"march must be 'float' or 'fixed', got {march!r}")
     vol = np.asarray(stack, dtype=np.float64)
     nzl, ny, nx = vol.shape
     gnz = global_nz if global_nz is not None else z_offset + nzl
@@ -104,6 +134,14 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
     n0_64, cnt_64 = _ranges(p32.astype(np.float64), dstep, bounds, np.float64)
     ambiguous = int(np.count_nonzero((n0 != n0_64) | (cnt != cnt_64)))
     p = p32.astype(np.float64)
+    if march == "fixed":
+        # the kernel's integers: P0 and D rounded once, the samples inside decided on them
+        one = 2.0 ** int(fix_bits)
+        p_fix = np.clip(np.rint(p * one), -2.0 ** 30, 2.0 ** 30).astype(np.int64)
+        d_fix = np.rint(dstep.astype(f32).astype(np.float64) * one).astype(np.int64)
+        fbounds = [(int(round(lo * one)), int(round(hi * one)), lopen)
+                   for lo, hi, lopen in bounds]
+        n0, cnt = _ranges_exact(p_fix, d_fix, fbounds)
     out = np.zeros((h, w, 4))
     if mode == "mip":
         out[..., 0] = -np.inf
@@ -123,7 +161,10 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
         if not act.any():
             break
         n = (n0 + i)[act]
-        pos = p[act] + n[:, None] * dstep[None, :]
+        if march == "fixed":
+            pos = (p_fix[act] + n[:, None] * d_fix[None, :]) / one
+        else:
+            pos = p[act] + n[:, None] * dstep[None, :]
         coords = np.stack([pos[:, 2] - z_offset, pos[:, 1], pos[:, 0]])
         coords[0] = np.clip(coords[0], 0, nzl - 1)
         coords[1] = np.clip(coords[1], 0, ny - 1)

@@ -374,7 +374,7 @@ class Renderer:
         partial = np.empty((h, w, 4), np.float32)
         cl.enqueue_copy(self.rt.queue, partial, out).wait()
         image, depth = finish(mode, partial)
-        samples = int(sample_ranges(job.geometry, z_lo, z_hi, lo_open)[1].sum())
+        samples = int(sample_ranges(job.geometry, z_lo, z_hi, lo_open, _fix_bits(job.values))[1].sum())
         return Frame(mode=mode, partial=partial, image=image, depth=depth, kernel_ms=ms,
                      samples=samples, geometry=job.geometry, view=view, variant=self.variant,
                      layout=self.layout, params=job.values, access=self.last_access,
@@ -392,6 +392,13 @@ class Renderer:
         gshape = vol.global_shape
         geom = ray_geometry(view, (max(gshape[0], 2),) + gshape[1:], vol.spacing)
         values = self.params_for(mode, vol.dtype)
+        if values["MARCH"] == "fixed":
+            limit = 1 << (30 - values["FIX_BITS"])
+            if max(gshape) >= limit:
+                raise RenderError(
+                    f"the fixed-point march (MARCH=fixed, FIX_BITS={values['FIX_BITS']}) holds "
+                    f"positions up to {limit} voxels; this volume is {gshape[2]}x{gshape[1]}"
+                    f"x{gshape[0]}: build with a smaller FIX_BITS or MARCH=float")
         cp = np.zeros(4, np.float32)
         tf_table = np.zeros((values["TF_SIZE"], 4), np.float32)
         if mode == "nearest":
@@ -441,9 +448,9 @@ class Renderer:
             buffers={"vol": dv.buffer, "frame": frame_buf, "tf": job.tf, "keys": keys,
                      "prev": prev if prev is not None else self._dummy(), "out": out},
             width=w, height=h,
-            steps=packet_steps(g, z_lo, z_hi, lo_open, lanes)
+            steps=packet_steps(g, z_lo, z_hi, lo_open, lanes, _fix_bits(job.values))
             if self.strategy.name == "emulated-pipeline" else 0,
-            samples=int(sample_ranges(g, z_lo, z_hi, lo_open)[1].sum())
+            samples=int(sample_ranges(g, z_lo, z_hi, lo_open, _fix_bits(job.values))[1].sum())
             if self.strategy.name == "device-pipeline" else 0,
             wait_for=wait_for)
         counts = self._counts(self.strategy.counter_slots(req) if counting else 0)
@@ -498,9 +505,18 @@ class Renderer:
         return self._dummy_buf
 
 
-def sample_ranges(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int):
-    """(first sample, samples) per ray inside [0,nx-1] x [0,ny-1] x [z_lo, z_hi] (float64
-    model of ray.h), each (H, W) int64."""
+def _fix_bits(values: dict) -> int | None:
+    """FIX_BITS where the build marches in fixed point, else None."""
+    return values["FIX_BITS"] if values.get("MARCH") == "fixed" else None
+
+
+def sample_ranges(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int,
+                  fix_bits: int | None = None):
+    """(first sample, samples) per ray inside [0,nx-1] x [0,ny-1] x [z_lo, z_hi], each
+    (H, W) int64: a float64 model of ray.h's float bounds, or, with ``fix_bits``
+    (MARCH=fixed), exactly the kernel's integer decision (ray_samples_fixed)."""
+    if fix_bits is not None:
+        return _fixed_sample_ranges(geom, z_lo, z_hi, lo_open, int(fix_bits))
     p = geom.origins()
     nmin = np.full(p.shape[:2], -np.inf)
     nmax = np.full(p.shape[:2], np.inf)
@@ -526,10 +542,52 @@ def sample_ranges(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int):
     return np.where(ok, nmin, 0).astype(np.int64), np.where(ok, cnt, 0).astype(np.int64)
 
 
-def packet_steps(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int, lanes: int) -> int:
+_FIX_LIMIT = 1 << 30
+
+
+def _fixed_sample_ranges(geom: RayGeometry, z_lo, z_hi, lo_open, fix_bits):
+    """The fixed-point march's sample ranges, in int64: sample-0 positions from the
+    kernel's float32 arithmetic ((p00 + px*du) + py*dv), scaled by 2^fix_bits and
+    rounded to nearest even, clamped to +-2^30; per axis the n with lo (<) <= P + n*D <=
+    hi, by floor division."""
+    f32 = np.float32
+    one = float(1 << fix_bits)
+    g4 = {k: np.asarray(getattr(geom, k), np.float64).astype(f32) for k in ("p00", "du", "dv", "dstep")}
+    px = np.arange(geom.width, dtype=f32)[None, :, None]
+    py = np.arange(geom.height, dtype=f32)[:, None, None]
+    p32 = (g4["p00"] + px * g4["du"]) + py * g4["dv"]
+    P = np.clip(np.rint(p32.astype(np.float64) * one), -_FIX_LIMIT, _FIX_LIMIT).astype(np.int64)
+    D = np.rint(g4["dstep"].astype(np.float64) * one).astype(np.int64)
+    big = 1_000_000_000
+    nmin = np.full(P.shape[:2], -big, np.int64)
+    nmax = np.full(P.shape[:2], big, np.int64)
+    nx, ny, _ = geom.dims
+    zl = int(np.rint(float(f32(z_lo)) * one))
+    zh = int(np.rint(float(f32(z_hi)) * one))
+    for a, (lo, hi, lopen) in enumerate([(0, (nx - 1) << fix_bits, 0),
+                                        (0, (ny - 1) << fix_bits, 0), (zl, zh, lo_open)]):
+        d, pa = int(D[a]), P[..., a]
+        if d > 0:
+            mn = (lo - pa) // d + 1 if lopen else -((pa - lo) // d)
+            mx = (hi - pa) // d
+        elif d < 0:
+            mx = -((pa - lo) // d) - 1 if lopen else (lo - pa) // d
+            mn = -((pa - hi) // d)
+        else:
+            inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
+            mn = np.where(inside, -big, big)
+            mx = np.where(inside, big, -big)
+        nmin = np.maximum(nmin, mn)
+        nmax = np.minimum(nmax, mx)
+    ok = nmax >= nmin
+    return np.where(ok, nmin, 0), np.where(ok, nmax - nmin + 1, 0)
+
+
+def packet_steps(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int, lanes: int,
+                 fix_bits: int | None = None) -> int:
     """Upper bound of the union sample range of any packet of ``lanes`` adjacent pixels
     (sizes the emulated sample channel; a wrong bound raises ChannelError, never more)."""
-    n0, cnt = sample_ranges(geom, z_lo, z_hi, lo_open)
+    n0, cnt = sample_ranges(geom, z_lo, z_hi, lo_open, fix_bits)
     h, w = cnt.shape
     pw = -(-w // lanes) * lanes
     big = np.iinfo(np.int64).max // 4

@@ -64,7 +64,8 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
         comp_init_from_packet(&s, q);
     ulong fetched = 0;
     COUNTED(ulong tf_words = 0; ulong fb_words = f.acc != 0 ? 4 * pk.nvalid : 0;)
-    pos3L at = packet_start(&pk);
+    mpos3L at = packet_start(&pk);
+    const mstep_t d = march_step(&f);
     intL n = (intL)(pk.first);
     for (int i = 0; i < pk.steps; i++) {                /* MARCH */
         int live;
@@ -74,7 +75,7 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
         floatL v = march_fetch(vol, at, &f, keys, &s, upd, &fetched);
         comp_step(&s, v, upd, n, f.dt, f.cp, tf);
         COUNTED(tf_words += COMP_TF_WORDS;)
-        march_advance(&at, &f);
+        march_advance(&at, d);
         n += 1;
     }
     partial_store(out + pk.pixel, packet_result(&s, &pk, &f, prev), pk.nvalid);

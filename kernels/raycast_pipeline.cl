@@ -141,16 +141,17 @@ static inline void sample_fetch_body(const uint cu, sample_fetch_PARAMS)
     CHAN_OPEN_WRITE(packet_t, meta)
     CHAN_OPEN_WRITE(floatL, samples)
     ulong fetched = 0;
+    const mstep_t d = march_step(&f);
     FOR_CU_SHARE(r, cu, ray_begin, ray_count) {
         packet_t pk;
         CHAN_READ(rays, pk);
         CHAN_WRITE(meta, pk);
-        pos3L at = packet_start(&pk);
+        mpos3L at = packet_start(&pk);
         PIPELINE_LOOP
         for (int i = 0; i < pk.steps; i++) {              /* MARCH */
             floatL v = march_fetch(vol, at, &f, keys, NO_STATE, ALL_LANES, &fetched);
             CHAN_WRITE(samples, v);
-            march_advance(&at, &f);
+            march_advance(&at, d);
         }
     }
     CHAN_CLOSE_READ(rays);

@@ -1,9 +1,10 @@
 """Accumulative rendering equals a full ray cast of the volume so far.
 
 Looking into the tissue (dstep_z > 0) each ray continues from its previous partial
-pixel with the same compositing operations as the full render; only the sample
-positions differ in the last bits (the slab's march starts at P + n0*D instead of
-adding D n0 times).  Looking from below the new slab is composited over the image.
+pixel with the same compositing operations as the full render; with the float march
+only the sample positions differ in the last bits (the slab's march starts at P + n0*D
+instead of adding D n0 times); with the fixed-point march (MARCH=fixed) they are the
+same integers.  Looking from below the new slab is composited over the image.
 Tolerance: 1e-5 of the value range (12-bit data: 0.04 grey levels), alpha 1e-5
 absolute (early termination off when looking from below, where it would cut the full
 ray but not the accumulated one); the sets of samples must match exactly (counts).
@@ -33,9 +34,10 @@ def _kw(mode, view_from_below):
     return {}
 
 
-@pytest.fixture(scope="module", params=["ndrange", "pipeline"])
+@pytest.fixture(scope="module", params=["ndrange", "pipeline", "ndrange-fixed"])
 def renderer(request, runtime):
-    return Renderer(variant=request.param, runtime=runtime)
+    variant, _, march = request.param.partition("-")
+    return Renderer(variant=variant, runtime=runtime, MARCH=march or "float")
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -137,3 +139,26 @@ def test_display_never_blocks_and_catches_up(renderer):
     img, n = acc.display()
     assert n == 5
     np.testing.assert_array_equal(img, stack.max(axis=0).astype(np.float32))
+
+
+@pytest.mark.parametrize("variant", ["ndrange", "pipeline"])
+@pytest.mark.parametrize("mode", MODES)
+def test_fixed_point_march_accumulates_bit_exactly(runtime, variant, mode):
+    """With MARCH=fixed a slab samples at the very integers the whole volume does, so
+    continuing rays from the image so far (the slab behind) gives the full render bit
+    for bit, every mode, after every slice (the float march differs in the last bits)."""
+    stack = smooth_volume((8, 23, 29), np.uint16, seed=13)
+    spacing = (2.0, 0.6, 0.5)
+    view = lscem.View(rotate=(30, 20, 0), size=(27, 21))
+    kw = _kw(mode, False)
+    r = Renderer(variant=variant, runtime=runtime, MARCH="fixed")
+    vol = lscem.Volume.growing(stack.shape[1:], stack.shape[0], stack.dtype, spacing)
+    acc = Accumulator(r, vol, view, mode, **kw)
+    for k in range(stack.shape[0]):
+        vol.append(stack[k])
+        up = acc.update()
+        if k == 0:
+            continue
+        full = r.render(lscem.Volume(stack[: k + 1], spacing, global_nz=stack.shape[0]),
+                        view, mode, **kw)
+        np.testing.assert_array_equal(up.partial, full.partial)

@@ -67,8 +67,9 @@ def _kw(mode):
     return {"tf": _tf()} if mode == "alpha" else {"threshold": 2200.0} if mode == "nearest" else {}
 
 
-def _reference(runtime, vol, view, mode, layout="cubic", **build):
-    r = lscem.Renderer(runtime=runtime, variant="ndrange", layout=layout, **build)
+def _reference(runtime, vol, view, mode, layout="cubic", march="fixed", **build):
+    """PoCL's NDRange image with the emulator preset's march (intel-fpga-emu: fixed)."""
+    r = lscem.Renderer(runtime=runtime, variant="ndrange", layout=layout, MARCH=march, **build)
     return r.render(vol, view, mode, **_kw(mode))
 
 
@@ -166,7 +167,7 @@ def test_accumulation_through_the_device_pipeline(emu, runtime, mode, rotate):
     r = _emu_renderer(emu)
     live = lscem.Volume.growing(stack.shape[1:], len(stack), stack.dtype, SPACING)
     acc = Accumulator(r, live, view, mode, **kw)
-    ref_r = lscem.Renderer(runtime=runtime, variant="ndrange", layout=r.layout)
+    ref_r = lscem.Renderer(runtime=runtime, variant="ndrange", layout=r.layout, MARCH="fixed")
     for k, s in enumerate(stack):
         live.append(s)
         up = acc.update()
@@ -387,4 +388,5 @@ def test_intels_cpu_runtime_renders_what_pocl_does(runtime, vol, variant):
     r = lscem.Renderer(runtime=rt, variant=variant)
     for mode in ("mip", "alpha"):
         got = r.render(vol, view, mode, **_kw(mode))
-        _assert_same(got, _reference(runtime, vol, view, mode, layout=r.layout), vol)
+        _assert_same(got, _reference(runtime, vol, view, mode, layout=r.layout,
+                                     march=got.params["MARCH"]), vol)

@@ -75,18 +75,25 @@ def test_axis_aligned_mip_equals_numpy_max(renderers, variant, dtype):
     np.testing.assert_array_equal(fb.image, stack.max(axis=0)[::-1].astype(np.float32))
 
 
+@pytest.mark.parametrize("march", ["float", "fixed"])
 @pytest.mark.parametrize("mode", ["mip", "minip", "average", "nearest", "alpha"])
 @pytest.mark.parametrize("rot", VIEWS)
-def test_ndrange_matches_reference(renderers, mode, rot):
+def test_ndrange_matches_reference(renderers, runtime, mode, rot, march):
+    """Both marches against the reference that follows them (float: the exact positions
+    P + n*D; fixed: the kernel's integer positions, exactly)."""
     dtype = np.uint16
     stack = smooth_volume((20, 33, 47), dtype)
     vol = lscem.Volume(stack, spacing=SPACING)
     view = lscem.View(rotate=rot, size=(40, 30), zoom=0.8, step=0.8)
     kw = _kw(mode, dtype)
-    f = renderers[("ndrange", "cubic")].render(vol, view, mode, **kw)
+    r = renderers[("ndrange", "cubic")] if march == "float" else \
+        Renderer(layout="cubic", runtime=runtime, MARCH="fixed")
+    f = r.render(vol, view, mode, **kw)
+    assert f.params["MARCH"] == march
     g = f.geometry
     ref, info = reference_render(stack, SPACING, view, mode,
-                                 geometry=(g.p00, g.du, g.dv, g.dstep, g.dt), **kw)
+                                 geometry=(g.p00, g.du, g.dv, g.dstep, g.dt), march=march,
+                                 fix_bits=f.params["FIX_BITS"], **kw)
     assert f.samples == info["samples"] > 0
     if mode == "alpha":
         np.testing.assert_allclose(f.partial, ref, rtol=0, atol=1e-5)

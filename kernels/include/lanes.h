@@ -27,6 +27,7 @@ typedef uint uintL;
 #define cvt_floatL convert_float
 #define cvt_intL convert_int
 #define cvt_uintL convert_uint
+#define cvt_intL_sat_rte convert_int_sat_rte
 #define as_intL as_int
 #define LF(v, l) (v)
 #define LI(v, l) (v)
@@ -40,6 +41,7 @@ typedef LSCEM_CAT(uint, LANES) uintL;
 #define cvt_floatL LSCEM_CAT(convert_float, LANES)
 #define cvt_intL LSCEM_CAT(convert_int, LANES)
 #define cvt_uintL LSCEM_CAT(convert_uint, LANES)
+#define cvt_intL_sat_rte LSCEM_CAT(LSCEM_CAT(convert_int, LANES), _sat_rte)
 #define as_intL LSCEM_CAT(as_int, LANES)
 #define LF(v, l) (((float*)&(v))[l])
 #define LI(v, l) (((int*)&(v))[l])

@@ -20,7 +20,10 @@
  *                          the dynamic test when the compositing state s is at hand
  *                          (NDRange), the static one when s is NO_STATE (the
  *                          pipeline's fetch stage cannot see the state downstream)
- *   march_advance(&q, f)   q += dstep: additions only, the loop-carried value of MARCH
+ *   march_step(f), march_advance(&q, d)
+ *                          q += dstep: additions only, the loop-carried value of MARCH;
+ *                          integer additions in fixed point with MARCH=fixed (FIX_BITS
+ *                          fractional bits), float additions with MARCH=float
  *   march_takes(pk, n, s, f, &live)
  *                          lanes that composite global sample n: inside their own range
  *                          and not finished (nearest: first hit found; alpha: opacity
@@ -30,7 +33,8 @@
  *                          the lanes' partial pixels; accumulation in front (acc = 2)
  *                          composites them over the image so far
  *
- * -D parameters read: MODE_*, SKIP, COUNT_ACCESS, LANES (through the headers it uses).
+ * -D parameters read: MODE_*, MARCH_*, FIX_BITS, SKIP, COUNT_ACCESS, LANES (and those of
+ * the headers it uses).
  */
 #ifndef LSCEM_MARCH_H
 #define LSCEM_MARCH_H
@@ -38,7 +42,7 @@
 /* A ray packet as set up: what the MARCH loop needs, and where its pixels go.  Also
  * the element of the pipeline's rays and meta channels. */
 typedef struct {
-    floatL x, y, z;      /* sample `first`, in the buffer's frame (z relative to z0) */
+    marchL x, y, z;      /* sample `first`, in the buffer's frame (z relative to z0) */
     intL n0, nend;       /* each lane's samples [n0, nend), global sample indices */
     int first, steps;    /* the union of the lanes' ranges: [first, first + steps) */
     int pixel, nvalid;   /* the pixel of lane 0; lanes inside the image */
@@ -54,7 +58,13 @@ static inline packet_t packet_setup(const frame_t* f, int px0, int py,
 {
     pos3L p = ray_origin(f, px0, py);
     intL n0, cnt;
+#if defined(MARCH_FIXED)
+    const mstep_t d = march_step(f);
+    const mpos3L p0 = ray_origin_fixed(p);
+    ray_samples_fixed(p0, d, f, px0, &n0, &cnt);
+#else
     ray_samples(p, f, px0, &n0, &cnt);
+#endif
     packet_t pk;
     pk.pixel = py * f->width + px0;
     pk.nvalid = min(LANES, f->width - px0);
@@ -68,9 +78,16 @@ static inline packet_t packet_setup(const frame_t* f, int px0, int py,
     pk.steps = hi > lo ? hi - lo : 0;
     pk.n0 = n0;
     pk.nend = n0 + cnt;
+#if defined(MARCH_FIXED)
+    /* sample n at P0 + n*D exactly (ray.h): the same integers in every slab */
+    pk.x = p0.x + (intL)(pk.first * d.x);
+    pk.y = p0.y + (intL)(pk.first * d.y);
+    pk.z = p0.z + (intL)(pk.first * d.z) - (intL)(f->z0 << FIX_BITS);   /* buffer's frame */
+#else
     pk.x = p.x + (float)pk.first * f->dstep.x;
     pk.y = p.y + (float)pk.first * f->dstep.y;
     pk.z = p.z + (float)pk.first * f->dstep.z - (float)f->z0;   /* into the buffer's frame */
+#endif
 #if LANES_TAIL_PAD
     for (int i = 0; i < LANES_TAIL_PAD; i++)
         pk.pad[i] = 0;
@@ -78,21 +95,21 @@ static inline packet_t packet_setup(const frame_t* f, int px0, int py,
     return pk;
 }
 
-static inline pos3L packet_start(const packet_t* pk)
+static inline mpos3L packet_start(const packet_t* pk)
 {
-    pos3L q;
+    mpos3L q;
     q.x = pk->x;
     q.y = pk->y;
     q.z = pk->z;
     return q;
 }
 
-static inline floatL march_fetch(VOLUME_ARG, pos3L q, const frame_t* f,
+static inline floatL march_fetch(VOLUME_ARG, mpos3L q, const frame_t* f,
                                  __global const float* restrict keys, const comp_t* s,
                                  intL need, ulong* fetched)
 {
 #if SKIP
-    cellL c = locate(q.x, q.y, q.z, f);
+    cellL c = locate(q, f);
     floatL key = skip_key(keys, c.i, c.j, c.k, f);
     intL skipped = s != NO_STATE ? skip_dynamic(key, s, f->cp) : skip_static(key, f->cp);
     floatL v;
@@ -103,15 +120,17 @@ static inline floatL march_fetch(VOLUME_ARG, pos3L q, const frame_t* f,
 #else
     (void)keys; (void)s; (void)need;
     COUNTED(*fetched += LANES;)
-    return fetch_sample(vol, q.x, q.y, q.z, f);
+    return fetch_sample(vol, q, f);
 #endif
 }
 
-static inline void march_advance(pos3L* q, const frame_t* f)
+/* The only loop-carried value of MARCH: three integer additions (MARCH_FIXED: II 1 on
+ * an FPGA) or three float additions (MARCH_FLOAT: the II of a float add's latency). */
+static inline void march_advance(mpos3L* q, mstep_t d)
 {
-    q->x += f->dstep.x;
-    q->y += f->dstep.y;
-    q->z += f->dstep.z;
+    q->x += d.x;
+    q->y += d.y;
+    q->z += d.z;
 }
 
 static inline intL march_takes(const packet_t* pk, intL n, const comp_t* s, const frame_t* f,

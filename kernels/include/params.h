@@ -19,6 +19,17 @@
 #error "exactly one of -DLAYOUT_LINEAR, -DLAYOUT_CUBIC is required"
 #endif
 
+/* MARCH */
+#if defined(MARCH_FLOAT) + defined(MARCH_FIXED) != 1
+#error "exactly one of -DMARCH_FLOAT, -DMARCH_FIXED is required"
+#endif
+
+#ifndef FIX_BITS
+#error "FIX_BITS (fractional bits of the fixed-point march) is required"
+#elif FIX_BITS < 8 || FIX_BITS > 20
+#error "FIX_BITS must be in 8..20"
+#endif
+
 /* MODE */
 #if defined(MODE_MIP) + defined(MODE_MINIP) + defined(MODE_AVERAGE) + defined(MODE_NEAREST) + defined(MODE_ALPHA) != 1
 #error "exactly one of -DMODE_MIP, -DMODE_MINIP, -DMODE_AVERAGE, -DMODE_NEAREST, -DMODE_ALPHA is required"

@@ -56,6 +56,55 @@ static inline void n_range_axis(floatL p, float d, float lo, float hi, int lo_op
     *nmax = fmin(*nmax, clamp(mx, -LSCEM_NBIG, LSCEM_NBIG));
 }
 
+/*
+ * The march's positions: float32 index-space coordinates (MARCH_FLOAT), or fixed point
+ * with FIX_BITS fractional bits in an int (MARCH_FIXED).  Fixed point makes the march an
+ * integer recurrence (II 1 on an FPGA) and the sample grid exact: sample n of a ray is at
+ * P0 + n*D with P0 = p * 2^FIX_BITS and D = dstep * 2^FIX_BITS, each rounded once to
+ * nearest even from the float32 values, and which samples lie inside the volume or a slab
+ * is decided on those same integers (ray_samples_fixed), so a slab takes exactly the
+ * samples, at exactly the positions, that a render of the whole volume takes there.
+ * Positions must stay below 2^30 in magnitude: the host refuses volumes of 2^(30 -
+ * FIX_BITS) voxels or more along an axis, and P0 is clamped to +-2^30 (such a lane lies
+ * far outside and takes no sample).
+ */
+#if defined(MARCH_FIXED)
+typedef intL marchL;
+#define FIX_ONE ((float)(1 << FIX_BITS))
+#define FIX_LIMIT (1 << 30)
+#define LSCEM_NBIG_INT 1000000000
+#else
+typedef floatL marchL;
+#endif
+
+typedef struct {
+    marchL x, y, z;
+} mpos3L;
+
+/* The per-step increment of the positions: dstep, in fixed point for MARCH_FIXED. */
+typedef struct {
+#if defined(MARCH_FIXED)
+    int x, y, z;
+#else
+    float x, y, z;
+#endif
+} mstep_t;
+
+static inline mstep_t march_step(const frame_t* f)
+{
+    mstep_t d;
+#if defined(MARCH_FIXED)
+    d.x = convert_int_rte(f->dstep.x * FIX_ONE);
+    d.y = convert_int_rte(f->dstep.y * FIX_ONE);
+    d.z = convert_int_rte(f->dstep.z * FIX_ONE);
+#else
+    d.x = f->dstep.x;
+    d.y = f->dstep.y;
+    d.z = f->dstep.z;
+#endif
+    return d;
+}
+
 /* Sample-0 positions of the packet starting at pixel (px0, py). */
 static inline pos3L ray_origin(const frame_t* f, int px0, int py)
 {
@@ -82,5 +131,61 @@ static inline void ray_samples(pos3L p, const frame_t* f, int px0, intL* n0, int
     *n0 = cvt_intL(nmin);
     *count = cvt_intL(select((floatL)(0.0f), nmax - nmin + 1.0f, inside > 0.5f));
 }
+
+#if defined(MARCH_FIXED)
+/* Sample 0 of each lane in fixed point. */
+static inline mpos3L ray_origin_fixed(pos3L p)
+{
+    mpos3L q;
+    q.x = clamp(cvt_intL_sat_rte(p.x * FIX_ONE), (intL)(-FIX_LIMIT), (intL)(FIX_LIMIT));
+    q.y = clamp(cvt_intL_sat_rte(p.y * FIX_ONE), (intL)(-FIX_LIMIT), (intL)(FIX_LIMIT));
+    q.z = clamp(cvt_intL_sat_rte(p.z * FIX_ONE), (intL)(-FIX_LIMIT), (intL)(FIX_LIMIT));
+    return q;
+}
+
+/* floor(a / b) for b != 0 (OpenCL's / truncates towards zero). */
+static inline intL floor_divL(intL a, int b)
+{
+    intL q = a / b;
+    intL r = a - q * b;
+    intL low = b > 0 ? (r < 0) : (r > 0);       /* truncation rounded up */
+    return q - select((intL)(0), (intL)(1), low);
+}
+
+/* Admissible n along one axis, exactly: lo (<) <= p + n d <= hi, all in fixed point
+ * (|p|, |lo|, |hi| <= 2^30, so every difference fits an int). */
+static inline void n_range_axis_fixed(intL p, int d, int lo, int hi, int lo_open,
+                                      intL* nmin, intL* nmax)
+{
+    intL mn, mx;
+    if (d > 0) {
+        mn = lo_open ? floor_divL((intL)(lo) - p, d) + 1 : -floor_divL(p - (intL)(lo), d);
+        mx = floor_divL((intL)(hi) - p, d);
+    } else if (d < 0) {
+        mx = lo_open ? -floor_divL(p - (intL)(lo), d) - 1 : floor_divL((intL)(lo) - p, d);
+        mn = -floor_divL(p - (intL)(hi), d);
+    } else {
+        intL inside = (lo_open ? (p > (intL)(lo)) : (p >= (intL)(lo))) && (p <= (intL)(hi));
+        mn = select((intL)(LSCEM_NBIG_INT), (intL)(-LSCEM_NBIG_INT), inside);
+        mx = select((intL)(-LSCEM_NBIG_INT), (intL)(LSCEM_NBIG_INT), inside);
+    }
+    *nmin = max(*nmin, mn);
+    *nmax = min(*nmax, mx);
+}
+
+/* ray_samples for the fixed-point march: decided on the integer positions. */
+static inline void ray_samples_fixed(mpos3L p, mstep_t d, const frame_t* f, int px0,
+                                     intL* n0, intL* count)
+{
+    intL nmin = (intL)(-LSCEM_NBIG_INT), nmax = (intL)(LSCEM_NBIG_INT);
+    n_range_axis_fixed(p.x, d.x, 0, (f->nx - 1) << FIX_BITS, 0, &nmin, &nmax);
+    n_range_axis_fixed(p.y, d.y, 0, (f->ny - 1) << FIX_BITS, 0, &nmin, &nmax);
+    n_range_axis_fixed(p.z, d.z, convert_int_rte(f->z_lo * FIX_ONE),
+                       convert_int_rte(f->z_hi * FIX_ONE), f->lo_open, &nmin, &nmax);
+    intL inside = (nmax >= nmin) && ((intL)(px0) + cvt_intL(LANE_INDEX) < (intL)(f->width));
+    *n0 = select((intL)(0), nmin, inside);
+    *count = select((intL)(0), nmax - nmin + 1, inside);
+}
+#endif
 
 #endif /* LSCEM_RAY_H */

@@ -83,15 +83,28 @@ typedef struct {
 } cellL;
 
 /*
- * The cells at local index-space positions (x, y, z) (z relative to the buffer's first
- * slice) of the buffer of f->nx, f->ny, f->nz voxels.
+ * The cells at positions q of the buffer of f->nx, f->ny, f->nz voxels.  Positions are
+ * clamped to the buffer's box first, so rounding can never read outside it.  Fixed
+ * point: the cell index is the integer part, the offset the fraction, exact in float32
+ * (FIX_BITS <= 20 bits); the upper face (x = nx - 1) is cell nx - 2 at offset 1.
  */
-static inline cellL locate(floatL x, floatL y, floatL z, const frame_t* f)
+static inline cellL locate(mpos3L q, const frame_t* f)
 {
-    x = clamp(x, 0.0f, (float)(f->nx - 1));
-    y = clamp(y, 0.0f, (float)(f->ny - 1));
-    z = clamp(z, 0.0f, (float)(f->nz - 1));
     cellL c;
+#if defined(MARCH_FIXED)
+    intL x = clamp(q.x, (intL)(0), (intL)((f->nx - 1) << FIX_BITS));
+    intL y = clamp(q.y, (intL)(0), (intL)((f->ny - 1) << FIX_BITS));
+    intL z = clamp(q.z, (intL)(0), (intL)((f->nz - 1) << FIX_BITS));
+    c.i = min(x >> FIX_BITS, (intL)(f->nx - 2));
+    c.j = min(y >> FIX_BITS, (intL)(f->ny - 2));
+    c.k = min(z >> FIX_BITS, (intL)(f->nz - 2));
+    c.fx = cvt_floatL(x - (c.i << FIX_BITS)) * (1.0f / FIX_ONE);
+    c.fy = cvt_floatL(y - (c.j << FIX_BITS)) * (1.0f / FIX_ONE);
+    c.fz = cvt_floatL(z - (c.k << FIX_BITS)) * (1.0f / FIX_ONE);
+#else
+    floatL x = clamp(q.x, 0.0f, (float)(f->nx - 1));
+    floatL y = clamp(q.y, 0.0f, (float)(f->ny - 1));
+    floatL z = clamp(q.z, 0.0f, (float)(f->nz - 1));
     /* (intL) on the scalar: Oclgrind 21.10 reads the scalar of an integer
      * min(vector, scalar) lane-wise, out of bounds (the vector form means the same) */
     c.i = min(cvt_intL(x), (intL)(f->nx - 2));
@@ -100,6 +113,7 @@ static inline cellL locate(floatL x, floatL y, floatL z, const frame_t* f)
     c.fx = x - cvt_floatL(c.i);
     c.fy = y - cvt_floatL(c.j);
     c.fz = z - cvt_floatL(c.k);
+#endif
     return c;
 }
 
@@ -172,9 +186,9 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
     return lerpL(lerpL(c0, c1, c.fy), lerpL(c2, c3, c.fy), c.fz);
 }
 
-static inline floatL fetch_sample(VOLUME_ARG, floatL x, floatL y, floatL z, const frame_t* f)
+static inline floatL fetch_sample(VOLUME_ARG, mpos3L q, const frame_t* f)
 {
-    return fetch_cell(vol, locate(x, y, z, f), f);
+    return fetch_cell(vol, locate(q, f), f);
 }
 
 #endif /* LSCEM_SAMPLE_H */
