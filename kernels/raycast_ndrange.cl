@@ -53,6 +53,7 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
              __global float4* restrict out, __global ulong* restrict counts)
 {
     const frame_t f = *frame;
+    TF_STAGE(tf)
     const int px0 = (int)get_global_id(0) * LANES, py = (int)get_global_id(1);
     if (px0 >= f.width || py >= f.height)
         return;
@@ -73,7 +74,7 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
         if (!live)
             break;
         floatL v = march_fetch(vol, at, &f, keys, &s, upd, &fetched);
-        comp_step(&s, v, upd, n, f.dt, f.cp, tf);
+        comp_step(&s, v, upd, n, f.dt, f.cp, tfp);
         COUNTED(tf_words += COMP_TF_WORDS;)
         march_advance(&at, d);
         n += 1;

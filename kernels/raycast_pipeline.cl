@@ -6,12 +6,13 @@
  * of [ray_begin, ray_begin + ray_count), starting with packet c, through channels of its
  * own.  A packet is LANES adjacent pixels of a row (lanes.h), marched in lockstep over
  * the union of their sample ranges: the samples channel is LANES wide, i.e. LANES
- * parallel sample pipelines per compute unit on an FPGA, one SIMD vector on a CPU.
+ * parallel sample pipelines per compute unit on an FPGA (every lane loop is unrolled),
+ * one SIMD vector on a CPU.
  *
  *   ray_setup --rays--> sample_fetch --meta----> composite --pixels--> write_out
- *   (packet_setup:      (MARCH: one wide --samples-->  (march_takes,    (store the
- *    entry/exit,         cubic read per sample)        comp_step per     pixels)
- *    one per packet)                                   -DMODE_*)
+ *   (packet_setup:      (MARCH: one wide --samples-->  (COMPOSITE:      (store the
+ *    entry/exit,         cubic read per sample)        march_takes,      pixels)
+ *    one per packet)                                   comp_step)
  *
  * The march is march.h's, shared with raycast_ndrange.cl: the two variants differ only
  * in schedule, and give identical images.
@@ -24,13 +25,22 @@
  * (samples), in the same order, so any FIFO depth >= 1 works: CHANNEL_DEPTH only sets
  * how far the stages may drift apart.
  *
- * Loops and their target II (one new sample per clock per compute unit):
- *   SETUP_RAYS   II 1   no loop-carried dependency (packet index only)
- *   MARCH        II 1   pos += dstep (a float add per axis; the only loop-carried value)
- *   COMPOSITE    II 1 for mip/minip/average (one compare or add), nearest; alpha carries
- *                two multiply-adds through A and needs II of the FMA latency unless
- *                interleaved over rays (future work)
- *   WRITE        II 1
+ * Flattened loops.  MARCH and COMPOSITE are each one loop over all the samples of the
+ * replica's packets: an iteration takes the next packet when the current one is used up
+ * (and a packet with no samples costs one iteration), so a packet boundary does not
+ * drain the pipelined loop.  What matters most for the accumulative update, whose slabs
+ * are one or two samples deep: nested loops would pay the loop's latency per packet.
+ *
+ * Loops, their loop-carried values and the II they claim (raycast_pipeline.loops.json
+ * is the machine-readable table; the FPGA model reads it):
+ *   SETUP_RAYS   II 1   the packet index: an integer add
+ *   MARCH        II 1   with MARCH=fixed: integer adds (positions, samples left, packet
+ *                       index).  MARCH=float: three float adds, the II of a float add's
+ *                       latency, so no II is requested
+ *   COMPOSITE    II 1   for mip, minip, nearest: compare-selects and integer adds.
+ *                       average carries a float sum, alpha two multiply-adds through A:
+ *                       the II of that latency, so no II is requested
+ *   WRITE        II 1   the packet index
  *
  * Kernels emitted (target.h, "Replicas"): on FPGA targets ray_setup_<c>,
  * sample_fetch_<c>, composite_<c> and write_out_<c> for c = 0 .. NUM_CU-1, task kernels
@@ -53,10 +63,10 @@
  * volume words, volume reads, transfer-function words, framebuffer words read; each
  * stage and replica has slots of its own (the stages run concurrently on FPGAs).
  *
- * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, LANES, NUM_CU,
- * CHANNEL_DEPTH, SKIP, SKIP_BLOCK, COUNT_ACCESS (and, checked but unused here, WG_X,
- * WG_Y).  Arguments as in raycast_ndrange.cl, plus ray_begin, ray_count: the packets
- * (row-major, LANES pixels each) of this launch.
+ * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, MARCH_*, FIX_BITS, TF_SIZE,
+ * LANES, NUM_CU, CHANNEL_DEPTH, SKIP, SKIP_BLOCK, COUNT_ACCESS (and, checked but unused
+ * here, WG_X, WG_Y).  Arguments as in raycast_ndrange.cl, plus ray_begin, ray_count: the
+ * packets (row-major, LANES pixels each) of this launch.
  */
 #include "target.h"
 #include "params.h"
@@ -98,6 +108,18 @@ __kernel void channel_sizes(__global uint* restrict out)
 #define FOR_CU_SHARE(r, cu, begin, count) \
     for (int r = (begin) + (int)(cu); r < (begin) + (count); r += NUM_CU)
 
+/* The II each loop asks for: II 1 only where its loop-carried values allow it. */
+#if defined(MARCH_FIXED)
+#define MARCH_LOOP PIPELINE_LOOP
+#else
+#define MARCH_LOOP                    /* float adds carried: the add's latency */
+#endif
+#if defined(MODE_MIP) || defined(MODE_MINIP) || defined(MODE_NEAREST)
+#define COMPOSITE_LOOP PIPELINE_LOOP
+#else
+#define COMPOSITE_LOOP                /* a float sum (average), multiply-adds (alpha) */
+#endif
+
 /* Slot k of stage st's access counters for compute unit cu. */
 #define COUNT_SLOT(st, cu, k) (((st) * NUM_CU + (cu)) * 4 + (k))
 
@@ -107,7 +129,7 @@ __kernel void channel_sizes(__global uint* restrict out)
     CHAN_OUT(packet_t, rays)
 #define ray_setup_ARGS frame, prev, ray_begin, ray_count, counts CHAN_PASS(rays)
 
-static inline void ray_setup_body(const uint cu, ray_setup_PARAMS)
+STAGE_INLINE void ray_setup_body(const uint cu, ray_setup_PARAMS)
 {
     const frame_t f = *frame;
     CHAN_OPEN_WRITE(packet_t, rays)
@@ -134,7 +156,7 @@ STAGE_KERNELS(ray_setup)
 #define sample_fetch_ARGS vol, frame, keys, ray_begin, ray_count, counts \
     CHAN_PASS(rays) CHAN_PASS(meta) CHAN_PASS(samples)
 
-static inline void sample_fetch_body(const uint cu, sample_fetch_PARAMS)
+STAGE_INLINE void sample_fetch_body(const uint cu, sample_fetch_PARAMS)
 {
     const frame_t f = *frame;
     CHAN_OPEN_READ(packet_t, rays)
@@ -142,16 +164,25 @@ static inline void sample_fetch_body(const uint cu, sample_fetch_PARAMS)
     CHAN_OPEN_WRITE(floatL, samples)
     ulong fetched = 0;
     const mstep_t d = march_step(&f);
-    FOR_CU_SHARE(r, cu, ray_begin, ray_count) {
-        packet_t pk;
-        CHAN_READ(rays, pk);
-        CHAN_WRITE(meta, pk);
-        mpos3L at = packet_start(&pk);
-        PIPELINE_LOOP
-        for (int i = 0; i < pk.steps; i++) {              /* MARCH */
+    const int end = ray_begin + ray_count;
+    int r = ray_begin + (int)cu;             /* this replica's next packet */
+    int left = 0;                            /* samples left of the current packet */
+    mpos3L at;
+    MARCH_LOOP
+    while (left > 0 || r < end) {                          /* MARCH */
+        if (left == 0) {                     /* the next packet: in the same iteration */
+            packet_t pk;
+            CHAN_READ(rays, pk);
+            CHAN_WRITE(meta, pk);
+            at = packet_start(&pk);
+            left = pk.steps;
+            r += NUM_CU;
+        }
+        if (left > 0) {
             floatL v = march_fetch(vol, at, &f, keys, NO_STATE, ALL_LANES, &fetched);
             CHAN_WRITE(samples, v);
             march_advance(&at, d);
+            left--;
         }
     }
     CHAN_CLOSE_READ(rays);
@@ -173,39 +204,55 @@ STAGE_KERNELS(sample_fetch)
 #define composite_ARGS frame, tf, prev, ray_begin, ray_count, counts \
     CHAN_PASS(meta) CHAN_PASS(samples) CHAN_PASS(pixels)
 
-static inline void composite_body(const uint cu, composite_PARAMS)
+STAGE_INLINE void composite_body(const uint cu, composite_PARAMS)
 {
     const frame_t f = *frame;
     CHAN_OPEN_READ(packet_t, meta)
     CHAN_OPEN_READ(floatL, samples)
     CHAN_OPEN_WRITE(pixels_t, pixels)
     COUNTED(ulong tf_words = 0, fb_words = 0;)
-    FOR_CU_SHARE(r, cu, ray_begin, ray_count) {
-        packet_t pk;
-        CHAN_READ(meta, pk);
-        comp_t s;
-        comp_init(&s);
-        if (f.acc == 1)
-            comp_init_from_packet(&s, partial_load(prev + pk.pixel, pk.nvalid));
-        COUNTED(fb_words += f.acc != 0 ? 4 * pk.nvalid : 0;)
-        intL n = (intL)(pk.first);
-        PIPELINE_LOOP
-        for (int i = 0; i < pk.steps; i++) {              /* COMPOSITE */
+    TF_STAGE(tf)
+    const int end = ray_begin + ray_count;
+    int r = ray_begin + (int)cu;             /* this replica's next packet */
+    int open = 0;                            /* a packet is being composited */
+    int left = 0;                            /* its samples still to come */
+    packet_t pk;
+    comp_t s;
+    intL n;
+    COMPOSITE_LOOP
+    while (open || r < end) {                              /* COMPOSITE */
+        if (!open) {                         /* the next packet: in the same iteration */
+            CHAN_READ(meta, pk);
+            comp_init(&s);
+            if (f.acc == 1)
+                comp_init_from_packet(&s, partial_load(prev + pk.pixel, pk.nvalid));
+            COUNTED(fb_words += f.acc != 0 ? 4 * pk.nvalid : 0;)
+            n = (intL)(pk.first);
+            left = pk.steps;
+            open = 1;
+            r += NUM_CU;
+        }
+        if (left > 0) {
             floatL v;
             CHAN_READ(samples, v);
             int live;
             intL upd = march_takes(&pk, n, &s, &f, &live);
-            comp_step(&s, v, upd, n, f.dt, f.cp, tf);
+            comp_step(&s, v, upd, n, f.dt, f.cp, tfp);
             COUNTED(tf_words += COMP_TF_WORDS;)
             n += 1;
+            left--;
         }
-        pixels_t px;
-        px.value = packet_result(&s, &pk, &f, prev);
-        px.pixel = pk.pixel;
-        px.nvalid = pk.nvalid;
-        for (int k = 0; k < 2 + LANES_TAIL_PAD; k++)
-            px.pad[k] = 0;
-        CHAN_WRITE(pixels, px);
+        if (left == 0) {                     /* done: its pixels go out */
+            pixels_t px;
+            px.value = packet_result(&s, &pk, &f, prev);
+            px.pixel = pk.pixel;
+            px.nvalid = pk.nvalid;
+            UNROLL
+            for (int k = 0; k < 2 + LANES_TAIL_PAD; k++)
+                px.pad[k] = 0;
+            CHAN_WRITE(pixels, px);
+            open = 0;
+        }
     }
     CHAN_CLOSE_READ(meta);
     CHAN_CLOSE_READ(samples);
@@ -222,7 +269,7 @@ STAGE_KERNELS(composite)
     const int ray_count CHAN_IN(pixels_t, pixels)
 #define write_out_ARGS out, ray_begin, ray_count CHAN_PASS(pixels)
 
-static inline void write_out_body(const uint cu, write_out_PARAMS)
+STAGE_INLINE void write_out_body(const uint cu, write_out_PARAMS)
 {
     CHAN_OPEN_READ(pixels_t, pixels)
     PIPELINE_LOOP

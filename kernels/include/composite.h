@@ -83,8 +83,21 @@ static inline intL comp_final(const comp_t* s, float4 cp)
 #define COMP_TF_WORDS 0
 #endif
 
+/* The transfer function as comp_step reads it.  Vitis maps __constant to plain global
+ * memory, so there a stage first copies the table into on-chip memory (a private array,
+ * block RAM); elsewhere __constant is the device's constant cache. */
+#if defined(XILINX_FPGA) && defined(MODE_ALPHA)
+#define TF_PTR const float4*
+#define TF_STAGE(tf) float4 tf_onchip_[TF_SIZE]; \
+    for (int i_ = 0; i_ < TF_SIZE; i_++) tf_onchip_[i_] = (tf)[i_]; \
+    TF_PTR tfp = tf_onchip_;
+#else
+#define TF_PTR __constant const float4* restrict
+#define TF_STAGE(tf) TF_PTR tfp = (tf);
+#endif
+
 static inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, float4 cp,
-                      __constant const float4* restrict tf)
+                             TF_PTR tf)
 {
     s->count += select((intL)(0), (intL)(1), upd);
     upd = upd && (v == v);          /* a NaN sample was skipped (skip.h): count only */
@@ -105,6 +118,7 @@ static inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, fl
     intL i = min(cvt_intL(u), (intL)(TF_SIZE - 2));      /* (intL): see locate() */
     floatL f = u - cvt_floatL(i);
     floatL r, g, b, a;
+    UNROLL
     for (int l = 0; l < LANES; l++) {
         float4 ta = tf[LI(i, l)], tb = tf[LI(i, l) + 1];
         float4 c = ta + LF(f, l) * (tb - ta);
@@ -142,9 +156,12 @@ static inline partialL partial_load(__global const float4* restrict p, int nvali
     }
 #endif
     q.x = q.y = q.z = q.w = (floatL)(0.0f);
-    for (int l = 0; l < nvalid; l++) {
-        float4 v = p[l];
-        LF(q.x, l) = v.x; LF(q.y, l) = v.y; LF(q.z, l) = v.z; LF(q.w, l) = v.w;
+    UNROLL
+    for (int l = 0; l < LANES; l++) {        /* full width: unrolled; lanes past nvalid idle */
+        if (l < nvalid) {
+            float4 v = p[l];
+            LF(q.x, l) = v.x; LF(q.y, l) = v.y; LF(q.z, l) = v.z; LF(q.w, l) = v.w;
+        }
     }
     return q;
 }
@@ -161,8 +178,10 @@ static inline void partial_store(__global float4* restrict p, partialL q, int nv
         return;
     }
 #endif
-    for (int l = 0; l < nvalid; l++)
-        p[l] = (float4)(LF(q.x, l), LF(q.y, l), LF(q.z, l), LF(q.w, l));
+    UNROLL
+    for (int l = 0; l < LANES; l++)          /* full width: unrolled; lanes past nvalid idle */
+        if (l < nvalid)
+            p[l] = (float4)(LF(q.x, l), LF(q.y, l), LF(q.z, l), LF(q.w, l));
 }
 
 /* Every lane continues from its partial pixel (comp_init_from, lane-wise). */

@@ -77,6 +77,7 @@ typedef LSCEM_CAT(uint, LANES) uintL;
 static inline int lanes_min(intL v)
 {
     int m = LI(v, 0);
+    UNROLL
     for (int l = 1; l < LANES; l++)
         m = min(m, LI(v, l));
     return m;
@@ -85,6 +86,7 @@ static inline int lanes_min(intL v)
 static inline int lanes_max(intL v)
 {
     int m = LI(v, 0);
+    UNROLL
     for (int l = 1; l < LANES; l++)
         m = max(m, LI(v, l));
     return m;

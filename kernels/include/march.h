@@ -89,6 +89,7 @@ static inline packet_t packet_setup(const frame_t* f, int px0, int py,
     pk.z = p.z + (float)pk.first * f->dstep.z - (float)f->z0;   /* into the buffer's frame */
 #endif
 #if LANES_TAIL_PAD
+    UNROLL
     for (int i = 0; i < LANES_TAIL_PAD; i++)
         pk.pad[i] = 0;
 #endif

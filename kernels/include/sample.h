@@ -129,6 +129,7 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
 #if defined(LAYOUT_CUBIC)
     uintL cell = cubic_cell_index(cvt_uintL(c.i), cvt_uintL(c.j), cvt_uintL(c.k),
                                   (uint)f->nbx, (uint)f->nby);
+    UNROLL
     for (int l = 0; l < LANES; l++) {
         voxel8_t w = vol[LU(cell, l)];
         PUT(g0, w.s0); PUT(g1, w.s1); PUT(g2, w.s2); PUT(g3, w.s3);
@@ -157,6 +158,7 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
     const int sy = f->nx, sz = f->nx * f->ny;
     intL b = (c.k * f->ny + c.j) * f->nx + c.i;
     uintL w0, w1, w2, w3;
+    UNROLL
     for (int l = 0; l < LANES; l++) {
         __global const voxel_t* q = vol + LI(b, l);
         LU(w0, l) = PAIR_WORD(q);
@@ -172,6 +174,7 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
 #else
     const int sy = f->nx, sz = f->nx * f->ny;
     intL b = (c.k * f->ny + c.j) * f->nx + c.i;
+    UNROLL
     for (int l = 0; l < LANES; l++) {
         int o = LI(b, l);
         PUT(g0, vol[o]);           PUT(g1, vol[o + 1]);

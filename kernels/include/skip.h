@@ -35,6 +35,7 @@ static inline floatL skip_key(__global const float* restrict keys, intL i, intL 
 {
     intL b = ((k / SKIP_BLOCK) * f->sby + (j / SKIP_BLOCK)) * f->sbx + (i / SKIP_BLOCK);
     floatL key;
+    UNROLL
     for (int l = 0; l < LANES; l++)
         LF(key, l) = keys[LI(b, l)];
     return key;

@@ -19,7 +19,14 @@
  *                          take its address)
  *   CHAN_CLOSE_READ/WRITE  report the element count (emulation only)
  *   STAGE_KERNELS(s)       the kernels of stage s (see "Replicas")
- *   PIPELINE_LOOP          placed before a loop that must pipeline at II = 1
+ *   PIPELINE_LOOP          placed before a loop that must pipeline at II = 1 (only loops
+ *                          whose loop-carried values are integer or compare-select: see
+ *                          raycast_pipeline.loops.json for what each loop claims)
+ *   UNROLL                 placed before a loop over the lanes of a packet (or another
+ *                          short constant-trip loop): unrolled fully into LANES parallel
+ *                          copies on an FPGA, vector code on a CPU
+ *   STAGE_INLINE           the attributes of a stage's body: always inlined, so that each
+ *                          replica's channel indices are literals
  *   LSCEM_EMULATION        defined when neither vendor is
  *
  * Replicas.  A stage is written once, as `static inline void s_body(const uint cu, ...)`
@@ -74,6 +81,7 @@
 #define CHAN_CLOSE_READ(name)
 #define CHAN_CLOSE_WRITE(name)
 #define PIPELINE_LOOP _Pragma("ii 1")
+#define UNROLL _Pragma("unroll")
 
 /* ------------------------------------------------------------- AMD-Xilinx Vitis */
 #elif defined(XILINX_FPGA)
@@ -94,6 +102,7 @@
 #define CHAN_CLOSE_READ(name)
 #define CHAN_CLOSE_WRITE(name)
 #define PIPELINE_LOOP __attribute__((xcl_pipeline_loop(1)))
+#define UNROLL __attribute__((opencl_unroll_hint))
 
 /* ------------------------------------------------------------------- emulation */
 #else
@@ -121,6 +130,17 @@
         name##_cnt[NUM_CU + cu] = max(name##_cnt[NUM_CU + cu], name##_n); } while (0)
 #define CHAN_CLOSE_WRITE(name) CHAN_CLOSE_READ(name)
 #define PIPELINE_LOOP
+#define UNROLL _Pragma("unroll")
+#endif
+
+/* FPGA targets inline the stage bodies always (each replica's channel indices become
+ * literals); emulation leaves it to the compiler (cu is a work-item id there, and
+ * Oclgrind, which runs unoptimised code, cannot execute what forced inlining of restrict
+ * parameters leaves behind: llvm.experimental.noalias.scope.decl). */
+#if defined(LSCEM_EMULATION)
+#define STAGE_INLINE static inline
+#else
+#define STAGE_INLINE static inline __attribute__((always_inline))
 #endif
 
 /* ------------------------------------------------------------------- replicas */
