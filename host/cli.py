@@ -232,20 +232,7 @@ def cmd_build(args) -> int:
     from . import binary as _binary
 
     variant = args.variant or "pipeline"
-    overrides = {}
-    for item in args.param:
-        name, _, val = item.partition("=")
-        if not _:
-            raise CliError(f"--param takes NAME=VALUE, got {item!r}")
-        p = _params.PARAMS.get(name)
-        if p is None:
-            raise CliError(f"unknown build parameter {name!r}; known: {', '.join(_params.PARAMS)}")
-        if p.choices is None:
-            try:
-                val = int(val)
-            except ValueError:
-                raise CliError(f"--param {name} takes an integer, got {val!r}") from None
-        overrides[name] = val
+    overrides = _param_overrides(args.param)
     if args.sidecar_only:
         target = {"intel": "INTEL_FPGA", "xilinx": "XILINX_FPGA", "none": None}[args.target]
         preset = args.preset or {"INTEL_FPGA": "stratix10", "XILINX_FPGA": "alveo-u280"}.get(
@@ -271,6 +258,39 @@ def cmd_build(args) -> int:
     path, sp = _binary.save(r.rt, args.output, variant=variant, values=values)
     print(f"wrote {path} ({path.stat().st_size} bytes, {r.strategy.kernel_file} for "
           f"{r.rt.target or 'emulation'} on {r.device_info.device}) and {sp}")
+    return 0
+
+
+def _param_overrides(items) -> dict:
+    """--param NAME=VALUE pairs, typed by the parameter table."""
+    overrides = {}
+    for item in items:
+        name, eq, val = item.partition("=")
+        if not eq:
+            raise CliError(f"--param takes NAME=VALUE, got {item!r}")
+        p = _params.PARAMS.get(name)
+        if p is None:
+            raise CliError(f"unknown build parameter {name!r}; known: {', '.join(_params.PARAMS)}")
+        if p.choices is None:
+            try:
+                val = int(val)
+            except ValueError:
+                raise CliError(f"--param {name} takes an integer, got {val!r}") from None
+        overrides[name] = val
+    return overrides
+
+
+def cmd_emit(args) -> int:
+    """``lscem emit``: self-contained sources and build lines for a vendor compiler."""
+    from .emit import EmitError, emit
+
+    try:
+        files = emit(args.target, args.output, preset=args.preset, mode=args.mode,
+                     dtype=args.dtype, layout=args.layout, **_param_overrides(args.param))
+    except EmitError as e:
+        raise CliError(str(e)) from None
+    for f in files:
+        print(f)
     return 0
 
 
@@ -318,6 +338,22 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--target", choices=("intel", "xilinx", "none"), default="intel",
                    help="with --sidecar-only: the vendor the binary is for (default intel)")
     b.set_defaults(func=cmd_build)
+
+    e = sub.add_parser("emit", help="write self-contained kernel sources, the build script and "
+                                    "the sidecar for Intel's aoc or Vitis v++")
+    e.add_argument("--target", choices=("intel", "xilinx"), required=True,
+                   help="vendor flow: intel (aoc) or xilinx (v++)")
+    e.add_argument("--preset", choices=sorted(_params.PRESETS), default=None,
+                   help="build-parameter preset (default: stratix10 for intel, alveo-u280 for xilinx)")
+    e.add_argument("--mode", choices=_params.MODES, default="mip", help="compositing mode (default mip)")
+    e.add_argument("--dtype", choices=tuple(_params.VOXEL_TYPES), default="uint16",
+                   help="voxel type (default uint16)")
+    e.add_argument("--layout", choices=_params.LAYOUTS, default="cubic",
+                   help="volume layout (default cubic: one wide read per sample)")
+    e.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="override one build parameter (repeatable), e.g. NUM_CU=2")
+    e.add_argument("-o", "--output", required=True, metavar="DIR", help="folder to write")
+    e.set_defaults(func=cmd_emit)
 
     _optional_commands(sub)
     return p

@@ -33,6 +33,8 @@ __all__ = [
     "ParamError",
     "resolve",
     "validate",
+    "validate_for_target",
+    "TARGET_CONSTRAINTS",
     "build_options",
     "markdown_table",
 ]
@@ -146,9 +148,9 @@ PARAMS: dict[str, Param] = {
         Param(
             "CHANNEL_DEPTH", 64,
             "Declared FIFO depth of each inter-stage channel on FPGA targets "
-            "(emulated channels hold a whole tile instead).",
-            lambda v: isinstance(v, int) and _pow2(v) and v <= 8192,
-            "power of two, 1..8192",
+            "(emulated channels hold a whole tile instead). Vitis pipes take 16..32768.",
+            lambda v: isinstance(v, int) and _pow2(v) and v <= 32768,
+            "power of two, 1..32768 (XILINX_FPGA: 16..32768)",
         ),
         Param(
             "WG_X", 16,
@@ -198,10 +200,31 @@ PRESETS: dict[str, dict[str, Any]] = {
     # without a "large channel" warning
     "intel-fpga-emu": {"BRICK": 8, "NUM_CU": 1, "CHANNEL_DEPTH": 1024, "MARCH": "fixed"},
     "stratix10": {"BRICK": 16, "NUM_CU": 4, "CHANNEL_DEPTH": 512, "MARCH": "fixed"},
-    # Vitis replicates compute units at link time (v++ --connectivity.nk), so the
-    # kernel source is built with one
-    "alveo-u280": {"BRICK": 8, "NUM_CU": 1, "CHANNEL_DEPTH": 256, "MARCH": "fixed"},
+    # one replica per group of HBM pseudo-channels (bench/model.py: 4 ports)
+    "alveo-u280": {"BRICK": 8, "NUM_CU": 4, "CHANNEL_DEPTH": 256, "MARCH": "fixed"},
 }
+
+
+#: Constraints a vendor's compiler adds to the table's, by build target.
+TARGET_CONSTRAINTS = {
+    "XILINX_FPGA": [("CHANNEL_DEPTH", lambda v: 16 <= v <= 32768, "16..32768 (Vitis pipe depths)")],
+    "INTEL_FPGA": [],
+}
+
+
+def validate_for_target(values: Mapping[str, Any], target: str | None) -> None:
+    """:func:`validate`, then the constraints of ``target`` (``INTEL_FPGA``,
+    ``XILINX_FPGA`` or None); FPGA targets also refuse PAIR_READS=1 (a CPU trick)."""
+    validate(values)
+    if target is None:
+        return
+    for name, check, text in TARGET_CONSTRAINTS.get(target, []):
+        if name in values and not check(values[name]):
+            raise ParamError(f"build parameter {name}={values[name]!r} is invalid for "
+                             f"{target}: must be {text}")
+    if values.get("PAIR_READS") == 1:
+        raise ParamError(f"PAIR_READS=1 (misaligned paired reads) is for CPU builds; "
+                         f"{target} takes PAIR_READS=0")
 
 
 def resolve(preset: str | None = None, **overrides: Any) -> dict[str, Any]:

@@ -9,6 +9,8 @@ import math
 import numpy as np
 import pytest
 
+from lscem import params as lscem_params
+
 from lscem.bench import lifecycle, model, records
 from lscem.bench.benchmarks import Context, NativeBench, RenderBench
 from lscem.bench.lifecycle import Outcome, PairedBench, run_benchmark
@@ -132,26 +134,44 @@ def test_paired_bench(ctx, native):
 
 def test_model_hand_computed():
     t = model.Target(name="t", preset="stratix10", board="b", clock_mhz=200.0, bus_bits=512,
-                     ports=2, port_gbps=10.0, efficiency=0.5, ii={"mip": 1, "alpha": 4},
-                     lanes=2, fill_cycles=100, ray_overhead=2.0)
-    # compute: 100 + (1e6 * 1 + 1e4 * 2) / (2 lanes * 4 CUs) = 127600 cycles at 200 MHz
+                     ports=2, port_gbps=10.0, efficiency=0.5, latencies={"fadd": 3, "fmadd": 4},
+                     lanes=2, fill_cycles=100)
+    # mip, fixed march: II 1; 100 + (1e6 + 5e3 empty packets * 1 iteration) / (2 lanes * 4 CUs)
     p = model.predict(t, samples=1_000_000, rays=10_000, mode="mip", layout="cubic",
-                      dtype="uint16", num_cu=4)
-    assert p["cycles"] == pytest.approx(127_600)
-    assert p["compute_s"] == pytest.approx(127_600 / 200e6)
+                      dtype="uint16", num_cu=4, empty_packets=5000)
+    assert p["ii"] == 1 and p["march"] == "fixed"
+    assert p["cycles"] == pytest.approx(100 + 1_005_000 / 8)
+    assert p["compute_s"] == pytest.approx(p["cycles"] / 200e6)
     # cubic uint16: 16 bytes in one 512-bit word; 1e6 words * 64 B / (2 * 10 GB/s * 0.5)
     assert p["words_per_sample"] == 1
     assert p["memory_s"] == pytest.approx(64e6 / 10e9)
     assert p["bound"] == "memory" and p["frame_s"] == pytest.approx(6.4e-3)
     assert p["msamples_per_s"] == pytest.approx(1e6 / 6.4e-3 / 1e6)
     assert p["fps"] == pytest.approx(1 / 6.4e-3)
+    # alpha: COMPOSITE's II is the target's fmadd latency; the float march's MARCH an fadd
     lin = model.predict(t, samples=1_000_000, rays=10_000, mode="alpha", layout="linear",
                         dtype="float32", num_cu=4)
     assert lin["words_per_sample"] == 8 and lin["ii"] == 4
-    assert lin["cycles"] == pytest.approx(100 + (4e6 + 2e4) / 8)
+    assert lin["cycles"] == pytest.approx(100 + 4e6 / 8)
+    avg_float = model.predict(t, samples=1_000_000, rays=10_000, mode="mip", layout="cubic",
+                              dtype="uint16", num_cu=4, march="float")
+    assert avg_float["ii"] == 3
     assert model.words_per_sample("cubic", "float32", 256) == 1
     assert model.words_per_sample("cubic", "float32", 128) == 2
     assert "stratix10" in model.assumptions_table() and "alveo-u280" in model.assumptions_table()
+
+
+def test_model_reads_the_kernels_loop_table():
+    """The II and the words per sample come from kernels/raycast_pipeline.loops.json."""
+    t = model.TARGETS["stratix10"]
+    for mode, want in (("mip", 1), ("minip", 1), ("nearest", 1), ("average", 4), ("alpha", 4)):
+        assert model.frame_ii(t, mode, "fixed") == want
+    assert model.frame_ii(t, "mip", "float") == t.latencies["fadd"]
+    table = model.loops()
+    assert {r["label"] for r in table["loops"]} == {"SETUP_RAYS", "MARCH", "COMPOSITE", "WRITE"}
+    assert model.words_per_sample("linear", "uint16", 512) == \
+        table["loops"][1]["memory"]["volume_reads_per_lane"]["linear"]
+    assert t.num_lanes() == lscem_params.resolve("stratix10")["LANES"]
 
 
 def _fake(name, reps, **extra):

@@ -48,9 +48,22 @@ def _check(name, target, values):
 @pytest.mark.parametrize("name", sorted(p.name for p in kernel_dir().glob("*.cl")))
 def test_vendor_paths_parse(name, target):
     preset = {"INTEL_FPGA": "stratix10", "XILINX_FPGA": "alveo-u280"}.get(target, "pocl")
-    extra = {"NUM_CU": 1} if target == "XILINX_FPGA" else {}
     for mode in params.MODES:
-        values = params.resolve(preset, MODE=mode, SKIP=1, COUNT_ACCESS=0, **extra)
+        values = params.resolve(preset, MODE=mode, SKIP=1, COUNT_ACCESS=0)
         _check(name, target, values)
     _check(name, target, params.resolve(preset, LAYOUT="linear", VOXEL_TYPE="uint8",
-                                        COUNT_ACCESS=1, **extra))
+                                        COUNT_ACCESS=1, MARCH="float"))
+    _check(name, target, params.resolve(preset, NUM_CU=1, LANES=1, MODE="alpha"))
+
+
+@pytest.mark.parametrize("depth,ok", [(8, False), (16, True), (32768, True)])
+def test_vitis_pipe_depths_are_checked(depth, ok):
+    values = params.resolve("alveo-u280", CHANNEL_DEPTH=depth)
+    if ok:
+        _check("raycast_pipeline.cl", "XILINX_FPGA", values)
+        params.validate_for_target(values, "XILINX_FPGA")
+    else:
+        with pytest.raises(AssertionError, match="Vitis pipe depths"):
+            _check("raycast_pipeline.cl", "XILINX_FPGA", values)
+        with pytest.raises(params.ParamError, match="16..32768"):
+            params.validate_for_target(values, "XILINX_FPGA")

@@ -61,8 +61,8 @@
 
 #ifndef CHANNEL_DEPTH
 #error "CHANNEL_DEPTH is required"
-#elif CHANNEL_DEPTH < 1 || CHANNEL_DEPTH > 8192 || (CHANNEL_DEPTH & (CHANNEL_DEPTH - 1)) != 0
-#error "CHANNEL_DEPTH must be a power of two in 1..8192"
+#elif CHANNEL_DEPTH < 1 || CHANNEL_DEPTH > 32768 || (CHANNEL_DEPTH & (CHANNEL_DEPTH - 1)) != 0
+#error "CHANNEL_DEPTH must be a power of two in 1..32768"
 #endif
 
 #if !defined(WG_X) || !defined(WG_Y)

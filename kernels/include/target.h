@@ -85,20 +85,58 @@
 
 /* ------------------------------------------------------------- AMD-Xilinx Vitis */
 #elif defined(XILINX_FPGA)
-/* Vitis has no arrays of pipes: replicate a stage by linking more compute units
- * (v++ --connectivity.nk) and build with NUM_CU=1. */
-#if NUM_CU != 1
-#error "XILINX_FPGA builds take NUM_CU=1; replicate with v++ --connectivity.nk"
+/* A Vitis pipe has exactly one producer and one consumer (UG1393) and there are no
+ * arrays of pipes, so each replica gets pipes of its own, name_0 .. name_<NUM_CU-1>, and
+ * a channel access picks its replica's pipe with a switch on cu, a literal once the
+ * stage body is inlined into replica cu's kernel.  Pipe depths are powers of two in
+ * 16..32768. */
+#if CHANNEL_DEPTH < 16 || CHANNEL_DEPTH > 32768
+#error "XILINX_FPGA builds take CHANNEL_DEPTH in 16..32768 (Vitis pipe depths)"
 #endif
 #define TASK_KERNEL __attribute__((reqd_work_group_size(1, 1, 1)))
-#define CHANNEL(type, name) pipe type name __attribute__((xcl_reqd_pipe_depth(CHANNEL_DEPTH)));
+#define PIPE_(type, name, c) pipe type name##_##c __attribute__((xcl_reqd_pipe_depth(CHANNEL_DEPTH)));
+#define PIPES_1(t, n) PIPE_(t, n, 0)
+#define PIPES_2(t, n) PIPES_1(t, n) PIPE_(t, n, 1)
+#define PIPES_3(t, n) PIPES_2(t, n) PIPE_(t, n, 2)
+#define PIPES_4(t, n) PIPES_3(t, n) PIPE_(t, n, 3)
+#define PIPES_5(t, n) PIPES_4(t, n) PIPE_(t, n, 4)
+#define PIPES_6(t, n) PIPES_5(t, n) PIPE_(t, n, 5)
+#define PIPES_7(t, n) PIPES_6(t, n) PIPE_(t, n, 6)
+#define PIPES_8(t, n) PIPES_7(t, n) PIPE_(t, n, 7)
+#define PIPES_9(t, n) PIPES_8(t, n) PIPE_(t, n, 8)
+#define PIPES_10(t, n) PIPES_9(t, n) PIPE_(t, n, 9)
+#define PIPES_11(t, n) PIPES_10(t, n) PIPE_(t, n, 10)
+#define PIPES_12(t, n) PIPES_11(t, n) PIPE_(t, n, 11)
+#define PIPES_13(t, n) PIPES_12(t, n) PIPE_(t, n, 12)
+#define PIPES_14(t, n) PIPES_13(t, n) PIPE_(t, n, 13)
+#define PIPES_15(t, n) PIPES_14(t, n) PIPE_(t, n, 14)
+#define PIPES_16(t, n) PIPES_15(t, n) PIPE_(t, n, 15)
+#define PIPE_CASE_(op, name, var, c) case c: op(name##_##c, &(var)); break;
+#define PIPE_CASES_1(o, n, v) PIPE_CASE_(o, n, v, 0)
+#define PIPE_CASES_2(o, n, v) PIPE_CASES_1(o, n, v) PIPE_CASE_(o, n, v, 1)
+#define PIPE_CASES_3(o, n, v) PIPE_CASES_2(o, n, v) PIPE_CASE_(o, n, v, 2)
+#define PIPE_CASES_4(o, n, v) PIPE_CASES_3(o, n, v) PIPE_CASE_(o, n, v, 3)
+#define PIPE_CASES_5(o, n, v) PIPE_CASES_4(o, n, v) PIPE_CASE_(o, n, v, 4)
+#define PIPE_CASES_6(o, n, v) PIPE_CASES_5(o, n, v) PIPE_CASE_(o, n, v, 5)
+#define PIPE_CASES_7(o, n, v) PIPE_CASES_6(o, n, v) PIPE_CASE_(o, n, v, 6)
+#define PIPE_CASES_8(o, n, v) PIPE_CASES_7(o, n, v) PIPE_CASE_(o, n, v, 7)
+#define PIPE_CASES_9(o, n, v) PIPE_CASES_8(o, n, v) PIPE_CASE_(o, n, v, 8)
+#define PIPE_CASES_10(o, n, v) PIPE_CASES_9(o, n, v) PIPE_CASE_(o, n, v, 9)
+#define PIPE_CASES_11(o, n, v) PIPE_CASES_10(o, n, v) PIPE_CASE_(o, n, v, 10)
+#define PIPE_CASES_12(o, n, v) PIPE_CASES_11(o, n, v) PIPE_CASE_(o, n, v, 11)
+#define PIPE_CASES_13(o, n, v) PIPE_CASES_12(o, n, v) PIPE_CASE_(o, n, v, 12)
+#define PIPE_CASES_14(o, n, v) PIPE_CASES_13(o, n, v) PIPE_CASE_(o, n, v, 13)
+#define PIPE_CASES_15(o, n, v) PIPE_CASES_14(o, n, v) PIPE_CASE_(o, n, v, 14)
+#define PIPE_CASES_16(o, n, v) PIPE_CASES_15(o, n, v) PIPE_CASE_(o, n, v, 15)
+#define PIPE_OP_(op, name, var) do { switch (cu) { LSCEM_CAT(PIPE_CASES_, NUM_CU)(op, name, var) } } while (0)
+#define CHANNEL(type, name) LSCEM_CAT(PIPES_, NUM_CU)(type, name)
 #define CHAN_IN(type, name)
 #define CHAN_OUT(type, name)
 #define CHAN_PASS(name)
 #define CHAN_OPEN_READ(type, name)
 #define CHAN_OPEN_WRITE(type, name)
-#define CHAN_READ(name, var) read_pipe_block(name, &(var))
-#define CHAN_WRITE(name, var) write_pipe_block(name, &(var))
+#define CHAN_READ(name, var) PIPE_OP_(read_pipe_block, name, var)
+#define CHAN_WRITE(name, var) PIPE_OP_(write_pipe_block, name, var)
 #define CHAN_CLOSE_READ(name)
 #define CHAN_CLOSE_WRITE(name)
 #define PIPELINE_LOOP __attribute__((xcl_pipeline_loop(1)))
