@@ -2,7 +2,7 @@
 
 import sys
 
-from lscem.bench_cli import main
+from lscem.cli.bench import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -11,7 +11,7 @@ The scripting API in brief::
 See README.md for conventions (axes, angles, step) and the command line.
 """
 
-__version__ = "0.1.0"
+from ._version import __version__  # noqa: E402
 
 # Before anything asks pyopencl for a platform: Intel's runtimes from lscem[intel] join
 # the ICD loader's list (lscem.icd).
@@ -30,6 +30,6 @@ from .render import Renderer, Frame, RenderError  # noqa: E402
 from .phantom import phantom  # noqa: E402
 
 
-__all__ = ["View", "Volume", "VolumeError", "TransferFunction", "Renderer", "Frame",
+__all__ = ["__version__", "View", "Volume", "VolumeError", "TransferFunction", "Renderer", "Frame",
            "RenderError", "PARAMS", "PRESETS", "MODES", "phantom", "ray_geometry",
            "rotation_matrix"]

@@ -132,7 +132,7 @@ def load(path) -> Binary:
 
 
 def _sidecar(rt_info, target, variant, values, options) -> dict:
-    from . import __version__
+    from ._version import __version__
     from .frame import layout_record
 
     return {"format": FORMAT, "kernel_file": KERNEL_FILES[variant], "variant": variant,

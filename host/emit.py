@@ -24,7 +24,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from . import __version__
+from ._version import __version__
 from . import binary as _binary
 from . import params as _params
 from .runtime import kernel_dir

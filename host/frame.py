@@ -23,7 +23,7 @@ import re
 import numpy as np
 
 __all__ = ["FrameLayoutError", "frame_fields", "frame_dtype", "layout_record", "check_device",
-           "probe_source", "pack"]
+           "device_dtype", "probe_source", "pack"]
 
 
 class FrameLayoutError(RuntimeError):
@@ -150,6 +150,17 @@ def check_device(rt) -> np.dtype:
                                    f"at {want['offsets'][name]} on the host")
     _cache[key] = host
     return host
+
+
+def device_dtype(rt) -> np.dtype:
+    """frame_t's dtype for the device of Runtime ``rt``: checked against the device
+    (:func:`check_device`, once per device), or, where the runtime loads prebuilt
+    binaries (which cannot compile a probe), against the layout their sidecars record."""
+    if rt.binaries:
+        for b in rt.binaries.values():
+            b.check_frame_layout()
+        return frame_dtype()
+    return check_device(rt)
 
 
 def pack(**values) -> np.ndarray:

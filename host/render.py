@@ -281,7 +281,7 @@ class Renderer:
                 else {}))
         except NotImplementedError as e:
             raise RenderError(str(e)) from None
-        self.frame_dtype = self.rt.frame_dtype()
+        self.frame_dtype = _frame.device_dtype(self.rt)
         # per-volume caches, dropped (with their device buffers) when the volume is
         self._skip_tables: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self._volumes: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

@@ -1075,7 +1075,7 @@ def _render_info(r) -> dict:
 
 
 def _version() -> str:
-    from . import __version__
+    from ._version import __version__
 
     return __version__
 

@@ -96,7 +96,7 @@ def test_frame_layout_from_the_header():
 
 
 def test_frame_layout_checked_on_the_device(runtime):
-    assert runtime.frame_dtype() == frame.frame_dtype()
+    assert frame.device_dtype(runtime) == frame.frame_dtype()
     src = frame.probe_source()
     assert all(f"__builtin_offsetof(frame_t, {n})" in src for _, n in frame.frame_fields())
 

@@ -45,7 +45,6 @@ default); the recording on rank 0 holds every slice completed before that (crash
 from __future__ import annotations
 
 import os
-import signal
 import sys
 import threading
 import time
@@ -62,7 +61,7 @@ from .decompose import slab_bounds, visibility_order
 from .render import OPERATOR_FOR_MODE, _Messenger
 
 __all__ = ["SlabAccumulator", "MPIAccumulator", "OnlineRoot", "serve", "online_bounds",
-           "run_acquire_mpi", "DEFAULT_IDLE_TIMEOUT"]
+           "DEFAULT_IDLE_TIMEOUT"]
 
 #: MPI tags of this module (compositing uses 7300..7363, lscem.cluster.render 7400..).
 _TAG_CMD, _TAG_STATS, _TAG_AGREE = 7500, 7501, 7502
@@ -542,105 +541,6 @@ def serve(mr, *, idle_timeout: float | None = DEFAULT_IDLE_TIMEOUT) -> int:
     finally:
         if slab is not None:
             slab.close()
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def _idle_timeout(timeout) -> float | None:
-    val = os.environ.get("LSCEM_MPI_IDLE_TIMEOUT")
-    if val:
-        try:
-            t = float(val)
-        except ValueError:
-            from ..cli import CliError
-
-            raise CliError(f"LSCEM_MPI_IDLE_TIMEOUT must be a number of seconds, got {val!r}") from None
-        return t if t > 0 else None
-    if timeout is None:
-        return None
-    return max(DEFAULT_IDLE_TIMEOUT, 10.0 * timeout)
-
-
-def run_acquire_mpi(args) -> int:
-    """Entry point of ``lscem acquire --mpi`` (under mpiexec); returns the exit status."""
-    from mpi4py import MPI
-
-    from ..cli import CliError
-    from ..io import StackError
-    from ..runtime import NoDeviceError
-    from ..view import ViewError
-    from ..volume import VolumeError
-    from .cli import mpi_timeout
-    from .compositing import abort_on_error
-    from .render import MPIRenderer
-
-    user_errors = (CliError, StackError, VolumeError, ViewError, RenderError, NoDeviceError,
-                   MemoryError)
-    comm = MPI.COMM_WORLD
-    rank = comm.Get_rank()
-    with abort_on_error(comm):
-        # start-up: every rank builds its renderer; errors are agreed on, printed once
-        err, mr, timeout, idle = None, None, None, None
-        try:
-            timeout = mpi_timeout(args)
-            idle = _idle_timeout(timeout)
-            device = args.device.split(",") if args.device and "," in args.device else args.device
-            mr = MPIRenderer(comm, device, timeout=timeout, abort=False, variant=args.variant,
-                             layout=args.layout, preset=args.preset, binary=args.binary,
-                             watchdog_s=args.watchdog)
-            if rank != 0:
-                eight = getattr(args, "bits", None) == 8 or (
-                    getattr(args, "source", "phantom") == "phantom" and args.dtype == "uint8")
-                _warm_up(mr.renderer, args.mode, np.uint8 if eight else np.uint16)
-        except user_errors as exc:
-            err = str(exc)
-        agree = _Messenger(comm, 60.0 if timeout is None else max(timeout, 60.0), abort=True)
-        errs = agree.to_root(err, 0, _TAG_AGREE, "the start-up")
-        verdict = None
-        if rank == 0:
-            bad = [(r, e) for r, e in enumerate(errs) if e]
-            if bad:
-                same = len({e for _, e in bad}) == 1 and len(bad) == len(errs)
-                verdict = [f"lscem: error: {bad[0][1]}"] if same else \
-                    [f"lscem: error on rank {r}: {e}" for r, e in bad]
-        verdict = agree.to_all(verdict, 0, _TAG_AGREE, "the start-up", factor=2.0)
-        if verdict:
-            if rank == 0:
-                for line in verdict:
-                    print(line, file=sys.stderr, flush=True)
-            return 2
-        if rank != 0:
-            # Ctrl-C reaches every rank: rank 0 stops the session and ends the job
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-            return serve(mr, idle_timeout=idle)
-        return _run_root(mr, args, user_errors)
-    return 1  # not reached
-
-
-def _run_root(mr, args, user_errors) -> int:
-    from ..session_cli import cmd_acquire
-
-    online = OnlineRoot(mr)
-    status = 1
-    try:
-        status = cmd_acquire(args, renderer=mr.renderer,
-                             accumulator_factory=online.accumulator,
-                             report_extra=online.report,
-                             banner=f"MPI: {mr.size} ranks ({mr.threads or 'default'} "
-                                    f"PoCL threads each), compositing timeout {mr.timeout} s")
-    except user_errors as exc:
-        print(f"lscem: error: {exc}", file=sys.stderr, flush=True)
-        status = 2
-    except KeyboardInterrupt:
-        status = 130
-    except BaseException:  # noqa: BLE001 - end the job cleanly whatever happened
-        traceback.print_exc()
-        sys.stderr.flush()
-        status = 1
-    finally:
-        online.end(status)
-    return status
 
 
 def _warm_up(renderer, mode: str, dtype) -> None:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import cli as _cli
+from . import common as _cli
 
 #: Emulator fault kinds taking a set of numbers, and those taking one.
 SET_FAULTS = ("timeout", "stall", "short", "crc", "duplicate", "out_of_order",
@@ -50,7 +50,7 @@ def _fault(text: str) -> tuple[str, list[int]]:
 
 
 def _rate(text: str) -> tuple[str, float]:
-    from .devices import WIRE_FAULTS
+    from ..devices import WIRE_FAULTS
 
     kind, sep, p = text.partition("=")
     kind = kind.strip().replace("-", "_")
@@ -182,7 +182,7 @@ def _load_source(args):
         sp = args.spacing or (3.0, 0.5, 0.5)
         return None, sp, {"source": "usb"}
     if src == "phantom":
-        from .phantom import PHANTOM_SPACING, phantom
+        from ..phantom import PHANTOM_SPACING, phantom
 
         if args.dtype == "float32":
             raise _cli.CliError("the emulated imager replays detector counts: --dtype uint16 "
@@ -194,7 +194,7 @@ def _load_source(args):
                   flush=True)
         data = phantom(shape, dtype=np.dtype(args.dtype), spacing=sp)
         return data, sp, {"source": "phantom", "shape": list(shape), "dtype": args.dtype}
-    from .io import read_stack
+    from ..io import read_stack
 
     st = read_stack(src, channel=args.channel, spacing=args.spacing)
     data = st.data
@@ -217,7 +217,7 @@ def _load_source(args):
 def _faults(args):
     if not (args.fault or args.fault_rate):
         return None
-    from .devices import Faults
+    from ..devices import Faults
 
     kw: dict = {}
     for kind, vals in args.fault:
@@ -288,10 +288,9 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
     (:mod:`lscem.cluster.online`): the renderer to use, the Session's
     ``accumulator_factory``, a callable returning extra report entries, and a line
     printed after the banner."""
-    from .devices import DeviceError, DeviceNotFoundError
-    from .render import Renderer
-    from .session import Session, SessionConfig, open_emulated, open_usb, replay_accumulation
-    from .view import View
+    from ..devices import DeviceError, DeviceNotFoundError
+    from ..session import Session, SessionConfig, open_emulated, open_usb, replay_accumulation
+    from ..view import View
 
     out = Path(args.out)
     rec_path = out / "recording.tif"

@@ -1,60 +1,44 @@
-"""``lscem render ... --mpi``: sort-last rendering over the ranks of ``mpiexec``.
+"""``mpiexec ... lscem render --mpi`` and ``mpiexec ... lscem acquire --mpi``: the command
+line over the cluster library (lscem.cluster).
 
-::
+Render: every rank parses the same arguments. Input: with no STACK every rank generates
+only its own phantom slices; a 3-D ``.npy`` STACK of a supported dtype is memory-mapped
+and each rank reads its own slices; any other file (TIFF, LSM, ...) is read by rank 0
+with :func:`lscem.io.read_stack` and the slabs are sent to the ranks. Rank 0 writes the
+PNG (and the depth PNG of ``--mode nearest``) and, with ``--json``, prints one line
+holding what ``lscem render --json`` prints plus ``ranks``, per-rank render and
+compositing times and bytes exchanged.
 
-    mpiexec -n 4 lscem render STACK --mpi -o out.png --mode mip --rotate 30,20,0 --size 512x512 [--json]
-    mpiexec -n 4 lscem render --mpi --phantom-shape 40x1024x1024 ...      (built-in phantom)
+Acquire: rank 0 runs ``lscem acquire`` (lscem.cli.acquire) with the cluster's
+accumulator (lscem.cluster.online.OnlineRoot); the other ranks serve it.
 
-Every rank parses the same arguments. Input: with no STACK every rank generates only its
-own phantom slices; a 3-D ``.npy`` STACK of a supported dtype is memory-mapped and each
-rank reads its own slices; any other file (TIFF, LSM, ...) is read by rank 0 with
-:func:`lscem.io.read_stack` and the slabs are sent to the ranks. Rank 0 writes the PNG
-(and the depth PNG of ``--mode nearest``) and, with ``--json``, prints one line holding
-what ``lscem render --json`` prints plus ``ranks``, per-rank render and compositing times
-and bytes exchanged.
-
-The deadline of each exchange (seconds) is ``args.mpi_timeout`` where the parser defines
-it, else the environment variable ``LSCEM_MPI_TIMEOUT``, else 60. Errors in the arguments
-or the input (seen alike by every rank) are printed once, by rank 0, and every rank exits
-with status 2; a rank that fails alone, or finds a peer dead or hung, aborts the job
-(``MPI_Abort``): ``mpiexec`` then exits non-zero.
+The deadline of each exchange (seconds) is ``LSCEM_MPI_TIMEOUT`` (default 60). Errors in
+the arguments or the input (seen alike by every rank) are printed once, by rank 0, and
+every rank exits with status 2; a rank that fails alone, or finds a peer dead or hung,
+aborts the job (``MPI_Abort``): ``mpiexec`` then exits non-zero.
 """
 
 from __future__ import annotations
 
 import json
-import os
+import signal
 import statistics
 import sys
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_mpi", "mpi_timeout"]
+from .common import CliError, idle_timeout, mpi_timeout
 
-
-def mpi_timeout(args=None) -> float | None:
-    """The deadline per exchange in seconds (None: wait forever, from a value <= 0)."""
-    val = getattr(args, "mpi_timeout", None)
-    if val is None:
-        val = os.environ.get("LSCEM_MPI_TIMEOUT")
-    if val is None or val == "":
-        return 60.0
-    try:
-        t = float(val)
-    except ValueError:
-        from ..cli import CliError
-
-        raise CliError(f"LSCEM_MPI_TIMEOUT must be a number of seconds, got {val!r}") from None
-    return t if t > 0 else None
+__all__ = ["render_mpi", "acquire_mpi"]
 
 
 def _source(args, rank, msg):
     """(data for MPIRenderer.distribute, spacing, description); errors alike on all ranks."""
-    from ..cli import CliError
     from ..io import StackError
-    from .render import SlabSource
+    from ..cluster.render import SlabSource
 
     if args.stack is None:
         from ..phantom import PHANTOM_SPACING
@@ -96,7 +80,7 @@ def _source(args, rank, msg):
                 header = {"spacing": list(st.spacing)}
         except StackError as e:
             header = {"error": str(e)}
-    from .render import _TAG_INPUT
+    from ..cluster.render import _TAG_INPUT
 
     header = msg.to_all(header, 0, _TAG_INPUT, "reading the stack on rank 0")
     if "error" in header:
@@ -104,22 +88,16 @@ def _source(args, rank, msg):
     return data, tuple(header["spacing"]), {"input": str(args.stack), "reader": "rank0-scatter"}
 
 
-def run_mpi(args) -> int:
-    """Entry point of ``lscem render --mpi`` and ``lscem acquire --mpi`` (under mpiexec);
-    returns the exit status."""
-    if getattr(args, "command", None) == "acquire":
-        from .online import run_acquire_mpi
-
-        return run_acquire_mpi(args)
+def render_mpi(args) -> int:
+    """Entry point of ``lscem render --mpi`` (under mpiexec); returns the exit status."""
     from mpi4py import MPI
 
-    from ..cli import CliError
     from ..io import StackError
     from ..render import RenderError
     from ..runtime import NoDeviceError
     from ..view import ViewError
     from ..volume import VolumeError
-    from .compositing import abort_job, abort_on_error
+    from ..cluster.compositing import abort_job, abort_on_error
 
     user_errors = (CliError, StackError, VolumeError, ViewError, RenderError, NoDeviceError,
                    MemoryError)
@@ -141,8 +119,8 @@ def run_mpi(args) -> int:
 
 
 def _run(comm, args, state) -> int:
-    from ..cli import CliError, view_from_args
-    from .render import MPIRenderer
+    from ..cluster.render import MPIRenderer
+    from .common import view_from_args
 
     rank, size = comm.Get_rank(), comm.Get_size()
     if args.repeat < 1:
@@ -164,7 +142,7 @@ def _run(comm, args, state) -> int:
     if rank != 0:
         return 0
     f = frames[-1]
-    from ..cli import write_render_outputs
+    from .common import write_render_outputs
 
     out, extra = write_render_outputs(args, f.image, f.depth)
     # critical path of a frame: the slowest rank's device time
@@ -216,3 +194,83 @@ def _run(comm, args, state) -> int:
               f"{statistics.median(ms):.1f} ms, compositing "
               f"{max(p['composite_ms'] for p in f.ranks):.1f} ms)", flush=True)
     return 0
+def acquire_mpi(args) -> int:
+    """Entry point of ``lscem acquire --mpi`` (under mpiexec); returns the exit status."""
+    from mpi4py import MPI
+
+    from ..cluster.compositing import abort_on_error
+    from ..cluster.online import _TAG_AGREE, _warm_up, serve
+    from ..cluster.render import MPIRenderer, _Messenger
+    from ..io import StackError
+    from ..render import RenderError
+    from ..runtime import NoDeviceError
+    from ..view import ViewError
+    from ..volume import VolumeError
+
+    user_errors = (CliError, StackError, VolumeError, ViewError, RenderError, NoDeviceError,
+                   MemoryError)
+    comm = MPI.COMM_WORLD
+    rank = comm.Get_rank()
+    with abort_on_error(comm):
+        # start-up: every rank builds its renderer; errors are agreed on, printed once
+        err, mr, timeout, idle = None, None, None, None
+        try:
+            timeout = mpi_timeout(args)
+            idle = idle_timeout(timeout)
+            device = args.device.split(",") if args.device and "," in args.device else args.device
+            mr = MPIRenderer(comm, device, timeout=timeout, abort=False, variant=args.variant,
+                             layout=args.layout, preset=args.preset, binary=args.binary,
+                             watchdog_s=args.watchdog)
+            if rank != 0:
+                eight = getattr(args, "bits", None) == 8 or (
+                    getattr(args, "source", "phantom") == "phantom" and args.dtype == "uint8")
+                _warm_up(mr.renderer, args.mode, np.uint8 if eight else np.uint16)
+        except user_errors as exc:
+            err = str(exc)
+        agree = _Messenger(comm, 60.0 if timeout is None else max(timeout, 60.0), abort=True)
+        errs = agree.to_root(err, 0, _TAG_AGREE, "the start-up")
+        verdict = None
+        if rank == 0:
+            bad = [(r, e) for r, e in enumerate(errs) if e]
+            if bad:
+                same = len({e for _, e in bad}) == 1 and len(bad) == len(errs)
+                verdict = [f"lscem: error: {bad[0][1]}"] if same else \
+                    [f"lscem: error on rank {r}: {e}" for r, e in bad]
+        verdict = agree.to_all(verdict, 0, _TAG_AGREE, "the start-up", factor=2.0)
+        if verdict:
+            if rank == 0:
+                for line in verdict:
+                    print(line, file=sys.stderr, flush=True)
+            return 2
+        if rank != 0:
+            # Ctrl-C reaches every rank: rank 0 stops the session and ends the job
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            return serve(mr, idle_timeout=idle)
+        return _run_root(mr, args, user_errors)
+    return 1  # not reached
+
+
+def _run_root(mr, args, user_errors) -> int:
+    from ..cluster.online import OnlineRoot
+    from .acquire import cmd_acquire
+
+    online = OnlineRoot(mr)
+    status = 1
+    try:
+        status = cmd_acquire(args, renderer=mr.renderer,
+                             accumulator_factory=online.accumulator,
+                             report_extra=online.report,
+                             banner=f"MPI: {mr.size} ranks ({mr.threads or 'default'} "
+                                    f"PoCL threads each), compositing timeout {mr.timeout} s")
+    except user_errors as exc:
+        print(f"lscem: error: {exc}", file=sys.stderr, flush=True)
+        status = 2
+    except KeyboardInterrupt:
+        status = 130
+    except BaseException:  # noqa: BLE001 - end the job cleanly whatever happened
+        traceback.print_exc()
+        sys.stderr.flush()
+        status = 1
+    finally:
+        online.end(status)
+    return status

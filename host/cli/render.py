@@ -1,0 +1,181 @@
+"""``lscem devices``, ``lscem params``, ``lscem render``, ``lscem build``, ``lscem emit``.
+
+::
+
+    lscem devices
+    lscem render [STACK] -o out.png --mode mip --rotate 30,20,0 --size 512x512 [--json]
+    lscem build -o design.aocx [--mode M] [--sidecar-only]
+    lscem emit --target intel|xilinx -o DIR
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+
+from .. import params as _params
+from .common import (DEFAULT_OUT, CliError, add_input_args, add_render_args, add_view_args,
+                     load_input, param_overrides, renderer_from_args, view_from_args,
+                     write_render_outputs)
+
+__all__ = ["add_parsers", "cmd_devices", "cmd_render", "cmd_build", "cmd_emit"]
+
+
+def cmd_devices(args) -> int:
+    from ..runtime import list_devices, select_device
+
+    devs = list_devices()
+    default, _ = select_device(args.device) if devs else (None, None)
+    if not devs:
+        print("no OpenCL devices")
+        return 1
+    for info, _ in devs:
+        mark = "*" if default is not None and info.index == default.index else " "
+        print(f"{mark} {info.index}  {info.platform} [{info.platform_version}] / {info.device} "
+              f"({info.compute_units} CU, {info.global_mem >> 20} MiB)")
+    print("* = the device lscem uses by default (PYOPENCL_CTX or --device choose another)")
+    return 0
+
+
+def cmd_render(args) -> int:
+    if args.repeat < 1:
+        raise CliError("--repeat must be at least 1")
+    vol, desc = load_input(args)
+    view = view_from_args(args)
+    r = renderer_from_args(args)
+    frames = []
+    t0 = time.perf_counter()
+    for _ in range(args.repeat):
+        frames.append(r.render(vol, view, args.mode, threshold=args.threshold))
+    wall = time.perf_counter() - t0
+    f = frames[-1]
+    out, extra = write_render_outputs(args, f.image, f.depth)
+    ms = [x.kernel_ms for x in frames]
+    if args.json:
+        rec = {
+            "device": r.device_info.device, "platform": r.device_info.platform_version,
+            "mode": args.mode, **r.describe(),
+            "image": list(view.size), "samples": f.samples,
+            "kernel_ms": {"median": statistics.median(ms), "min": min(ms), "max": max(ms),
+                          "all": ms},
+            "msamples_per_s": f.samples / (statistics.median(ms) * 1e3),
+            "repeat": args.repeat, "wall_s": wall, "output": str(out), **extra, **desc,
+            "view": {"rotate": list(view.rotate), "zoom": view.zoom, "pan": list(view.pan),
+                     "step": view.step},
+            "params": {k: v for k, v in f.params.items()},
+        }
+        print(json.dumps(rec))
+    else:
+        print(f"{desc['input']} {tuple(desc['shape'])} {desc['dtype']} -> {out} "
+              f"({args.mode}, {view.size[0]}x{view.size[1]}, {r.strategy.name}/{r.layout}) on "
+              f"{r.device_info.device} [{r.device_info.platform_version}]: "
+              f"{statistics.median(ms):.1f} ms/frame, {f.samples / (statistics.median(ms) * 1e3):.0f} Msamples/s")
+    return 0
+
+
+def cmd_build(args) -> int:
+    """``lscem build``: a program binary and its sidecar, or the sidecar alone."""
+    from .. import binary as _binary
+
+    variant = args.variant or "pipeline"
+    overrides = param_overrides(args.param)
+    if args.sidecar_only:
+        target = {"intel": "INTEL_FPGA", "xilinx": "XILINX_FPGA", "none": None}[args.target]
+        preset = args.preset or {"INTEL_FPGA": "stratix10", "XILINX_FPGA": "alveo-u280"}.get(
+            target, "pocl")
+        try:
+            values = _params.resolve(preset, MODE=args.mode, VOXEL_TYPE=args.dtype,
+                                     LAYOUT=args.layout or "cubic", **overrides)
+        except _params.ParamError as e:
+            raise CliError(str(e)) from None
+        sp = _binary.write_sidecar(args.output, variant=variant, values=values, target=target)
+        opts = " ".join(_params.build_options(values) + ([f"-D{target}"] if target else []))
+        tool = {"INTEL_FPGA": f"aoc {opts} -I <lscem kernels>/include "
+                              f"<lscem kernels>/{_binary.KERNEL_FILES[variant]} -o {args.output}",
+                "XILINX_FPGA": f"v++ -c {opts} -I <lscem kernels>/include "
+                               f"<lscem kernels>/{_binary.KERNEL_FILES[variant]} (then v++ -l "
+                               f"... -o {args.output})"}.get(target, opts)
+        print(f"wrote {sp}; build the binary with:\n  {tool}")
+        return 0
+    from ..render import Renderer
+
+    r = Renderer(args.device, variant=variant, layout=args.layout, preset=args.preset, **overrides)
+    values = r.params_for(args.mode, args.dtype)
+    path, sp = _binary.save(r.rt, args.output, variant=variant, values=values)
+    print(f"wrote {path} ({path.stat().st_size} bytes, {r.strategy.kernel_file} for "
+          f"{r.rt.target or 'emulation'} on {r.device_info.device}) and {sp}")
+    return 0
+
+
+def cmd_emit(args) -> int:
+    """``lscem emit``: self-contained sources and build lines for a vendor compiler."""
+    from ..emit import EmitError, emit
+
+    try:
+        files = emit(args.target, args.output, preset=args.preset, mode=args.mode,
+                     dtype=args.dtype, layout=args.layout, **param_overrides(args.param))
+    except EmitError as e:
+        raise CliError(str(e)) from None
+    for f in files:
+        print(f)
+    return 0
+
+
+def add_parsers(sub) -> None:
+    """Register devices, params, render, build, emit."""
+    d = sub.add_parser("devices", help="list OpenCL platforms and devices")
+    d.add_argument("--device", default=None, help="show which device this choice selects")
+    d.set_defaults(func=cmd_devices)
+
+    pp = sub.add_parser("params", help="print the kernel build parameters and presets (markdown)")
+    pp.set_defaults(func=lambda args: (print(_params.parameters_doc(), end=""), 0)[1])
+
+    r = sub.add_parser("render", help="render a stack (or the built-in phantom) to PNG")
+    r.add_argument("stack", nargs="?", default=None, help="TIFF/OME-TIFF/LSM or .npy stack (default: built-in phantom)")
+    r.add_argument("-o", "--output", default=None, help=f"PNG to write (default {DEFAULT_OUT}/render-MODE.png)")
+    r.add_argument("--repeat", type=int, default=1, help="render N times (timings over all)")
+    r.add_argument("--json", action="store_true", help="print one JSON line: device, mode, size, samples, kernel ms, Msamples/s")
+    r.add_argument("--mpi", action="store_true", help="sort-last render over MPI ranks (run under mpiexec)")
+    add_input_args(r)
+    add_view_args(r)
+    add_render_args(r)
+    r.set_defaults(func=cmd_render)
+
+    b = sub.add_parser("build", help="build a kernel program and save its binary with a sidecar "
+                                     "(or write the sidecar for an offline aoc/v++ build)")
+    b.add_argument("-o", "--output", required=True, metavar="FILE",
+                   help="binary to write (FILE.json: its sidecar)")
+    b.add_argument("--mode", choices=_params.MODES, default="mip", help="compositing mode (default mip)")
+    b.add_argument("--dtype", choices=tuple(_params.VOXEL_TYPES), default="uint16",
+                   help="voxel type (default uint16)")
+    b.add_argument("--variant", choices=("ndrange", "pipeline"), default=None,
+                   help="kernel variant (default pipeline)")
+    b.add_argument("--layout", choices=("auto",) + _params.LAYOUTS, default=None,
+                   help="volume layout (default auto: linear on CPUs, cubic elsewhere)")
+    b.add_argument("--preset", choices=sorted(_params.PRESETS), default=None,
+                   help="build-parameter preset (default: the device's)")
+    b.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="override one build parameter (repeatable), e.g. NUM_CU=4")
+    b.add_argument("--device", default=None, help="OpenCL device to build on (as for render)")
+    b.add_argument("--sidecar-only", action="store_true",
+                   help="write only FILE.json and print the vendor compiler command that makes FILE")
+    b.add_argument("--target", choices=("intel", "xilinx", "none"), default="intel",
+                   help="with --sidecar-only: the vendor the binary is for (default intel)")
+    b.set_defaults(func=cmd_build)
+
+    e = sub.add_parser("emit", help="write self-contained kernel sources, the build script and "
+                                    "the sidecar for Intel's aoc or Vitis v++")
+    e.add_argument("--target", choices=("intel", "xilinx"), required=True,
+                   help="vendor flow: intel (aoc) or xilinx (v++)")
+    e.add_argument("--preset", choices=sorted(_params.PRESETS), default=None,
+                   help="build-parameter preset (default: stratix10 for intel, alveo-u280 for xilinx)")
+    e.add_argument("--mode", choices=_params.MODES, default="mip", help="compositing mode (default mip)")
+    e.add_argument("--dtype", choices=tuple(_params.VOXEL_TYPES), default="uint16",
+                   help="voxel type (default uint16)")
+    e.add_argument("--layout", choices=_params.LAYOUTS, default="cubic",
+                   help="volume layout (default cubic: one wide read per sample)")
+    e.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="override one build parameter (repeatable), e.g. NUM_CU=2")
+    e.add_argument("-o", "--output", required=True, metavar="DIR", help="folder to write")
+    e.set_defaults(func=cmd_emit)
