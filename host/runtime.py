@@ -382,7 +382,15 @@ class Runtime:
                 self.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
         return q
 
-
+    def check_alloc(self, nbytes: int, what: str) -> None:
+        """Raise MemoryError naming ``what`` if a buffer of nbytes cannot fit the device."""
+        d = self.device
+        if nbytes > d.max_mem_alloc_size or nbytes > d.global_mem_size:
+            raise MemoryError(
+                f"{what} needs {nbytes / 2**20:.1f} MiB, more than the device "
+                f"{d.name!r} allows ({d.max_mem_alloc_size / 2**20:.0f} MiB per buffer, "
+                f"{d.global_mem_size / 2**20:.0f} MiB in all); use a smaller stack, the "
+                f"linear layout (1/8 the memory) or the MPI renderer")
 
 
 class EmulatedChannel:
