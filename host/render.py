@@ -61,6 +61,8 @@ class Frame:
     params: dict
     access: dict | None = None   #: COUNT_ACCESS=1 builds: words read per buffer
     strategy: str = ""           #: launch strategy (lscem.launch)
+    threshold: float | None = None  #: nearest: the threshold used (given or Otsu's)
+    tf: TransferFunction | None = None  #: alpha: the transfer function used
 
     @property
     def msamples_per_s(self) -> float:
@@ -378,7 +380,9 @@ class Renderer:
         return Frame(mode=mode, partial=partial, image=image, depth=depth, kernel_ms=ms,
                      samples=samples, geometry=job.geometry, view=view, variant=self.variant,
                      layout=self.layout, params=job.values, access=self.last_access,
-                     strategy=self.strategy.name)
+                     strategy=self.strategy.name,
+                     threshold=float(job.threshold) if job.threshold is not None else None,
+                     tf=job.transfer if mode == "alpha" else None)
 
     def prepare(self, vol: Volume, view: View, mode: str, *, threshold=None, tf=None,
                 ert: float = ERT_DEFAULT) -> "_Job":

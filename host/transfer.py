@@ -85,3 +85,46 @@ class TransferFunction:
     @property
     def scale(self) -> float:
         return 1.0 / (self.hi - self.lo)
+
+    # ------------------------------------------------------------------ JSON form
+    #: rows a transfer function from points is resampled to (uniform in value)
+    POINT_ROWS = 1024
+
+    def to_json(self) -> dict:
+        """``{"unit_um": u, "points": [[value, r, g, b, a], ...]}``: every table row at its
+        value (what ``--tf FILE.json`` reads and session reports record)."""
+        vals = np.linspace(self.lo, self.hi, self.table.shape[0])
+        return {"unit_um": float(self.unit),
+                "points": [[float(v), *(float(c) for c in row)] for v, row in zip(vals, self.table)]}
+
+    @classmethod
+    def from_json(cls, obj) -> "TransferFunction":
+        """From :meth:`to_json`'s form: points at increasing values, straight RGBA in
+        [0, 1], linearly interpolated between them (a uniform table of the points is
+        taken as it is; other spacings are resampled to :attr:`POINT_ROWS` rows).
+        Raises ValueError naming what is wrong."""
+        if not isinstance(obj, dict) or "points" not in obj:
+            raise ValueError('a transfer function is {"unit_um": U, "points": [[value, r, g, b, a], ...]}')
+        unit = obj.get("unit_um", 1.0)
+        try:
+            pts = np.asarray(obj["points"], dtype=np.float64)
+            unit = float(unit)
+        except (TypeError, ValueError):
+            raise ValueError("transfer function points must be rows of 5 numbers "
+                             "[value, r, g, b, a] and unit_um a number") from None
+        if pts.ndim != 2 or pts.shape[1] != 5 or pts.shape[0] < 2:
+            raise ValueError(f"transfer function points must be at least 2 rows of 5 numbers "
+                             f"[value, r, g, b, a], got shape {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("transfer function points must be finite numbers")
+        v = pts[:, 0]
+        if np.any(np.diff(v) <= 0):
+            raise ValueError("transfer function point values must increase strictly")
+        rows = pts[:, 1:]
+        step = np.diff(v)
+        if np.allclose(step, step[0], rtol=1e-9, atol=0):
+            table = rows
+        else:
+            grid = np.linspace(v[0], v[-1], cls.POINT_ROWS)
+            table = np.stack([np.interp(grid, v, rows[:, c]) for c in range(4)], axis=1)
+        return cls(table, float(v[0]), float(v[-1]), unit)

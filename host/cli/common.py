@@ -18,7 +18,8 @@ from .. import params as _params
 
 __all__ = ["CliError", "DEFAULT_OUT", "add_view_args", "add_render_args", "add_input_args",
            "load_input", "view_from_args", "renderer_from_args", "param_overrides",
-           "write_render_outputs", "mpi_timeout", "idle_timeout"]
+           "output_path", "mode_options", "parse_tf", "write_render_outputs", "mpi_timeout",
+           "idle_timeout"]
 
 DEFAULT_OUT = Path("lscem-out")
 
@@ -35,6 +36,23 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     if len(vals) != n or not all(math.isfinite(v) for v in vals):
         raise argparse.ArgumentTypeError(f"{what} must be {n} comma-separated finite numbers, got {text!r}")
     return vals
+
+
+def _finite(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return v
+
+
+def _window(text):
+    lo, hi = _floats(text, 2, "--window")
+    if not hi > lo:
+        raise argparse.ArgumentTypeError(f"--window needs LO < HI, got {text!r}")
+    return lo, hi
 
 
 def _rotate(text):
@@ -81,8 +99,18 @@ def add_view_args(p: argparse.ArgumentParser, *, size_default=(512, 512)) -> Non
 def add_render_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("rendering")
     g.add_argument("--mode", choices=_params.MODES, default="mip", help="compositing mode (default mip)")
-    g.add_argument("--threshold", type=float, default=None,
-                   help="nearest-point threshold in data units (default: Otsu's threshold)")
+    g.add_argument("--threshold", type=_finite, default=None,
+                   help="nearest-point threshold in data units (--mode nearest only; default: "
+                        "Otsu's threshold)")
+    g.add_argument("--tf", default=None, metavar="LO,HI[,OPACITY]|FILE.json",
+                   help="alpha's transfer function (--mode alpha only): a ramp from LO to HI in "
+                        "data units, OPACITY per smallest voxel spacing (default 0.3), or a JSON "
+                        'file {"unit_um": U, "points": [[value, r, g, b, a], ...]} (default: a '
+                        "ramp over the 50th..99.9th percentile)")
+    g.add_argument("--window", type=_window, default=None, metavar="LO,HI",
+                   help="display window of the 8-bit pictures in data units (grey modes; "
+                        "default: 0..full scale of the bit depth for integer data, else "
+                        "0..the 99.9th percentile of the volume)")
     g.add_argument("--variant", choices=("ndrange", "pipeline"), default=None,
                    help="kernel variant (default ndrange, or the --binary's); the pipeline runs "
                         "with emulated channels on PoCL and as concurrent tasks with real "
@@ -142,22 +170,125 @@ def view_from_args(args):
     return View(rotate=args.rotate, size=tuple(args.size), zoom=args.zoom, pan=args.pan, step=args.step)
 
 
-def write_render_outputs(args, image, depth) -> tuple[Path, dict]:
-    """Write the rendered PNG (``-o``, default lscem-out/render-MODE.png) and, for
-    nearest-point, the depth map beside it (0 = shallowest hit, white = deepest);
-    returns the image path and the extra JSON fields."""
-    from ..io import write_png
+def output_path(args) -> Path | None:
+    """``-o`` (default lscem-out/render-MODE.png), checked before any work: a known
+    extension in a writable place; None for /dev/null.  Raises CliError."""
+    from ..outputs import OutputError, check_output
 
     out = Path(args.output) if args.output else DEFAULT_OUT / f"render-{args.mode}.png"
-    write_png(out, image)
-    extra = {}
-    if depth is not None:
-        dpath = out.with_name(out.stem + "-depth.png")
-        hit = np.isfinite(depth)
-        hi = float(depth[hit].max()) if hit.any() else 0.0
-        write_png(dpath, np.where(hit, depth, 0.0), window=(0.0, hi if hi > 0 else 1.0))
-        extra["depth_png"] = str(dpath)
-    return out, extra
+    try:
+        return check_output(out)
+    except OutputError as e:
+        raise CliError(str(e)) from None
+
+
+def mode_options(args, vol, *, default_window: bool = True) -> dict:
+    """The mode's options from --threshold, --tf, --tf-from and --window, checked against
+    the mode: ``threshold``, ``tf`` (render keywords) and ``window`` (display)."""
+    mode = args.mode
+    tf_from = getattr(args, "tf_from", None)
+    threshold, tf, window = args.threshold, None, args.window
+    if tf_from is not None:
+        if args.tf is not None or args.threshold is not None or args.window is not None:
+            raise CliError("--tf-from takes the transfer function, threshold and window from a "
+                           "session report; give it alone, without --tf, --threshold or --window")
+        rep = load_report_options(tf_from)
+        threshold = rep.get("threshold") if mode == "nearest" else None
+        window = rep.get("window") if mode != "alpha" else None
+        tf = rep.get("tf") if mode == "alpha" else None
+        if mode == "alpha" and tf is None:
+            raise CliError(f"{tf_from}: the report records no transfer function (its session "
+                           f"was not in alpha mode)")
+    else:
+        if threshold is not None and mode != "nearest":
+            raise CliError(f"--threshold is nearest's threshold; it does not apply to --mode {mode}")
+        if args.tf is not None:
+            if mode != "alpha":
+                raise CliError(f"--tf is alpha's transfer function; it does not apply to --mode {mode}")
+            tf = parse_tf(args.tf, min(vol.spacing))
+        if window is not None and mode == "alpha":
+            raise CliError("--window sets the grey modes' display window; alpha's picture is "
+                           "its own colours (set them with --tf)")
+    if mode != "alpha" and window is None and default_window:
+        from ..outputs import default_window as _default
+
+        window = _default(vol.data)
+    return {"threshold": threshold, "tf": tf, "window": tuple(window) if window else None}
+
+
+def parse_tf(spec: str, unit: float):
+    """``--tf LO,HI[,OPACITY]`` or ``--tf FILE.json`` as a TransferFunction."""
+    import json as _json
+
+    from ..render import DEFAULT_TF_OPACITY
+    from ..transfer import TransferFunction
+
+    path = Path(spec)
+    if spec.lower().endswith(".json") or path.is_file():
+        try:
+            obj = _json.loads(path.read_text())
+        except OSError as e:
+            raise CliError(f"--tf {spec}: cannot read ({e.strerror or e})") from None
+        except ValueError as e:
+            raise CliError(f"--tf {spec}: not JSON ({e})") from None
+        try:
+            return TransferFunction.from_json(obj)
+        except ValueError as e:
+            raise CliError(f"--tf {spec}: {e}") from None
+    try:
+        vals = [float(t) for t in spec.replace(" ", "").split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) not in (2, 3) or not all(math.isfinite(v) for v in vals):
+        raise CliError(f"--tf takes LO,HI[,OPACITY] (data units) or a FILE.json, got {spec!r}")
+    lo, hi = vals[0], vals[1]
+    opacity = vals[2] if len(vals) == 3 else DEFAULT_TF_OPACITY
+    if not hi > lo:
+        raise CliError(f"--tf needs LO < HI, got {spec!r}")
+    if not 0 < opacity <= 1:
+        raise CliError(f"--tf OPACITY must be in (0, 1], got {opacity:g}")
+    return TransferFunction.ramp(lo, hi, opacity=opacity, unit=unit)
+
+
+def load_report_options(path) -> dict:
+    """threshold, tf (TransferFunction) and window recorded in a session report."""
+    import json as _json
+
+    from ..transfer import TransferFunction
+
+    try:
+        rep = _json.loads(Path(path).read_text())
+    except OSError as e:
+        raise CliError(f"--tf-from {path}: cannot read ({e.strerror or e})") from None
+    except ValueError as e:
+        raise CliError(f"--tf-from {path}: not a JSON session report ({e})") from None
+    if not isinstance(rep, dict) or "lscem_session" not in rep:
+        raise CliError(f"--tf-from {path}: not an lscem session report (session.json)")
+    kw = rep.get("mode_kw") or {}
+    out = {"threshold": kw.get("threshold"), "window": (rep.get("display") or {}).get("window")}
+    if isinstance(kw.get("tf"), dict):
+        try:
+            out["tf"] = TransferFunction.from_json(kw["tf"])
+        except ValueError as e:
+            raise CliError(f"--tf-from {path}: {e}") from None
+    return out
+
+
+def write_render_outputs(out: Path | None, mode: str, frame, window, meta: dict) -> dict:
+    """Write the render (by extension, lscem.outputs); returns the JSON fields
+    ``outputs`` (every file written) and, for nearest's PNG, ``depth_png``."""
+    from ..outputs import write_image
+
+    if out is None:
+        return {"outputs": []}
+    try:
+        files = write_image(out, mode, frame.image, frame.depth, window=window, meta=meta)
+    except OSError as e:
+        raise CliError(f"-o {out}: cannot write ({e.strerror or e})") from None
+    extra = {"outputs": [str(f) for f in files]}
+    if len(files) > 1:
+        extra["depth_png"] = str(files[1])
+    return extra
 
 
 def renderer_from_args(args, **kw):

@@ -120,11 +120,12 @@ def render_mpi(args) -> int:
 
 def _run(comm, args, state) -> int:
     from ..cluster.render import MPIRenderer
-    from .common import view_from_args
+    from .common import mode_options, output_path, view_from_args, write_render_outputs
 
     rank, size = comm.Get_rank(), comm.Get_size()
     if args.repeat < 1:
         raise CliError("--repeat must be at least 1")
+    out = output_path(args)                      # before any work, on every rank alike
     timeout = mpi_timeout(args)
     view = view_from_args(args)
     device = args.device.split(",") if args.device and "," in args.device else args.device
@@ -134,17 +135,20 @@ def _run(comm, args, state) -> int:
     data, spacing, desc = _source(args, rank, mr.msg)
     state["collective"] = False  # a slab's own error (e.g. NaN) is seen by one rank
     dv = mr.distribute(data, spacing, description=desc)
+    opts = mode_options(args, dv.volume, default_window=False)
     frames = []
     t0 = time.perf_counter()
     for _ in range(args.repeat):
-        frames.append(mr.render(dv, view, args.mode, threshold=args.threshold))
+        frames.append(mr.render(dv, view, args.mode, threshold=opts["threshold"], tf=opts["tf"]))
+    window = opts["window"]
+    if window is None and args.mode != "alpha":
+        window = tuple(mr.parameters(dv)["window"])       # collective
     wall = time.perf_counter() - t0
     if rank != 0:
         return 0
     f = frames[-1]
-    from .common import write_render_outputs
-
-    out, extra = write_render_outputs(args, f.image, f.depth)
+    extra = write_render_outputs(out, args.mode, f, window, {"input": desc.get("input")})
+    out = out if out is not None else "/dev/null"
     # critical path of a frame: the slowest rank's device time
     ms = [max(r["kernel_ms"] for r in fr.ranks) for fr in frames]
     frame_ms = [fr.frame_ms for fr in frames]
@@ -173,6 +177,7 @@ def _run(comm, args, state) -> int:
             "view": {"rotate": list(view.rotate), "zoom": view.zoom, "pan": list(view.pan),
                      "step": view.step},
             "params": {k: v for k, v in f.local.params.items()},
+            "window": list(window) if window else None,
             # MPI
             "ranks": size, "operator": f.operator, "order": f.order,
             "threads_per_rank": mr.threads, "timeout_s": timeout,

@@ -16,8 +16,8 @@ import time
 
 from .. import params as _params
 from .common import (DEFAULT_OUT, CliError, add_input_args, add_render_args, add_view_args,
-                     load_input, param_overrides, renderer_from_args, view_from_args,
-                     write_render_outputs)
+                     load_input, mode_options, output_path, param_overrides, renderer_from_args,
+                     view_from_args, write_render_outputs)
 
 __all__ = ["add_parsers", "cmd_devices", "cmd_render", "cmd_build", "cmd_emit"]
 
@@ -41,17 +41,22 @@ def cmd_devices(args) -> int:
 def cmd_render(args) -> int:
     if args.repeat < 1:
         raise CliError("--repeat must be at least 1")
+    out = output_path(args)                      # before any work
     vol, desc = load_input(args)
+    opts = mode_options(args, vol)
     view = view_from_args(args)
     r = renderer_from_args(args)
     frames = []
     t0 = time.perf_counter()
     for _ in range(args.repeat):
-        frames.append(r.render(vol, view, args.mode, threshold=args.threshold))
+        frames.append(r.render(vol, view, args.mode, threshold=opts["threshold"], tf=opts["tf"]))
     wall = time.perf_counter() - t0
     f = frames[-1]
-    out, extra = write_render_outputs(args, f.image, f.depth)
+    window = opts["window"]
+    meta = {"input": desc["input"]}
+    extra = write_render_outputs(out, args.mode, f, window, meta)
     ms = [x.kernel_ms for x in frames]
+    shown = str(out) if out is not None else "/dev/null"
     if args.json:
         rec = {
             "device": r.device_info.device, "platform": r.device_info.platform_version,
@@ -60,15 +65,21 @@ def cmd_render(args) -> int:
             "kernel_ms": {"median": statistics.median(ms), "min": min(ms), "max": max(ms),
                           "all": ms},
             "msamples_per_s": f.samples / (statistics.median(ms) * 1e3),
-            "repeat": args.repeat, "wall_s": wall, "output": str(out), **extra, **desc,
+            "repeat": args.repeat, "wall_s": wall, "output": shown, **extra, **desc,
             "view": {"rotate": list(view.rotate), "zoom": view.zoom, "pan": list(view.pan),
                      "step": view.step},
+            "window": list(window) if window else None,
             "params": {k: v for k, v in f.params.items()},
         }
+        if f.threshold is not None:
+            rec["threshold"] = f.threshold
+        if f.tf is not None:
+            rec["tf"] = f.tf.to_json()
         print(json.dumps(rec))
     else:
-        print(f"{desc['input']} {tuple(desc['shape'])} {desc['dtype']} -> {out} "
-              f"({args.mode}, {view.size[0]}x{view.size[1]}, {r.strategy.name}/{r.layout}) on "
+        win = f", window {window[0]:g}..{window[1]:g}" if window else ""
+        print(f"{desc['input']} {tuple(desc['shape'])} {desc['dtype']} -> {shown} "
+              f"({args.mode}{win}, {view.size[0]}x{view.size[1]}, {r.strategy.name}/{r.layout}) on "
               f"{r.device_info.device} [{r.device_info.platform_version}]: "
               f"{statistics.median(ms):.1f} ms/frame, {f.samples / (statistics.median(ms) * 1e3):.0f} Msamples/s")
     return 0
@@ -133,7 +144,12 @@ def add_parsers(sub) -> None:
 
     r = sub.add_parser("render", help="render a stack (or the built-in phantom) to PNG")
     r.add_argument("stack", nargs="?", default=None, help="TIFF/OME-TIFF/LSM or .npy stack (default: built-in phantom)")
-    r.add_argument("-o", "--output", default=None, help=f"PNG to write (default {DEFAULT_OUT}/render-MODE.png)")
+    r.add_argument("-o", "--output", default=None,
+                   help=f"file to write, by extension: .png (8-bit picture), .tif/.tiff (float32, "
+                        f"ImageJ), .npy (float32); /dev/null: none (default {DEFAULT_OUT}/render-MODE.png)")
+    r.add_argument("--tf-from", default=None, metavar="SESSION.json",
+                   help="the transfer function, threshold and display window a session report "
+                        "recorded (to compare a full render with the last live image)")
     r.add_argument("--repeat", type=int, default=1, help="render N times (timings over all)")
     r.add_argument("--json", action="store_true", help="print one JSON line: device, mode, size, samples, kernel ms, Msamples/s")
     r.add_argument("--mpi", action="store_true", help="sort-last render over MPI ranks (run under mpiexec)")

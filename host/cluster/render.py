@@ -327,6 +327,17 @@ def global_parameters(sub: np.ndarray, spacing) -> dict:
     return mode_defaults(sub, spacing)
 
 
+def _window_of(dtype, vmax, sub) -> list:
+    """The display window (lscem.outputs.default_window's rule) from the whole volume's
+    largest value and subsample."""
+    from ..outputs import bits_of, float_window
+
+    bits = bits_of(dtype, vmax)
+    if bits is not None:
+        return [0.0, float((1 << bits) - 1)]
+    return list(float_window(np.asarray(sub, np.float64)))
+
+
 def _tf_from(params: dict):
     from ..render import default_tf_from
 
@@ -531,11 +542,14 @@ class MPIRenderer:
             last = self.rank == max(range(self.size), key=lambda r: dvol.bounds[r][1])
             zs = [z for z in range(z0, z1 + (1 if last else 0)) if z % s == 0]
             piece = np.ascontiguousarray(dvol.volume.data[[z - z0 for z in zs]][:, ::s, ::s])
-            got = self.msg.to_root((z0, piece), self.root, _TAG_SUB, "the subsample gather")
+            local = dvol.volume.data
+            vmax = float(local.max()) if local.size else 0.0
+            got = self.msg.to_root((z0, piece, vmax), self.root, _TAG_SUB, "the subsample gather")
             params = None
             if self.rank == self.root:
-                sub = np.concatenate([pc for _, pc in sorted(got, key=lambda t: t[0])])
+                sub = np.concatenate([pc for _, pc, _ in sorted(got, key=lambda t: t[0])])
                 params = global_parameters(sub, dvol.spacing)
+                params["window"] = _window_of(dvol.dtype, max(m for _, _, m in got), sub)
             # receivers wait longer than the gather does: the root, waiting on the rank
             # that failed, gives up first and names it
             dvol._params = self.msg.to_all(params, self.root, _TAG_PARAMS, "the parameters",
