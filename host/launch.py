@@ -48,7 +48,7 @@ from .runtime import EmulatedChannel, Runtime
 
 __all__ = ["KERNEL_ARGS", "STAGES", "STAGE_CHANNELS", "Launch", "Strategy", "NDRange",
            "EmulatedPipeline", "DevicePipeline", "PipelineStall", "strategy_for",
-           "SAMPLE_BUDGET", "WATCHDOG_MIN_S", "WATCHDOG_S_PER_MSAMPLE"]
+           "SAMPLE_BUDGET", "WATCHDOG_MIN_S", "WATCHDOG_S_PER_MSAMPLE", "wait_interruptibly"]
 
 #: Kernel parameters in the kernels' order (kernels/raycast_*.cl).
 KERNEL_ARGS: dict[str, tuple[str, ...]] = {
@@ -117,6 +117,24 @@ def _check_arity(knl: cl.Kernel, name: str, args: list) -> None:
                         f"KERNEL_ARGS, STAGE_CHANNELS)")
 
 
+def wait_interruptibly(events) -> None:
+    """Wait for ``events`` by polling, so that Ctrl-C (KeyboardInterrupt) reaches the
+    caller during a long frame instead of after it (a blocking clWaitForEvents holds the
+    interpreter); the kernels themselves cannot be stopped."""
+    nap = 2e-5
+    complete = cl.command_execution_status.COMPLETE
+    for ev in events:
+        while True:
+            st = ev.command_execution_status
+            if st == complete:
+                break
+            if st < 0:
+                ev.wait()                       # raises the OpenCL error
+                break
+            time.sleep(nap)
+            nap = min(nap * 2, 2e-3)
+
+
 def _ms(events) -> float:
     start = min(e.profile.start for e in events)
     end = max(e.profile.end for e in events)
@@ -164,7 +182,8 @@ class NDRange(Strategy):
         _check_arity(knl, "raycast", args)
         ev = knl(self.rt.queue, self._global_size(launch), (v["WG_X"], v["WG_Y"]), *args,
                  wait_for=launch.wait_for)
-        ev.wait()
+        self.rt.queue.flush()
+        wait_interruptibly([ev])
         return _ms([ev])
 
 
@@ -235,7 +254,8 @@ class EmulatedPipeline(Strategy):
                                     wait_for=launch.wait_for if not events else None)
                 if stage in ("ray_setup", "write_out"):
                     events.append(ev)
-        events[-1].wait()
+        q.flush()
+        wait_interruptibly([events[-1]])
         for name in ("rays", "meta", "pixels"):
             ch[name].check(q, npackets)
         ch["samples"].check(q)

@@ -32,9 +32,14 @@ from .view import RayGeometry, View, ray_geometry
 from .volume import Volume
 
 __all__ = ["Renderer", "Frame", "RenderError", "VARIANTS", "ERT_DEFAULT", "finish",
-           "default_preset"]
+           "default_preset", "MAX_SAMPLES_PER_RAY", "MAX_FRAME_SAMPLES"]
 
 VARIANTS = ("ndrange", "pipeline")
+
+#: The most samples one ray may take, and one frame: a request beyond them (a tiny
+#: --step, say) is an error naming the limit rather than a render that runs for hours.
+MAX_SAMPLES_PER_RAY = 1 << 20
+MAX_FRAME_SAMPLES = 1 << 34
 
 #: Early ray termination opacity: what is left after it (< 1/512) is below one 8-bit step.
 ERT_DEFAULT = 1.0 - 1.0 / 512
@@ -395,6 +400,18 @@ class Renderer:
             raise RenderError(f"unknown mode {mode!r}; choose from {', '.join(_params.MODES)}")
         gshape = vol.global_shape
         geom = ray_geometry(view, (max(gshape[0], 2),) + gshape[1:], vol.spacing)
+        per_ray = geom.max_samples
+        if per_ray > MAX_SAMPLES_PER_RAY:
+            raise RenderError(
+                f"a step of {view.step:g} voxels takes up to {per_ray} samples per ray through "
+                f"this volume, more than the limit of {MAX_SAMPLES_PER_RAY} "
+                f"(lscem.render.MAX_SAMPLES_PER_RAY): use a larger step")
+        total = per_ray * view.size[0] * view.size[1]
+        if total > MAX_FRAME_SAMPLES:
+            raise RenderError(
+                f"{view.size[0]}x{view.size[1]} rays of up to {per_ray} samples make up to "
+                f"{total} samples, more than the limit of {MAX_FRAME_SAMPLES} per frame "
+                f"(lscem.render.MAX_FRAME_SAMPLES): use a smaller image or a larger step")
         values = self.params_for(mode, vol.dtype)
         if values["MARCH"] == "fixed":
             limit = 1 << (30 - values["FIX_BITS"])

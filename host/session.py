@@ -144,6 +144,12 @@ class SessionConfig:
             raise ValueError(f"interval_s must be >= 0, got {self.interval_s}")
         if not (math.isfinite(self.step_um) and self.step_um > 0):
             raise ValueError(f"step_um must be > 0, got {self.step_um}")
+        # the relay reports depths as int32 nanometres (devices/protocol.py)
+        deepest_nm = self.step_um * 1000.0 * int(self.slices)
+        if deepest_nm >= 2 ** 31:
+            raise ValueError(f"a z step of {self.step_um:g} µm over {int(self.slices)} slices "
+                             f"reaches {deepest_nm / 1000:g} µm, beyond the relay's depth range "
+                             f"({(2 ** 31 - 1) / 1000:g} µm: depths are int32 nanometres)")
         if self.bits not in (8, 12, 16):
             raise ValueError(f"bits must be 8, 12 or 16, got {self.bits}")
         if self.pacing not in ("host", "stream"):
@@ -190,9 +196,8 @@ def _jsonable_kw(kw: dict) -> dict:
     for k, v in kw.items():
         if v is None or isinstance(v, (int, float, str, bool)):
             out[k] = v
-        elif k == "tf":
-            out[k] = {a: float(getattr(v, a)) for a in ("lo", "scale") if hasattr(v, a)} \
-                or repr(v)
+        elif k == "tf" and hasattr(v, "to_json"):
+            out[k] = v.to_json()              # the whole transfer function (--tf FILE.json)
         else:
             out[k] = repr(v)
     return out

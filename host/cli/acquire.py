@@ -75,9 +75,22 @@ def _nonneg(text: str) -> float:
 
 
 def _positive(text: str) -> float:
-    v = _nonneg(text)
-    if v <= 0:
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not (v > 0 and np.isfinite(v)):
         raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
+    return v
+
+
+def _depth(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if not 1 <= v <= 1024:
+        raise argparse.ArgumentTypeError(f"must be an integer in 1..1024, got {text!r}")
     return v
 
 
@@ -144,7 +157,7 @@ def add_acquire_parser(subparsers) -> argparse.ArgumentParser:
     f.add_argument("--fault-rate", type=_rate, action="append", default=[], metavar="KIND=P",
                    help="random wire faults: probability per transmission (repeatable)")
     f.add_argument("--fault-seed", type=int, default=0, help="seed of the random faults")
-    f.add_argument("--fifo-depth", type=int, default=4,
+    f.add_argument("--fifo-depth", type=_depth, default=4,
                    help="emulated imager's frame FIFO (default 4)")
 
     o = p.add_argument_group("overview and outputs")
@@ -152,6 +165,9 @@ def add_acquire_parser(subparsers) -> argparse.ArgumentParser:
                    metavar="AX,AY,AZ", help="overview view rotation (default 30,20,0)")
     o.add_argument("--overview-size", type=_cli._size, default=(512, 512), metavar="WxH",
                    help="overview image size (default 512x512)")
+    o.add_argument("--raw", action="store_true",
+                   help="also write the live image after every slice as float32 (live.tif, a "
+                        "page per slice, crash-safe like the recording)")
     o.add_argument("--no-overview", action="store_true", help="no overview render")
     o.add_argument("--no-backfill", action="store_true",
                    help="do not replay slices whose live render was coalesced (their "
@@ -232,44 +248,6 @@ def _faults(args):
 
 
 # --------------------------------------------------------------------------
-# images
-# --------------------------------------------------------------------------
-def _to_u8(image: np.ndarray, window: tuple[float, float]) -> np.ndarray:
-    img = np.asarray(image, np.float64)
-    if img.ndim == 3:                                 # premultiplied RGBA over black
-        x = img[..., :3]
-    else:
-        lo, hi = window
-        x = (img - lo) / (hi - lo)
-    x = np.nan_to_num(x, nan=0.0, posinf=1.0, neginf=0.0)
-    return np.rint(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
-
-
-def _write_u8_png(path: Path, u8: np.ndarray) -> None:
-    """Write atomically (a viewer polling the folder never sees half a file)."""
-    from PIL import Image
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    Image.fromarray(u8).save(tmp)
-    os.replace(tmp, path)
-
-
-def _write_gif(path: Path, frames: list[np.ndarray], frame_ms: int) -> None:
-    from PIL import Image
-
-    ims = [Image.fromarray(f) for f in frames]
-    if ims[0].mode != "L":
-        ims = [im.convert("P", palette=Image.Palette.ADAPTIVE) for im in ims]
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    durations = [max(20, int(frame_ms))] * len(ims)
-    durations[-1] = max(durations[-1], 1500)          # hold the final image
-    ims[0].save(tmp, format="GIF", save_all=True, append_images=ims[1:], duration=durations,
-                loop=0)
-    os.replace(tmp, path)
-
-
-# --------------------------------------------------------------------------
 # the command
 # --------------------------------------------------------------------------
 def _fmt_faults(faults: list[dict]) -> str:
@@ -282,35 +260,64 @@ def _fmt_faults(faults: list[dict]) -> str:
     return ",".join(parts)
 
 
+def _check_faults_fit(args, n: int) -> None:
+    """Injected faults must fall inside the run: frame (or relay step) numbers 0..n-1."""
+    for kind, vals in args.fault:
+        late = [v for v in vals if v >= n]
+        if late:
+            raise _cli.CliError(f"--fault {kind}={','.join(map(str, vals))}: the run has {n} "
+                                f"slice(s), frames and relay steps 0..{n - 1}; "
+                                f"{','.join(map(str, late))} would never happen")
+
+
 def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=None,
                 banner: str | None = None) -> int:
     """``lscem acquire``. The keywords are for ``lscem acquire --mpi`` on rank 0
-    (:mod:`lscem.cluster.online`): the renderer to use, the Session's
-    ``accumulator_factory``, a callable returning extra report entries, and a line
-    printed after the banner."""
+    (lscem.cli.mpi): the renderer to use, the Session's ``accumulator_factory``, a
+    callable returning extra report entries, and a line printed after the banner."""
     from ..devices import DeviceError, DeviceNotFoundError
+    from ..outputs import OutputError
     from ..session import Session, SessionConfig, open_emulated, open_usb, replay_accumulation
+    from ..session_outputs import SessionOutputs, check_session_folder
     from ..view import View
 
-    out = Path(args.out)
+    # ---- everything is checked before any work
+    try:
+        out = check_session_folder(args.out, overwrite=args.overwrite)
+    except OutputError as e:
+        raise _cli.CliError(str(e)) from None
     rec_path = out / "recording.tif"
-    if rec_path.exists() and not args.overwrite:
-        raise _cli.CliError(f"{rec_path} exists (an earlier session's recording); pass "
-                            f"--overwrite to replace it or choose another --out")
     usb = args.source == "usb"
     faults = _faults(args)
     if usb and faults is not None:
         raise _cli.CliError("--fault and --fault-rate inject faults into the emulator; they "
                             "do not apply to --source usb")
+    if args.threshold is not None and args.mode != "nearest":
+        raise _cli.CliError(f"--threshold is nearest's threshold; it does not apply to --mode {args.mode}")
+    if args.tf is not None and args.mode != "alpha":
+        raise _cli.CliError(f"--tf is alpha's transfer function; it does not apply to --mode {args.mode}")
+    if args.window is not None and args.mode == "alpha":
+        raise _cli.CliError("--window sets the grey modes' display window; alpha's picture is "
+                            "its own colours (set them with --tf)")
     stack, spacing, desc = _load_source(args)
     z_step = args.z_step or float(spacing[0])
     n = args.slices or (40 if stack is None else int(stack.shape[0]))
+    if stack is not None and n > stack.shape[0]:
+        raise _cli.CliError(f"--slices {n}: the source holds {stack.shape[0]} slice(s); the "
+                            f"emulator replays recorded slices and never invents more")
+    _check_faults_fit(args, n)
     bits = args.bits or (12 if stack is None else _bits_for(stack))
     if stack is not None and bits == 8 and stack.dtype != np.uint8 or \
             stack is not None and bits != 8 and stack.dtype != np.uint16:
         raise _cli.CliError(f"--bits {bits} does not fit the source's {stack.dtype} samples")
     view = _cli.view_from_args(args)
-    mode_kw = {} if args.threshold is None else {"threshold": float(args.threshold)}
+    mode_kw: dict = {}
+    if args.threshold is not None:
+        mode_kw["threshold"] = float(args.threshold)
+    if args.tf is not None:
+        mode_kw["tf"] = _cli.parse_tf(args.tf, min(spacing))
+    window = None if args.mode == "alpha" else (
+        tuple(args.window) if args.window is not None else (0.0, float((1 << bits) - 1)))
     cfg = SessionConfig(
         slices=n, interval_s=float(args.interval), step_um=z_step,
         pixel_um=(float(spacing[1]), float(spacing[2])), bits=bits, pacing=args.pacing,
@@ -340,21 +347,24 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
         print(f"lscem: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 1
 
-    slices_dir = out / "slices"
-    if args.overwrite and slices_dir.is_dir():
-        for old in slices_dir.glob("acc-*.png"):
-            old.unlink()
-    full_scale = float((1 << bits) - 1)
-    window = (0.0, full_scale)
     events: queue.Queue = queue.Queue()
     session = Session(rig.imager, rig.relay, rec_path, cfg, renderer=renderer,
                       backend=rig.backend, overwrite=args.overwrite,
                       accumulator_factory=accumulator_factory,
                       on_render=lambda ev: events.put(("render", ev)),
                       on_overview=lambda fr, nz: events.put(("overview", fr.image, nz)))
-    acc_u8: dict[int, np.ndarray] = {}
+    w, h = view.size
+    itemsize = 1 if bits == 8 else 2
+    if stack is not None:
+        sh, sw = stack.shape[1:]
+    else:
+        sh, sw = (cfg.size[1], cfg.size[0]) if cfg.size else (1024, 1024)
+    outs = SessionOutputs(out, window=window, mode=cfg.mode, frame_ms=args.frame_ms,
+                          image_shape=(h, w, 4) if cfg.mode == "alpha" else (h, w), slices=n,
+                          slice_bytes=sh * sw * itemsize + 4096, overwrite=args.overwrite,
+                          recorded=lambda: session.recording.count if session.recording else 0)
     printed: set[int] = set()
-    interrupted = False
+    interrupted = aborted = False
 
     def say(line: str) -> None:
         if not args.quiet:
@@ -370,19 +380,18 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
     def handle(item) -> None:
         if item[0] == "render":
             ev = item[1]
-            u8 = _to_u8(ev.image, window)
-            acc_u8[ev.nz] = u8
-            _write_u8_png(slices_dir / f"acc-{ev.nz:04d}.png", u8)
+            outs.live(ev.image, ev.nz)
             for k in ev.slices:
                 if k not in printed and k < len(session.records):
                     printed.add(k)
                     say(slice_line(k, ev.slices))
         elif item[0] == "overview":
-            _write_u8_png(out / "overview.png", _to_u8(item[1], window))
+            outs.overview(item[1], item[2])
 
     src_name = desc["source"] if desc["source"] in ("phantom", "usb") else Path(desc["source"]).name
+    win = f", window {window[0]:g}..{window[1]:g}" if window else ""
     say(f"lscem acquire: {rig.source} ({src_name}), {n} slices every {cfg.interval_s:g} s, "
-        f"step {z_step:g} µm, {cfg.pacing} pacing, {cfg.mode} "
+        f"step {z_step:g} µm, {cfg.pacing} pacing, {cfg.mode}{win} "
         f"{view.size[0]}x{view.size[1]} on {renderer.device_info.device} -> {out}/")
     if banner:
         say(banner)
@@ -403,60 +412,66 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
                 handle(item)
             except KeyboardInterrupt:
                 if interrupted:
-                    raise
+                    aborted = True
+                    print("aborting: writing the report (the recording holds every completed "
+                          "slice)", file=sys.stderr, flush=True)
+                    session.stop()
+                    break
                 interrupted = True
                 print("interrupted: stopping after the slice in progress "
                       "(Ctrl-C again to abort)", file=sys.stderr, flush=True)
                 session.stop()
-        session.close()
     finally:
-        session.close()
-        rig.close()
+        _close_quietly(session, rig)
 
     vol = session.volume
-    nz = vol.nz
-    for k in range(len(session.records)):
-        if k not in printed:
-            say(slice_line(k, session.records[k].render_batch))
-    outputs: dict = {"recording": str(rec_path), "report": str(out / "session.json")}
+    nz = vol.nz if vol is not None else 0
     backfilled: list[int] = []
-    if nz:
-        missing = [c for c in range(1, nz + 1) if c not in acc_u8]
-        if missing and not args.no_backfill and session.render_error is None:
-            imgs = replay_accumulation(renderer, vol.data, vol.spacing, vol.capacity, cfg.view,
-                                       cfg.mode, missing, mode_kw=session.render_kw())
-            for c, im in imgs.items():
-                acc_u8[c] = _to_u8(im, window)
-                _write_u8_png(slices_dir / f"acc-{c:04d}.png", acc_u8[c])
-            backfilled = sorted(imgs)
-        counts = sorted(acc_u8)
-        outputs["slices"] = [str(slices_dir / f"acc-{c:04d}.png") for c in counts]
-        if counts:
-            gif = out / "accumulation.gif"
-            _write_gif(gif, [acc_u8[c] for c in counts], args.frame_ms)
-            outputs["animation"] = str(gif)
-        if cfg.overview_view is not None and nz >= 2:
-            if session.overview_nz < nz and session.render_error is None:
-                fr = session.render()
-                _write_u8_png(out / "overview.png", _to_u8(fr.image, window))
-            if (out / "overview.png").is_file():
-                outputs["overview"] = str(out / "overview.png")
-    extra = {"source": desc, "backfilled": backfilled, "interrupted": interrupted}
+    try:
+        for k in range(len(session.records)):
+            if k not in printed:
+                say(slice_line(k, session.records[k].render_batch))
+        if nz and not aborted:
+            missing = [c for c in range(1, nz + 1) if c not in outs.frames]
+            if missing and not args.no_backfill and session.render_error is None \
+                    and "live" not in outs.disabled:
+                imgs = replay_accumulation(renderer, vol.data, vol.spacing, vol.capacity,
+                                           cfg.view, cfg.mode, missing, mode_kw=session.render_kw())
+                for c, im in imgs.items():
+                    outs.live(im, c)
+                backfilled = sorted(imgs)
+            outs.animation()
+            if cfg.overview_view is not None and nz >= 2 and session.overview_nz < nz \
+                    and session.render_error is None and "overview" not in outs.disabled:
+                outs.overview(session.render().image, nz)
+    except KeyboardInterrupt:
+        aborted = interrupted = True
+        print("aborting: writing the report", file=sys.stderr, flush=True)
+    extra = {"source": desc, "backfilled": backfilled, "interrupted": interrupted,
+             "aborted": aborted}
     if report_extra is not None:
         extra.update(report_extra())
-    session.write_report(out / "session.json", outputs=outputs, extra=extra)
+    report_error = outs.write_report(session, recording=rec_path, extra=extra)
     rep = session.report()
     tot = rep["totals"]
     ren = rep["renders"]
-    say(f"{tot['slices']}/{n} slices in {tot['capture_wall_s']:.2f} s "
-        f"({tot['slices_per_s']:.2f} slices/s); {tot['faults']} fault events; "
-        f"{ren['coalesced_updates']} coalesced renders ({ren['coalesced_slices']} slices"
-        f"{', backfilled' if backfilled else ''}); outputs in {out}/")
+    print(f"{tot['slices']}/{n} slices in {tot['capture_wall_s']:.2f} s "
+          f"({tot['slices_per_s']:.2f} slices/s); {tot['faults']} fault events; "
+          f"{ren['coalesced_updates']} coalesced renders ({ren['coalesced_slices']} slices"
+          f"{', backfilled' if backfilled else ''}); outputs in {out}/", flush=True)
+    status = 0
+    if report_error:
+        print(f"lscem: error: {report_error}", file=sys.stderr)
+        status = 1
+    for lost in outs.lost:
+        print(f"lscem: error: gave up {lost['output']}: {lost['reason']} -- the recording "
+              f"keeps every slice", file=sys.stderr)
+        status = 1
     err = session.error
     if err is not None:
         print(f"lscem: error: {err['type']}: {err['message']} -- kept the {err['slices_kept']} "
               f"completed slice(s) of {n} in {rec_path}", file=sys.stderr)
-        return 1
+        status = 1
     if session.render_error is not None:
         print(f"lscem: error: rendering failed: {session.render_error['type']}: "
               f"{session.render_error['message']} -- all {nz} slices are in {rec_path}",
@@ -466,9 +481,20 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
             # waiting forever; everything is written, so leave at once
             sys.stdout.flush()
             os._exit(1)
-        return 1
-    if interrupted:
+        status = 1
+    if interrupted and status == 0:
         print(f"lscem: interrupted after {nz} of {n} slices (kept in {rec_path})",
               file=sys.stderr)
         return 130
-    return 0
+    return status
+
+
+def _close_quietly(session, rig) -> None:
+    """Close the session and the devices, even through a further Ctrl-C."""
+    for close in (session.close, rig.close):
+        for _ in range(3):
+            try:
+                close()
+                break
+            except KeyboardInterrupt:
+                continue

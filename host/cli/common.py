@@ -80,8 +80,10 @@ def _shape3(text: str) -> tuple[int, int, int]:
         parts = tuple(int(t) for t in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"shape must be ZxYxX, e.g. 40x1024x1024, got {text!r}") from None
-    if len(parts) != 3 or min(parts) < 2:
-        raise argparse.ArgumentTypeError(f"shape must be ZxYxX with each at least 2, got {text!r}")
+    if len(parts) != 3 or parts[0] < 1 or min(parts[1:]) < 2:
+        raise argparse.ArgumentTypeError(f"shape must be ZxYxX with Z at least 1 (one slice "
+                                         f"renders as a thin slab, as a one-page TIFF does) and "
+                                         f"Y, X at least 2, got {text!r}")
     return parts  # type: ignore[return-value]
 
 
@@ -90,7 +92,7 @@ def add_view_args(p: argparse.ArgumentParser, *, size_default=(512, 512)) -> Non
     g.add_argument("--rotate", type=_rotate, default=(0.0, 0.0, 0.0), metavar="AX,AY,AZ",
                    help="rotation in degrees about the screen's x, then y, then z axis (default 0,0,0: look down +z)")
     g.add_argument("--size", type=_size, default=size_default, metavar="WxH",
-                   help="image size in pixels (default %(default)s)")
+                   help=f"image size in pixels (default {size_default[0]}x{size_default[1]})")
     g.add_argument("--zoom", type=float, default=1.0, help="magnification; 1 fits the x-y extent (default 1)")
     g.add_argument("--pan", type=_pan, default=(0.0, 0.0), metavar="X,Y", help="image centre shift in µm")
     g.add_argument("--step", type=float, default=1.0, help="sample step in voxels (default 1)")

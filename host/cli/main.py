@@ -33,9 +33,45 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _value_options(parser: argparse.ArgumentParser) -> tuple[set, set]:
+    """(options that take one value, every option string) of a parser and its commands."""
+    takes, every = set(), set()
+    stack = [parser]
+    while stack:
+        p = stack.pop()
+        for act in p._actions:
+            if isinstance(act, argparse._SubParsersAction):
+                stack.extend(act.choices.values())
+                continue
+            every.update(act.option_strings)
+            if act.option_strings and act.nargs is None and isinstance(
+                    act, (argparse._StoreAction, argparse._AppendAction)):
+                takes.update(act.option_strings)
+    return takes, every
+
+
+def join_negative_values(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """``--size -5x5`` as ``--size=-5x5``: argparse takes a value that starts with '-' for
+    an option and says "expected one argument"; joined, the option's own check names
+    what is wrong with the value."""
+    takes, every = _value_options(parser)
+    out, i = [], 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok in takes and i + 1 < len(argv) and argv[i + 1].startswith("-") \
+                and argv[i + 1] not in every and argv[i + 1] != "--":
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
+
+
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(join_negative_values(parser, argv))
     from ..binary import BinaryError
     from ..io import StackError
     from ..launch import PipelineStall
@@ -55,6 +91,11 @@ def main(argv=None) -> int:
             BinaryError, ParamError) as e:
         print(f"lscem: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # a kernel may still be running, and a normal exit would wait for it
+        print("lscem: interrupted", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(130)
     except (PipelineStall, RuntimeBroken) as e:
         # the stalled tasks hold the device and cannot be cancelled: a normal exit would
         # wait for them forever, so leave at once

@@ -1,0 +1,218 @@
+"""What an acquisition writes besides its recording: live images, overview, animation, report.
+
+One writer for the single-process session (``lscem acquire``) and the MPI one (rank 0 of
+``mpiexec ... lscem acquire --mpi``)::
+
+    OUT/recording.tif          the session's Recording (lscem.recording), never given up
+    OUT/slices/acc-NNNN.png    the live image after NNNN slices, through the display window
+    OUT/live.tif               --raw: the live image after every slice, float32 (Recording)
+    OUT/overview.png           the latest overview render
+    OUT/accumulation.gif       the live images as an animation
+    OUT/session.json           the report (with the display window and what was lost)
+
+Nothing is lost that was acquired.  When the disk fills, what is optional gives way, in
+this order: the raw live frames, then the live PNGs and the overview, then the
+animation -- never the recording.  Before each optional write :meth:`SessionOutputs.room`
+checks that the free space left would still hold the rest of the recording (the slices
+still to come) and the report (:data:`REPORT_RESERVE`); a write that fails anyway (ENOSPC
+or another OSError) removes its temporary file and disables that output.  Every output
+given up is listed in the report's ``lost`` with the reason, and the command exits
+non-zero.  All files are written under temporary names and renamed into place
+(lscem.outputs.atomic_write): a viewer never sees half a file, and none is left behind.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from .outputs import OutputError, atomic_write, check_writable_dir, display_u8, write_png_u8
+
+__all__ = ["SessionOutputs", "REPORT_RESERVE", "check_session_folder"]
+
+#: Bytes kept free for the session report (it is written last).
+REPORT_RESERVE = 1 << 20
+
+#: The optional outputs, in the order they give way when the disk fills.
+OPTIONAL = ("raw", "live", "overview", "animation")
+
+
+def check_session_folder(out, *, overwrite: bool) -> Path:
+    """``--out``, checked before any work: a folder (or one to create) that can be
+    written, without an earlier session's recording unless ``overwrite``.  Raises
+    OutputError naming what is wrong."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"--out {out}: is a file, not a folder")
+    check_writable_dir(out, f"--out {out}")
+    rec = out / "recording.tif"
+    if rec.exists() and not overwrite:
+        raise OutputError(f"{rec} exists (an earlier session's recording); pass --overwrite "
+                          f"to replace it or choose another --out")
+    return out
+
+
+class SessionOutputs:
+    """The optional outputs of one session (module docstring).
+
+    Parameters
+    ----------
+    out : path
+        The session folder (checked with :func:`check_session_folder`).
+    window : (lo, hi) or None
+        The display window of the grey modes, fixed for the session (None: alpha).
+    image_shape : tuple
+        Shape of a live image ((H, W), or (H, W, 4) for alpha).
+    slices : int
+        Slices the session will acquire.
+    slice_bytes : int
+        Bytes the recording spends per slice (page and pixels).
+    recorded : callable
+        Slices recorded so far (the free-space check keeps room for the rest).
+    """
+
+    def __init__(self, out, *, window, image_shape, slices: int, slice_bytes: int,
+                 recorded, mode: str, frame_ms: int = 120, overwrite: bool = False):
+        self.out = Path(out)
+        self.slices_dir = self.out / "slices"
+        self.window = None if window is None else (float(window[0]), float(window[1]))
+        self.mode = mode
+        self.frame_ms = int(frame_ms)
+        self.slices = int(slices)
+        self.slice_bytes = int(slice_bytes)
+        self.recorded = recorded
+        self.image_shape = tuple(image_shape)
+        self.frames: dict[int, np.ndarray] = {}       # nz -> 8-bit live picture
+        self.written: dict[str, object] = {}
+        self.lost: list[dict] = []
+        self.disabled: dict[str, str] = {}            # output -> why it gave way
+        self.out.mkdir(parents=True, exist_ok=True)
+        if overwrite and self.slices_dir.is_dir():
+            for old in self.slices_dir.glob("acc-*.png"):
+                old.unlink()
+
+    # ------------------------------------------------------------------ space
+    def _reserve(self) -> int:
+        left = max(0, self.slices - int(self.recorded()))
+        return left * self.slice_bytes + REPORT_RESERVE
+
+    def _png_bytes(self) -> int:
+        h, w = self.image_shape[:2]
+        return h * w * (3 if len(self.image_shape) == 3 else 1) + 4096
+
+    def room(self, output: str, nbytes: int) -> bool:
+        """Whether ``output`` may write ``nbytes`` now (see the module docstring): false
+        once it gave way; the raw frames keep a margin for the PNGs' rest as well."""
+        if output in self.disabled:
+            return False
+        try:
+            free = shutil.disk_usage(self.out).free
+        except OSError:
+            return True
+        need = self._reserve() + nbytes
+        if output == "raw":
+            left = max(0, self.slices - int(self.recorded()))
+            need += 2 * left * self._png_bytes()
+        if free < need:
+            self._give_up(output, f"the disk is nearly full ({free} bytes free; the rest of the "
+                                  f"recording and the report need {self._reserve()})")
+            return False
+        return True
+
+    def _give_up(self, output: str, why: str, detail: str | None = None) -> None:
+        if output not in self.disabled:
+            self.disabled[output] = why
+            self.lost.append({"output": output, "reason": why, **({"at": detail} if detail else {})})
+
+    def _write(self, output: str, path: Path, nbytes: int, write) -> bool:
+        """Write one optional file (atomically), giving way on a full disk."""
+        if not self.room(output, nbytes):
+            return False
+        try:
+            write(path)
+        except OSError as e:
+            why = "the disk is full" if e.errno == errno.ENOSPC else f"{e.strerror or e}"
+            self._give_up(output, f"{why} (writing {path.name})", str(path))
+            return False
+        return True
+
+    # ------------------------------------------------------------------ outputs
+    def picture(self, image: np.ndarray) -> np.ndarray:
+        return display_u8(image, self.window)
+
+    def live(self, image: np.ndarray, nz: int) -> None:
+        """The live image after ``nz`` slices: kept for the animation, written as PNG."""
+        u8 = self.picture(image)
+        self.frames[nz] = u8
+        path = self.slices_dir / f"acc-{nz:04d}.png"
+        self._write("live", path, self._png_bytes(),
+                    lambda p: write_png_u8(p, u8, self._meta(nz)))
+
+    def overview(self, image: np.ndarray, nz: int) -> None:
+        path = self.out / "overview.png"
+        if self._write("overview", path, self._png_bytes(),
+                       lambda p: write_png_u8(p, self.picture(image), self._meta(nz))):
+            self.written["overview"] = str(path)
+
+    def animation(self) -> None:
+        if not self.frames:
+            return
+        from PIL import Image
+
+        counts = sorted(self.frames)
+        frames = [self.frames[c] for c in counts]
+        path = self.out / "accumulation.gif"
+
+        def gif(p):
+            ims = [Image.fromarray(f) for f in frames]
+            if ims[0].mode != "L":
+                ims = [im.convert("P", palette=Image.Palette.ADAPTIVE) for im in ims]
+            durations = [max(20, self.frame_ms)] * len(ims)
+            durations[-1] = max(durations[-1], 1500)          # hold the final image
+            atomic_write(p, lambda tmp: ims[0].save(tmp, format="GIF", save_all=True,
+                                                    append_images=ims[1:], duration=durations,
+                                                    loop=0))
+        if self._write("animation", path, len(frames) * self._png_bytes() // 2, gif):
+            self.written["animation"] = str(path)
+
+    def _meta(self, nz: int) -> dict:
+        m = {"mode": self.mode, "slices": int(nz)}
+        if self.window is not None:
+            m["window"] = list(self.window)
+        return m
+
+    # ------------------------------------------------------------------ report
+    def slice_pngs(self) -> list[str]:
+        return [str(self.slices_dir / f"acc-{c:04d}.png") for c in sorted(self.frames)
+                if (self.slices_dir / f"acc-{c:04d}.png").is_file()]
+
+    def report_fields(self) -> dict:
+        """``display`` (the window) and ``lost`` (what gave way and why) for the report."""
+        return {"display": {"window": list(self.window) if self.window else None,
+                            "rule": "lscem.outputs.default_window unless --window"},
+                "lost": list(self.lost)}
+
+    def outputs(self, recording) -> dict:
+        out = {"recording": str(recording), "report": str(self.out / "session.json"),
+               "slices": self.slice_pngs()}
+        out.update(self.written)
+        return out
+
+    def write_report(self, session, *, recording, extra: dict) -> str | None:
+        """Write session.json; returns an error text if even that failed."""
+        try:
+            session.write_report(self.out / "session.json", outputs=self.outputs(recording),
+                                 extra={**extra, **self.report_fields()})
+        except OSError as e:
+            tmp = self.out / "session.json.tmp"
+            if tmp.exists():
+                try:
+                    os.unlink(tmp)
+                except OSError:
+                    pass
+            return f"cannot write {self.out / 'session.json'}: {e.strerror or e}"
+        return None
