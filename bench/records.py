@@ -20,12 +20,20 @@ import subprocess
 from pathlib import Path
 from typing import Iterable
 
-__all__ = ["SCHEMA", "RECORDS_DIR", "REQUIRED_FIELDS", "ENTRY_FIELDS", "git_info", "platform_info",
+__all__ = ["SCHEMA", "RECORDS_DIR", "output_dir", "REQUIRED_FIELDS", "ENTRY_FIELDS", "git_info", "platform_info",
            "new_record", "write_record", "load_record", "markdown_table", "plot_records",
            "compare_records", "format_compare"]
 
 SCHEMA = "lscem-bench/1"
+#: The committed example records ship here (bench/records/); new records are written to
+#: :func:`output_dir` instead, never into the installed package.
 RECORDS_DIR = Path(__file__).resolve().parent / "records"
+
+
+def output_dir() -> Path:
+    """Where a run writes its record by default: ``lscem-out/bench/`` under the current
+    folder, like every other output of lscem."""
+    return Path.cwd() / "lscem-out" / "bench"
 REQUIRED_FIELDS = ("schema", "suite", "created", "git", "platform", "device", "native",
                    "model", "settings", "results", "skipped", "wall_s")
 ENTRY_FIELDS = ("name", "kind", "group", "label", "params", "metric", "unit", "status",
@@ -119,7 +127,7 @@ def new_record(suite: str, *, device: dict, native: dict, settings: dict) -> dic
 def default_path(record: dict) -> Path:
     stamp = record["created"].replace(":", "").replace("-", "").replace("+0000", "Z")
     commit = (record.get("git") or {}).get("commit") or "nogit"
-    return RECORDS_DIR / f"{record['suite']}-{stamp}-{commit[:8]}.json"
+    return output_dir() / f"{record['suite']}-{stamp}-{commit[:8]}.json"
 
 
 def write_record(record: dict, path: str | Path | None = None) -> Path:

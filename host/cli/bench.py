@@ -10,7 +10,7 @@
     lscem bench --compare A.json B.json    B/A time ratios with noise bounds
     lscem bench --model              the FPGA model's assumptions
 
-A run writes its record to ``bench/records/`` (or ``-o``) and the markdown table beside
+A run writes its record to ``lscem-out/bench/`` under the current folder (or ``-o``) and the markdown table beside
 it (same name, ``.md``), and prints the table.  Progress goes to stderr.  Also runnable as
 ``python -m lscem.bench``.
 """
@@ -34,7 +34,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reps", type=int, default=None, help="timed repetitions (default: suite's)")
     p.add_argument("--warmup", type=int, default=None, help="untimed runs after validation")
     p.add_argument("-o", "--output", default=None,
-                   help="record file or folder (default bench/records/); with --plot: the plot folder")
+                   help="record file or folder (default lscem-out/bench/ under the current folder); with --plot: the plot folder")
     p.add_argument("--device", default=None, help="OpenCL device (as for lscem render)")
     p.add_argument("--no-native", action="store_true", help="skip the native C baseline")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
