@@ -47,6 +47,7 @@ import datetime as _dt
 import json
 import math
 import statistics
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -752,6 +753,8 @@ class Session:
                     self.records.append(rec)
                     self.faults.extend(rec.faults)
                 try:
+                    # room for the slice and, after it, the report (lscem.session_outputs)
+                    self._check_room(frame.data.nbytes)
                     # durable on disk first ...
                     self.recording.append(frame.data, depth_um=frame.depth_um, timestamp=stamp)
                     rec.t_recorded = self._now()
@@ -941,6 +944,22 @@ class Session:
             self._call(self.on_overview, frame, nz)
 
     # ------------------------------------------------------------------ report
+    def _check_room(self, nbytes: int) -> None:
+        """Refuse a slice that would leave less free space than the report needs: the
+        recording keeps every slice before it and the report can still say why."""
+        from .recording import RecordingError
+        from .session_outputs import RECORD_PAGE_OVERHEAD, REPORT_RESERVE
+
+        try:
+            free = shutil.disk_usage(self.recording_path.parent).free
+        except OSError:
+            return
+        page = nbytes + RECORD_PAGE_OVERHEAD
+        if free < page + REPORT_RESERVE:
+            raise RecordingError(f"{self.recording_path}: the disk is full ({free} bytes free; "
+                                 f"slice {self.recording.count} needs {page} and the report "
+                                 f"{REPORT_RESERVE} more): the recording ends here")
+
     def report(self, outputs: dict | None = None, extra: dict | None = None) -> dict:
         """The session report (JSON-serialisable): configuration, devices, per-slice
         timings, renders and coalescing, faults, error, outputs and totals."""
@@ -1009,6 +1028,7 @@ class Session:
             "outputs": outputs or {},
             "totals": {
                 "slices": n,
+                "recorded": sum(1 for r in recs if r["t_recorded"] is not None),
                 "requested": int(cfg.slices),
                 "complete": n == int(cfg.slices) and err is None,
                 "capture_wall_s": cap_wall,

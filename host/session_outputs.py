@@ -32,10 +32,14 @@ import numpy as np
 
 from .outputs import OutputError, atomic_write, check_writable_dir, display_u8, write_png_u8
 
-__all__ = ["SessionOutputs", "REPORT_RESERVE", "check_session_folder"]
+__all__ = ["SessionOutputs", "REPORT_RESERVE", "RECORD_PAGE_OVERHEAD", "check_session_folder"]
 
 #: Bytes kept free for the session report (it is written last).
 REPORT_RESERVE = 1 << 20
+
+#: Bytes the recording spends per slice besides the pixels (page, tags, description), an
+#: upper bound the free-space checks count with.
+RECORD_PAGE_OVERHEAD = 16384
 
 #: The optional outputs, in the order they give way when the disk fills.
 OPTIONAL = ("raw", "live", "overview", "animation")
@@ -70,7 +74,7 @@ class SessionOutputs:
     slices : int
         Slices the session will acquire.
     slice_bytes : int
-        Bytes the recording spends per slice (page and pixels).
+        Pixel bytes of one recorded slice (:data:`RECORD_PAGE_OVERHEAD` is added).
     recorded : callable
         Slices recorded so far (the free-space check keeps room for the rest).
     """
@@ -83,7 +87,7 @@ class SessionOutputs:
         self.mode = mode
         self.frame_ms = int(frame_ms)
         self.slices = int(slices)
-        self.slice_bytes = int(slice_bytes)
+        self.slice_bytes = int(slice_bytes) + RECORD_PAGE_OVERHEAD
         self.recorded = recorded
         self.image_shape = tuple(image_shape)
         self.frames: dict[int, np.ndarray] = {}       # nz -> 8-bit live picture

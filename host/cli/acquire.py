@@ -361,7 +361,7 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
         sh, sw = (cfg.size[1], cfg.size[0]) if cfg.size else (1024, 1024)
     outs = SessionOutputs(out, window=window, mode=cfg.mode, frame_ms=args.frame_ms,
                           image_shape=(h, w, 4) if cfg.mode == "alpha" else (h, w), slices=n,
-                          slice_bytes=sh * sw * itemsize + 4096, overwrite=args.overwrite,
+                          slice_bytes=sh * sw * itemsize, overwrite=args.overwrite,
                           recorded=lambda: session.recording.count if session.recording else 0)
     printed: set[int] = set()
     interrupted = aborted = False
@@ -377,16 +377,30 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
         return (f"slice {k + 1:4d}/{n}  z {r.depth_um:8.2f} µm  capture {r.capture_ms:8.1f} ms"
                 f"  transfer {r.transfer_ms:6.1f} ms  render {ren}{co}  faults {_fmt_faults(r.faults)}")
 
+    pending: dict[int, list] = {}                 # rendered, waiting for their relay step
+
+    def settled(k: int) -> bool:
+        """A slice's line is final once the relay step after it is done (its faults are
+        then known); stream pacing steps on the imager's line, the last slice has none."""
+        r = session.records[k]
+        return r.t_stepped is not None or cfg.pacing == "stream" or k == n - 1
+
+    def flush() -> None:
+        for k in sorted(pending):
+            if k not in printed and settled(k):
+                printed.add(k)
+                say(slice_line(k, pending.pop(k)))
+
     def handle(item) -> None:
         if item[0] == "render":
             ev = item[1]
             outs.live(ev.image, ev.nz)
             for k in ev.slices:
                 if k not in printed and k < len(session.records):
-                    printed.add(k)
-                    say(slice_line(k, ev.slices))
+                    pending[k] = ev.slices
         elif item[0] == "overview":
             outs.overview(item[1], item[2])
+        flush()
 
     src_name = desc["source"] if desc["source"] in ("phantom", "usb") else Path(desc["source"]).name
     win = f", window {window[0]:g}..{window[1]:g}" if window else ""
@@ -406,6 +420,7 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
                 try:
                     item = events.get(timeout=0.1)
                 except queue.Empty:
+                    flush()
                     if not session.running and events.empty():
                         break
                     continue
@@ -430,11 +445,10 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
     try:
         for k in range(len(session.records)):
             if k not in printed:
-                say(slice_line(k, session.records[k].render_batch))
+                say(slice_line(k, pending.get(k) or session.records[k].render_batch))
         if nz and not aborted:
             missing = [c for c in range(1, nz + 1) if c not in outs.frames]
-            if missing and not args.no_backfill and session.render_error is None \
-                    and "live" not in outs.disabled:
+            if missing and not args.no_backfill and session.render_error is None:
                 imgs = replay_accumulation(renderer, vol.data, vol.spacing, vol.capacity,
                                            cfg.view, cfg.mode, missing, mode_kw=session.render_kw())
                 for c, im in imgs.items():

@@ -119,6 +119,8 @@ class Imager:
         self._expected = 0
         self._armed = 0
         self._stash: dict[int, Frame] = {}
+        #: frames re-requested after a timeout: a later copy of one arrived out of order
+        self._timed_out: set[int] = set()
 
     # lifecycle -----------------------------------------------------------------
     def close(self) -> None:
@@ -174,6 +176,7 @@ class Imager:
         self._expected = 0
         self._armed = 0
         self._stash.clear()
+        self._timed_out.clear()
 
     def start(self, count: int) -> None:
         """Arm `count` captures; the device captures them at its cadence.
@@ -309,6 +312,7 @@ class Imager:
     def _on_timeout(self, seq: int, retries: int, deadline: float) -> int:
         st = self.status()
         if st.captured > seq:                       # captured but never arrived
+            self._timed_out.add(seq)
             return self._recover(FaultKind.TIMEOUT, seq, retries,
                                  f"frame captured but no transfer within {self.timeout_ms} ms")
         if not st.flags & P.ImagerFlag.ARMED:
@@ -339,8 +343,16 @@ class Imager:
         expected = self._check_header(header)
         if header.sequence < self._expected or header.sequence in self._stash:
             self._drain(expected)
-            self._event(FaultKind.DUPLICATE, header.sequence, "discarded",
-                        f"already received (expecting {self._expected})")
+            if header.sequence in self._timed_out:
+                # the original of a frame that timed out and was re-sent: it was held
+                # back and delivered after later traffic, i.e. out of order
+                self._timed_out.discard(header.sequence)
+                self._event(FaultKind.OUT_OF_ORDER, header.sequence, "late copy discarded",
+                            f"frame {header.sequence} arrived after its re-request "
+                            f"(expecting {self._expected}): delivered out of order")
+            else:
+                self._event(FaultKind.DUPLICATE, header.sequence, "discarded",
+                            f"already received (expecting {self._expected})")
             return None
         payload = np.empty(expected, np.uint8)      # only after the length check
         got = self._read_payload(memoryview(payload))
