@@ -229,9 +229,10 @@ def test_slices_beyond_the_stack_are_blank_not_repeated():
 # faults the driver recovers from
 # --------------------------------------------------------------------------
 # what the driver records for each injected kind (host-paced sees a held-back
-# frame as a timeout, then discards the late original as a duplicate)
+# frame as a timeout, then the late original arrives after its re-request: it is
+# discarded and recorded as delivered out of order)
 RECORDED = {
-    ("host", "out_of_order"): {"timeout", "duplicate"},
+    ("host", "out_of_order"): {"timeout", "out_of_order"},
 }
 
 

@@ -31,6 +31,11 @@ class ProtocolError(DeviceError):
     """The device answered something this driver does not understand."""
 
 
+class WireFormatError(ProtocolError, ValueError):
+    """Bytes on the wire that do not parse: a wrong length, magic, version or CRC (a
+    ValueError as well, for callers that parse bytes outside a device session)."""
+
+
 class FrameError(DeviceError):
     """A slice could not be received intact within the retry budget."""
 

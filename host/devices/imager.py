@@ -347,7 +347,7 @@ class Imager:
                 # the original of a frame that timed out and was re-sent: it was held
                 # back and delivered after later traffic, i.e. out of order
                 self._timed_out.discard(header.sequence)
-                self._event(FaultKind.OUT_OF_ORDER, header.sequence, "late copy discarded",
+                self._event(FaultKind.OUT_OF_ORDER, header.sequence, "discarded",
                             f"frame {header.sequence} arrived after its re-request "
                             f"(expecting {self._expected}): delivered out of order")
             else:

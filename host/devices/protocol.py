@@ -37,6 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import WireFormatError
+
 __all__ = [
     "VENDOR_ID", "IMAGER_PRODUCT_ID", "RELAY_PRODUCT_ID", "PROTOCOL_VERSION",
     "BULK_IN_EP", "BULK_MAX_PACKET", "REQ_OUT", "REQ_IN",
@@ -193,7 +195,7 @@ class DeviceInfo:
     @classmethod
     def unpack(cls, data: bytes) -> "DeviceInfo":
         """Parse the wire bytes (exactly :attr:`SIZE` of them)."""
-        return cls(*struct.unpack(cls.FORMAT, bytes(data)))
+        return cls(*_unpack_exact(cls, data))
 
 
 @dataclass(frozen=True)
@@ -223,7 +225,7 @@ class ImagerConfig:
     @classmethod
     def unpack(cls, data: bytes) -> "ImagerConfig":
         """Parse the wire bytes."""
-        return cls(*struct.unpack(cls.FORMAT, bytes(data)))
+        return cls(*_unpack_exact(cls, data))
 
 
 class ImagerFlag(enum.IntFlag):
@@ -275,7 +277,7 @@ class ImagerStatus:
     @classmethod
     def unpack(cls, data: bytes) -> "ImagerStatus":
         """Parse the wire bytes."""
-        return cls(*struct.unpack(cls.FORMAT, bytes(data)))
+        return cls(*_unpack_exact(cls, data))
 
 
 class RelayFlag(enum.IntFlag):
@@ -334,7 +336,15 @@ class RelayStatus:
     @classmethod
     def unpack(cls, data: bytes) -> "RelayStatus":
         """Parse the wire bytes."""
-        return cls(*struct.unpack(cls.FORMAT, bytes(data)))
+        return cls(*_unpack_exact(cls, data))
+
+
+def _unpack_exact(cls, data) -> tuple:
+    """struct.unpack of a fixed-size answer; a wrong length is a WireFormatError."""
+    raw = bytes(data)
+    if len(raw) != cls.SIZE:
+        raise WireFormatError(f"{cls.__name__} is {cls.SIZE} bytes on the wire, got {len(raw)}")
+    return struct.unpack(cls.FORMAT, raw)
 
 
 # --------------------------------------------------------------------------
@@ -444,25 +454,25 @@ class FrameHeader:
 
         Raises
         ------
-        ValueError
+        WireFormatError (a ValueError)
             Wrong length, magic, version, header size or header CRC; the
             message says which.
         """
         data = bytes(data)
         if len(data) != cls.SIZE:
-            raise ValueError(f"frame header is {len(data)} bytes, expected {cls.SIZE}")
+            raise WireFormatError(f"frame header is {len(data)} bytes, expected {cls.SIZE}")
         (magic, version, size, seq, flags, width, height, bits, sbytes, _reserved,
          depth, plen, pcrc, ts, hcrc) = struct.unpack(cls.FORMAT, data)
         if magic != FRAME_MAGIC:
-            raise ValueError(f"bad frame magic {magic!r}, expected {FRAME_MAGIC!r}")
+            raise WireFormatError(f"bad frame magic {magic!r}, expected {FRAME_MAGIC!r}")
         if version != HEADER_VERSION:
-            raise ValueError(f"frame header version {version}, this driver reads "
+            raise WireFormatError(f"frame header version {version}, this driver reads "
                              f"{HEADER_VERSION}")
         if size != cls.SIZE:
-            raise ValueError(f"frame header claims size {size}, expected {cls.SIZE}")
+            raise WireFormatError(f"frame header claims size {size}, expected {cls.SIZE}")
         actual = payload_crc(data[:cls._BODY_SIZE])
         if hcrc != actual:
-            raise ValueError(f"frame header CRC {hcrc:#010x} != computed {actual:#010x}")
+            raise WireFormatError(f"frame header CRC {hcrc:#010x} != computed {actual:#010x}")
         return cls(seq, flags, width, height, bits, sbytes, depth, plen, pcrc, ts)
 
 
