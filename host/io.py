@@ -14,20 +14,26 @@ result.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import logging
 import math
 import os
 import re
 import struct
 import xml.etree.ElementTree as ET
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+# Recordings are read by lscem.recording; what it shares with this module (the error
+# type, the pixel types, the spacing check, the tifffile log catcher) lives in
+# lscem.stackbase, which both import -- so the import graph has no cycle -- and stays
+# importable from here under its old names (lscem.io.StackError, lscem.io.check_spacing).
+from .recording import is_recording, read_recording
+from .stackbase import SUPPORTED_DTYPES, StackError, _catch_tifffile_log, check_spacing
+from .stackbase import _LogCatcher  # noqa: F401 - old name, kept importable
 
 __all__ = [
     "Stack",
@@ -41,18 +47,8 @@ __all__ = [
     "SUPPORTED_DTYPES",
 ]
 
-#: Pixel types returned by :func:`read_stack`.
-SUPPORTED_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.float32))
-
 _TIFF_MAGIC = (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+")
 _NPY_MAGIC = b"\x93NUMPY"
-
-
-class StackError(ValueError):
-    """A stack file cannot be read or its content is unusable.
-
-    The message names the file and the problem.
-    """
 
 
 class ParseError(argparse.ArgumentTypeError, ValueError):
@@ -101,40 +97,6 @@ class Stack:
 # --------------------------------------------------------------------------
 # spacing and CLI parsing
 # --------------------------------------------------------------------------
-
-
-def check_spacing(spacing: Sequence[float], *, what: str = "spacing") -> tuple[float, float, float]:
-    """Validate a voxel spacing.
-
-    Parameters
-    ----------
-    spacing : sequence of float
-        Three numbers ``(z, y, x)`` in micrometres.
-    what : str, optional
-        Name used in the error message.
-
-    Returns
-    -------
-    tuple of float
-        The spacing as three Python floats.
-
-    Raises
-    ------
-    ValueError
-        Unless ``spacing`` is three positive finite numbers.
-    """
-    if isinstance(spacing, (str, bytes)):
-        raise ValueError(f"{what} must be three numbers (z, y, x) in um, got the string {spacing!r}")
-    try:
-        values = tuple(float(s) for s in spacing)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be three numbers (z, y, x) in um, got {spacing!r}") from None
-    if len(values) != 3:
-        raise ValueError(f"{what} must be three numbers (z, y, x) in um, got {len(values)}: {spacing!r}")
-    bad = [v for v in values if not (math.isfinite(v) and v > 0)]
-    if bad:
-        raise ValueError(f"{what} must be positive and finite (z, y, x) in um, got {spacing!r}")
-    return values  # type: ignore[return-value]
 
 
 def parse_spacing(text: str) -> tuple[float, float, float]:
@@ -233,32 +195,6 @@ def _unit_factor(unit: Any) -> float | None:
     u = u.replace("\\u00b5", "u").replace("\u00b5", "u").replace("\u03bc", "u")
     u = u.replace("\u00c5", "a").replace("\u212b", "a")
     return _UNITS.get(u)
-
-
-class _LogCatcher(logging.Handler):
-    """Collects tifffile's log records of level WARNING and above."""
-
-    def __init__(self) -> None:
-        super().__init__(logging.WARNING)
-        self.messages: list[str] = []
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.messages.append(record.getMessage())
-
-
-@contextlib.contextmanager
-def _catch_tifffile_log() -> Iterator[_LogCatcher]:
-    """Capture (and keep from propagating) tifffile's warnings while reading."""
-    log = logging.getLogger("tifffile")
-    catcher = _LogCatcher()
-    old = log.propagate
-    log.addHandler(catcher)
-    log.propagate = False
-    try:
-        yield catcher
-    finally:
-        log.removeHandler(catcher)
-        log.propagate = old
 
 
 def _sniff(path: Path) -> str:
@@ -376,13 +312,18 @@ def _read_tiff(path: Path, meta: dict) -> tuple[np.ndarray, str, tuple, str | No
     import tifffile
 
     size = path.stat().st_size
+    if is_recording(path):
+        # an acquisition recording (lscem.recording): its own reader gives every slice's depth
+        # and timestamp, recovers a file cut short, and says so when it holds no slice yet
+        return _read_recording(path, meta)
+    if _first_ifd_offset(path) == 0:
+        raise StackError(f"{path}: TIFF file holds no image (its header points at no page)")
     try:
         with _catch_tifffile_log() as log, tifffile.TiffFile(path) as tif:
             first = tif.pages.first.description or ""
             if first.startswith('{"lscem_recording"'):
-                # an acquisition recording: its own reader (one page per slice, recovers a
-                # file cut short by a crash); tifffile's series detection would take the
-                # JSON descriptions for its "shaped" format
+                # a recording of format 1 (BigTIFF, JSON descriptions): tifffile's series
+                # detection would take the JSON descriptions for its "shaped" format
                 return _read_recording(path, meta)
             if not tif.series:
                 raise StackError(f"{path}: TIFF file holds no image")
@@ -417,9 +358,22 @@ def _read_tiff(path: Path, meta: dict) -> tuple[np.ndarray, str, tuple, str | No
     return data, axes, spacing, source
 
 
-def _read_recording(path: Path, meta: dict):
-    from .recording import read_recording
+def _first_ifd_offset(path: Path) -> int | None:
+    """The header's offset of the first page (0: none), None if the header is cut short."""
+    with open(path, "rb") as f:
+        head = f.read(16)
+    order = {b"II": "<", b"MM": ">"}.get(head[:2])
+    if order is None or len(head) < 8:
+        return None
+    version = struct.unpack(order + "H", head[2:4])[0]
+    if version == 42:
+        return struct.unpack(order + "I", head[4:8])[0]
+    if version == 43 and len(head) >= 16:  # BigTIFF
+        return struct.unpack(order + "Q", head[8:16])[0]
+    return None
 
+
+def _read_recording(path: Path, meta: dict):
     stack, spacing, depths, timestamps = read_recording(path)
     meta["format"] = "lscem-recording"
     meta["depths_um"] = list(depths)
@@ -573,7 +527,7 @@ def read_stack(
     Spacing comes from, in order: the ``spacing`` argument; LSM
     ``VoxelSizeX/Y/Z`` (metres); OME ``PhysicalSizeX/Y/Z`` (with units);
     ImageJ ``spacing`` (z) and X/YResolution in the ImageJ ``unit`` (micron,
-    um, µm, nm, mm, ...); a recording's own JSON description; plain TIFF
+    um, µm, nm, mm, ...); a recording's own JSON (:mod:`lscem.recording`); plain TIFF
     resolution in centimetres.  When not all three are known, ``spacing`` is
     None and ``metadata["partial_spacing"]`` holds what is known.
     """
