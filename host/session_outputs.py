@@ -80,7 +80,8 @@ class SessionOutputs:
     """
 
     def __init__(self, out, *, window, image_shape, slices: int, slice_bytes: int,
-                 recorded, mode: str, frame_ms: int = 120, overwrite: bool = False):
+                 recorded, mode: str, frame_ms: int = 120, overwrite: bool = False,
+                 raw: bool = False, spacing=(1.0, 1.0, 1.0), step_um: float = 1.0):
         self.out = Path(out)
         self.slices_dir = self.out / "slices"
         self.window = None if window is None else (float(window[0]), float(window[1]))
@@ -98,6 +99,12 @@ class SessionOutputs:
         if overwrite and self.slices_dir.is_dir():
             for old in self.slices_dir.glob("acc-*.png"):
                 old.unlink()
+        # --raw: the live image after slice 1, 2, ... as float32 pages, in slice order
+        # (coalesced renders leave gaps that the backfill fills; pages wait for them)
+        self._raw = None
+        self._raw_pending: dict[int, np.ndarray] = {}
+        self._raw_next = 1
+        self._raw_spec = (spacing, step_um, overwrite) if raw else None
 
     # ------------------------------------------------------------------ space
     def _reserve(self) -> int:
@@ -149,12 +156,54 @@ class SessionOutputs:
         return display_u8(image, self.window)
 
     def live(self, image: np.ndarray, nz: int) -> None:
-        """The live image after ``nz`` slices: kept for the animation, written as PNG."""
+        """The live image after ``nz`` slices: kept for the animation, written as PNG
+        (and, with --raw, as float32 pages of live.tif)."""
         u8 = self.picture(image)
         self.frames[nz] = u8
         path = self.slices_dir / f"acc-{nz:04d}.png"
         self._write("live", path, self._png_bytes(),
                     lambda p: write_png_u8(p, u8, self._meta(nz)))
+        if self._raw_spec is not None:
+            self._raw_pending[nz] = np.asarray(image, np.float32)
+            self._raw_flush()
+
+    def _planes(self, image: np.ndarray) -> list[np.ndarray]:
+        """A live image as float32 pages: one (grey), or R, G, B, A (alpha)."""
+        return [image] if image.ndim == 2 else [image[..., c] for c in range(4)]
+
+    def _raw_flush(self) -> None:
+        from .recording import Recording, RecordingError
+
+        while self._raw_next in self._raw_pending and "raw" not in self.disabled:
+            img = self._raw_pending.pop(self._raw_next)
+            planes = self._planes(img)
+            if not self.room("raw", sum(p.nbytes for p in planes) + 4096):
+                break
+            try:
+                if self._raw is None:
+                    spacing, step_um, overwrite = self._raw_spec
+                    self._raw = Recording(
+                        self.out / "live.tif", shape_yx=img.shape[:2], dtype=np.float32,
+                        spacing=(float(spacing[0]) / len(planes), spacing[1], spacing[2]),
+                        overwrite=overwrite,
+                        metadata={"lscem_live": 1, "mode": self.mode,
+                                  "planes_per_image": len(planes),
+                                  "planes": ["value"] if len(planes) == 1 else ["R", "G", "B", "A"],
+                                  "page": "plane p of the live image after slice k is page "
+                                          "(k - 1) * planes_per_image + p"})
+                for p in planes:
+                    self._raw.append(np.ascontiguousarray(p), depth_um=self._raw_next * 1.0,
+                                     timestamp=0.0)
+                self.written["raw"] = str(self.out / "live.tif")
+                self._raw_next += 1
+            except (RecordingError, OSError) as e:
+                self._give_up("raw", f"{e}")
+                break
+
+    def close(self) -> None:
+        if self._raw is not None:
+            self._raw.close()
+            self._raw = None
 
     def overview(self, image: np.ndarray, nz: int) -> None:
         path = self.out / "overview.png"

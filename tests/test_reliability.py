@@ -285,3 +285,32 @@ def test_bench_records_go_under_the_current_folder(tmp_path):
     assert r.returncode == 0, r.stderr
     recs = list((tmp_path / "lscem-out" / "bench").glob("*.json"))
     assert len(recs) == 1
+
+
+@pytest.mark.parametrize("mode", ["mip", "alpha"])
+def test_raw_live_frames_check_the_accumulation_from_the_files(tmp_path, runtime, mode):
+    """--raw: live.tif holds the live image after every slice as float32 pages (alpha:
+    R, G, B, A planes), equal to full renders of the recording's first slices."""
+    import lscem
+
+    out = tmp_path / "raw"
+    r = _cli("acquire", *SMALL, "--rotate", "30,20,0", "--mode", mode, "--raw", "--out",
+             str(out), "--quiet", "--no-overview")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((out / "session.json").read_text())
+    assert rep["outputs"]["raw"] == str(out / "live.tif")
+    pages = tifffile.imread(out / "live.tif")
+    planes = 4 if mode == "alpha" else 1
+    assert pages.shape == (8 * planes, 48, 48) and pages.dtype == np.float32
+    with tifffile.TiffFile(out / "recording.tif") as t:
+        stack = t.asarray()
+    spacing = tuple(rep["spacing"])
+    kw = {"tf": lscem.TransferFunction.from_json(rep["mode_kw"]["tf"])} if mode == "alpha" else {}
+    rr = lscem.Renderer(runtime=runtime)
+    view = lscem.View(rotate=(30, 20, 0), size=(48, 48))
+    for k in (2, 5, 8):
+        f = rr.render(lscem.Volume(stack[:k], spacing, global_nz=8), view, mode, **kw)
+        got = pages[(k - 1) * planes:k * planes]
+        want = np.moveaxis(f.image, -1, 0) if mode == "alpha" else f.image[None]
+        tol = 1e-5 if mode == "alpha" else 1e-5 * 4095
+        assert np.max(np.abs(got - want)) <= tol, k

@@ -362,7 +362,8 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
     outs = SessionOutputs(out, window=window, mode=cfg.mode, frame_ms=args.frame_ms,
                           image_shape=(h, w, 4) if cfg.mode == "alpha" else (h, w), slices=n,
                           slice_bytes=sh * sw * itemsize, overwrite=args.overwrite,
-                          recorded=lambda: session.recording.count if session.recording else 0)
+                          recorded=lambda: session.recording.count if session.recording else 0,
+                          raw=args.raw, spacing=spacing, step_um=z_step)
     printed: set[int] = set()
     interrupted = aborted = False
 
@@ -465,6 +466,7 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
              "aborted": aborted}
     if report_extra is not None:
         extra.update(report_extra())
+    outs.close()
     report_error = outs.write_report(session, recording=rec_path, extra=extra)
     rep = session.report()
     tot = rep["totals"]
