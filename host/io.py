@@ -355,6 +355,12 @@ def _read_tiff(path: Path, meta: dict) -> tuple[np.ndarray, str, tuple, str | No
         raise
     except (tifffile.TiffFileError, ValueError, struct.error, OSError, EOFError, IndexError, KeyError) as exc:
         raise StackError(f"{path}: corrupt or unsupported TIFF file: {exc}") from None
+    except MemoryError:
+        raise StackError(
+            f"{path}: corrupt or unsupported TIFF file: its header asks for more memory than this machine has"
+        ) from None
+    except Exception as exc:  # tifffile lets others through on a corrupt file (ZeroDivisionError, RuntimeError)
+        raise StackError(f"{path}: corrupt or unsupported TIFF file: {type(exc).__name__}: {exc}") from None
     return data, axes, spacing, source
 
 
@@ -388,6 +394,10 @@ def _read_npy(path: Path, meta: dict) -> tuple[np.ndarray, str]:
         raise StackError(f"{path}: unsupported or corrupt .npy file: {exc}") from None
     except (OSError, EOFError) as exc:
         raise StackError(f"{path}: corrupt .npy file: {exc}") from None
+    except MemoryError:
+        raise StackError(f"{path}: corrupt .npy file: its header asks for more memory than this machine has") from None
+    except Exception as exc:  # NumPy's header parser lets others through (tokenize.TokenError, SyntaxError)
+        raise StackError(f"{path}: corrupt .npy file: {type(exc).__name__}: {exc}") from None
     if not isinstance(data, np.ndarray):
         raise StackError(f"{path}: not a single .npy array")
     meta["format"] = "npy"

@@ -181,3 +181,83 @@ def test_imager_frame_reception():
     n = run_fuzz("frame", [hdr + pix], receive,
                  (DeviceError, imager_mod._BadFrame, usb.core.USBTimeoutError))
     assert n >= 20
+
+
+# ------------------------------------------------------------------ the stack readers
+def _seed_files(tmp_path: Path) -> dict[str, bytes]:
+    """Small valid files of every format read_stack takes (the real LSM from
+    ../shared/data where present)."""
+    import tifffile
+
+    from lscem.recording import Recording
+
+    from conftest import shared_data_dir
+
+    rng = np.random.default_rng(1)
+    st = rng.integers(0, 4096, (3, 12, 10), dtype=np.uint16)
+    files = {}
+    p = tmp_path / "plain.tif"
+    tifffile.imwrite(p, st, photometric="minisblack")
+    files["tiff"] = p.read_bytes()
+    p = tmp_path / "ij.tif"
+    tifffile.imwrite(p, st[:, None].repeat(2, axis=1), imagej=True, resolution=(2.0, 2.0),
+                     metadata={"spacing": 3.0, "unit": "um", "axes": "ZCYX"})
+    files["imagej-zcyx"] = p.read_bytes()
+    p = tmp_path / "ome.ome.tif"
+    tifffile.imwrite(p, st, ome=True, metadata={"axes": "ZYX", "PhysicalSizeX": 0.5,
+                                                 "PhysicalSizeY": 0.5, "PhysicalSizeZ": 2.0})
+    files["ome"] = p.read_bytes()
+    p = tmp_path / "a.npy"
+    np.save(p, st.astype(np.float32))
+    files["npy"] = p.read_bytes()
+    p = tmp_path / "rec.tif"
+    with Recording(p, shape_yx=(12, 10), dtype="uint16", spacing=(3.0, 0.5, 0.5),
+                   metadata={"source": {"shape": [3, 12, 10]}}) as rec:
+        for k in range(3):
+            rec.append(st[k], depth_um=3.0 * k, timestamp=1.0 + k)
+    files["recording"] = p.read_bytes()
+    lsm = shared_data_dir() / "jimpipeline_test_2d.lsm"
+    if lsm.is_file() and lsm.stat().st_size < 4 << 20:
+        files["lsm"] = lsm.read_bytes()
+    return files
+
+
+@pytest.fixture(scope="module")
+def seed_files(tmp_path_factory):
+    return _seed_files(tmp_path_factory.mktemp("seeds"))
+
+
+@pytest.mark.parametrize("fmt", ["tiff", "imagej-zcyx", "ome", "npy", "recording", "lsm"])
+def test_stack_readers(tmp_path, seed_files, fmt):
+    from lscem.io import StackError, read_stack
+
+    if fmt not in seed_files:
+        pytest.skip("no LSM seed: ../shared/data is absent")
+    raw = seed_files[fmt]
+    path = tmp_path / ("x.npy" if fmt == "npy" else "x.lsm" if fmt == "lsm" else "x.tif")
+    path.write_bytes(raw)
+    read_stack(path, spacing=(1, 1, 1))                    # the seed reads
+
+    def read(data: bytes):
+        path.write_bytes(data)
+        st = read_stack(path, spacing=(1, 1, 1))
+        assert st.data.ndim == 3 and st.data.dtype in (np.uint8, np.uint16, np.float32)
+
+    n = run_fuzz(f"read_stack-{fmt}", [raw], read, (StackError,))
+    assert n >= 20
+
+
+def test_recording_reader(tmp_path, seed_files):
+    from lscem.io import StackError
+    from lscem.recording import read_recording
+
+    path = tmp_path / "r.tif"
+    raw = seed_files["recording"]
+
+    def read(data: bytes):
+        path.write_bytes(data)
+        stack, spacing, depths, stamps = read_recording(path)
+        assert stack.ndim == 3 and len(depths) == len(stamps) == stack.shape[0]
+
+    n = run_fuzz("read_recording", [raw], read, (StackError,))
+    assert n >= 20
