@@ -54,6 +54,9 @@ class AccumUpdate:
     partial: np.ndarray   #: partial form (composite.h)
     nz: int               #: slices in the image
     full_render: bool     #: True when the update re-rendered instead of accumulating
+    #: depth along the ray (µm) of the hit / extremum, as Frame.depth (nearest, mip,
+    #: minip; NaN: no sample); None for average and alpha
+    depth: np.ndarray | None = None
 
 
 class Accumulator:
@@ -195,9 +198,9 @@ class Accumulator:
             self._start_readback()
         else:
             partial[:] = 0
-        image, _ = finish(self.mode, partial)
+        image, depth = finish(self.mode, partial)
         return AccumUpdate(slices=slices, kernel_ms=ms, image=image, partial=partial,
-                           nz=self.nz_done, full_render=full)
+                           nz=self.nz_done, full_render=full, depth=depth)
 
     # ------------------------------------------------------------------ display
     def _start_readback(self) -> None:

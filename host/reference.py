@@ -145,8 +145,10 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
     out = np.zeros((h, w, 4))
     if mode == "mip":
         out[..., 0] = -np.inf
+        out[..., 2] = np.inf
     elif mode == "minip":
         out[..., 0] = np.inf
+        out[..., 2] = np.inf
     elif mode == "nearest":
         out[..., 1] = np.inf
     if mode == "alpha":
@@ -171,11 +173,10 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
         coords[2] = np.clip(coords[2], 0, nx - 1)
         v = ndimage.map_coordinates(vol, coords, order=1, mode="nearest")
         o = out[act]
-        if mode == "mip":
-            o[:, 0] = np.maximum(o[:, 0], v)
-            o[:, 1] += 1
-        elif mode == "minip":
-            o[:, 0] = np.minimum(o[:, 0], v)
+        if mode in ("mip", "minip"):
+            win = v > o[:, 0] if mode == "mip" else v < o[:, 0]   # the first extremum
+            o[win, 0] = v[win]
+            o[win, 2] = n[win] * dt
             o[:, 1] += 1
         elif mode == "average":
             o[:, 0] += v

@@ -56,7 +56,9 @@ class Frame:
     mode: str
     partial: np.ndarray          #: (H, W, 4) float32, partial form (composite.h)
     image: np.ndarray            #: (H, W) float32, or (H, W, 4) premultiplied RGBA (alpha)
-    depth: np.ndarray | None     #: nearest: depth in µm along the ray (NaN: no hit)
+    #: depth in µm along the ray (n * dt) of the hit (nearest) or of the first sample that
+    #: holds the maximum (mip) or minimum (minip); NaN where no sample; None otherwise
+    depth: np.ndarray | None
     kernel_ms: float             #: device time from profiling events, transfers apart
     samples: int                 #: samples inside the volume (before early termination)
     geometry: RayGeometry
@@ -75,11 +77,13 @@ class Frame:
 
 
 def finish(mode: str, partial: np.ndarray):
-    """The display image (and depth map) from a partial image."""
+    """The display image and the depth map (µm along the ray; NaN where no sample; None
+    for average and alpha) from a partial image."""
     p = partial
     if mode in ("mip", "minip"):
-        img = np.where(p[..., 1] > 0, p[..., 0], 0.0).astype(np.float32)
-        return img, None
+        some = p[..., 1] > 0
+        img = np.where(some, p[..., 0], 0.0).astype(np.float32)
+        return img, np.where(some, p[..., 2], np.nan).astype(np.float32)
     if mode == "average":
         with np.errstate(invalid="ignore", divide="ignore"):
             img = np.where(p[..., 1] > 0, p[..., 0] / np.maximum(p[..., 1], 1), 0.0)

@@ -142,6 +142,16 @@ class RayGeometry:
         py = np.arange(self.height, dtype=np.float64)
         return (self.p00 + px[None, :, None] * self.du + py[:, None, None] * self.dv)
 
+    def sample_z(self, depth_um: np.ndarray) -> np.ndarray:
+        """Slice coordinate (index space, float64) of the samples at ``depth_um`` along
+        each pixel's ray (``Frame.depth``, an image of shape (height, width)): where in
+        the stack a hit or an extremum lies.  Multiply by the z spacing for µm below
+        slice 0.  NaN stays NaN."""
+        t = np.asarray(depth_um, np.float64)
+        if t.shape != (self.height, self.width):
+            raise ValueError(f"depth image must be {self.height}x{self.width}, got {t.shape}")
+        return self.origins()[..., 2] + (t / self.dt) * self.dstep[2]
+
     def as_float4(self) -> dict[str, np.ndarray]:
         """p00, du, dv, dstep as float32 4-vectors for the kernels."""
         out = {}

@@ -67,6 +67,9 @@ def test_accumulation_equals_full_render(renderer, mode, rot):
         if mode in ("mip", "minip", "average"):
             # the same samples, not one more or less: counts are exact
             np.testing.assert_array_equal(up.partial[..., 1], full.partial[..., 1])
+        if mode in ("mip", "minip"):
+            # where along the ray the extremum lies: the full render's sample
+            np.testing.assert_array_equal(up.partial[..., 2], full.partial[..., 2])
         if mode == "nearest":
             np.testing.assert_array_equal(up.partial[..., 2], full.partial[..., 2])
             np.testing.assert_allclose(up.partial[..., 1], full.partial[..., 1], rtol=1e-6)

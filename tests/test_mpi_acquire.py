@@ -141,6 +141,11 @@ def _compare(name, step, ref, got):
         np.testing.assert_array_equal(par[..., 1], par_ref[..., 1], err_msg=f"{name} {step}")
     if mode == "nearest":
         np.testing.assert_array_equal(par[..., 2] > 0, par_ref[..., 2] > 0, err_msg=f"{name} {step}")
+    if mode in ("mip", "minip"):
+        # the depth of the extremum (ray depth, µm) travels with its value
+        some = par_ref[..., 1] > 0
+        same = par[..., 2][some] == par_ref[..., 2][some]
+        assert not some.any() or same.mean() > 0.99, f"{name} step {step}: {same.mean():.1%} of depths as one process"
     return err
 
 

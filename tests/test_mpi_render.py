@@ -163,6 +163,11 @@ def _compare(key, ref, vrange, got):
         np.testing.assert_array_equal(par[..., 1], ref.partial[..., 1], err_msg=key)
     if mode in ("mip", "minip"):
         np.testing.assert_array_equal(par[..., 1] > 0, ref.partial[..., 1] > 0, err_msg=key)
+        # the depth of the extremum crosses the binary swap with its value
+        dep, some = got[key + "/dep"], ref.partial[..., 1] > 0
+        assert np.isnan(dep[~some]).all(), key
+        same = np.rint(dep[some] / ref.geometry.dt) == np.rint(ref.depth[some] / ref.geometry.dt)
+        assert same.mean() > 0.99, f"{key}: {same.mean():.1%} of the depths as one process"
     if mode == "nearest":
         hit = ref.partial[..., 2] > 0
         np.testing.assert_array_equal(par[..., 2] > 0, hit, err_msg=key)

@@ -68,11 +68,18 @@ def test_axis_aligned_mip_equals_numpy_max(renderers, variant, dtype):
     f = renderers[variant].render(vol, lscem.View(size=(37, 29)), "mip")
     np.testing.assert_array_equal(f.image, stack.max(axis=0).astype(np.float32))
     np.testing.assert_array_equal(f.partial[..., 1], 13)
+    # the slice of the max: NumPy's first argmax (integer data tie often)
+    np.testing.assert_allclose(f.geometry.sample_z(f.depth), stack.argmax(axis=0), atol=1e-4)
     fmin = renderers[variant].render(vol, lscem.View(size=(37, 29)), "minip")
     np.testing.assert_array_equal(fmin.image, stack.min(axis=0).astype(np.float32))
+    np.testing.assert_allclose(fmin.geometry.sample_z(fmin.depth), stack.argmin(axis=0),
+                               atol=1e-4)
     # looking from below (rotate 180 about x) mirrors rows
     fb = renderers[variant].render(vol, lscem.View(size=(37, 29), rotate=(180, 0, 0)), "mip")
     np.testing.assert_array_equal(fb.image, stack.max(axis=0)[::-1].astype(np.float32))
+    # from below the first max along the ray is the deepest one
+    last = stack.shape[0] - 1 - stack[::-1].argmax(axis=0)
+    np.testing.assert_allclose(fb.geometry.sample_z(fb.depth), last[::-1], atol=1e-4)
 
 
 @pytest.mark.parametrize("march", ["float", "fixed"])
@@ -103,12 +110,39 @@ def test_ndrange_matches_reference(renderers, runtime, mode, rot, march):
     np.testing.assert_allclose(f.image, reference_finish(mode, ref), rtol=0, atol=tol)
     if mode in ("mip", "minip", "average"):
         np.testing.assert_array_equal(f.partial[..., 1], ref[..., 1])
+    if mode in ("mip", "minip"):
+        _check_extremum_depth(f, ref, info, stack, tol)
     if mode == "nearest":
         np.testing.assert_array_equal(f.partial[..., 2], ref[..., 2])
         hit = ref[..., 2] > 0
         assert 0 < hit.sum() < hit.size
         np.testing.assert_allclose(f.depth[hit], ref[..., 1][hit], rtol=1e-6)
         assert np.isnan(f.depth[~hit]).all()
+
+
+def _check_extremum_depth(f, ref, info, stack, tol):
+    """MIP/minIP depth: the sample the kernel names holds the extremum (the reference's
+    value there, at the exact position, equals the reference's extremum within the
+    tolerance), it lies on the ray's range, and it is the reference's own first extremum
+    except where another sample ties within the tolerance."""
+    from scipy import ndimage
+
+    g, dt = f.geometry, f.geometry.dt
+    some = ref[..., 1] > 0
+    assert np.array_equal(np.isfinite(f.depth), some)
+    assert np.isinf(f.partial[..., 2][~some]).all()       # +inf: no sample
+    n = f.depth[some] / dt
+    k = np.rint(n)
+    np.testing.assert_allclose(n, k, rtol=0, atol=1e-3)  # a whole sample index
+    assert ((k >= info["n0"][some]) & (k < info["n0"][some] + info["count"][some])).all()
+    pos = g.origins()[some] + k[:, None] * g.dstep[None, :]
+    nz, ny, nx = stack.shape
+    coords = np.stack([np.clip(pos[:, 2], 0, nz - 1), np.clip(pos[:, 1], 0, ny - 1),
+                       np.clip(pos[:, 0], 0, nx - 1)])
+    at = ndimage.map_coordinates(stack.astype(np.float64), coords, order=1, mode="nearest")
+    np.testing.assert_allclose(at, ref[..., 0][some], rtol=0, atol=2 * tol)
+    same = k == np.rint(ref[..., 2][some] / dt)
+    assert same.mean() > 0.99, f"only {same.mean():.1%} of depths equal the reference's"
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])

@@ -191,8 +191,9 @@ class Operator:
 #: The operators by name.
 OPERATORS: dict[str, Operator] = {
     "over": Operator("over", 4, (0.0, 0.0, 0.0, 0.0), True, _over_into),
-    "max": Operator("max", 1, (-np.inf,), True, _select_into(0, np.greater)),
-    "min": Operator("min", 1, (np.inf,), True, _select_into(0, np.less)),
+    # max/min: (value, count, depth of the extremum), as the kernels' partial form
+    "max": Operator("max", 1, (-np.inf, 0.0, np.inf), True, _select_into(0, np.greater)),
+    "min": Operator("min", 1, (np.inf, 0.0, np.inf), True, _select_into(0, np.less)),
     "sum": Operator("sum", 2, (0.0, 0.0), False, _sum_into),
     "nearest": Operator("nearest", 2, (0.0, np.inf), True, _select_into(1, np.less)),
 }
@@ -248,7 +249,8 @@ def empty_image(shape: tuple, op: str | Operator, dtype=np.float32) -> np.ndarra
     op = get_operator(op)
     img = np.zeros(shape, dtype)
     _check_image(img, op)
-    img[..., : len(op.empty)] = op.empty
+    k = min(len(op.empty), shape[-1])
+    img[..., :k] = op.empty[:k]
     return img
 
 

@@ -413,7 +413,8 @@ class MPIAccumulator:
 
     def _unchanged(self, full: bool = False) -> AccumUpdate:
         return AccumUpdate(slices=[], kernel_ms=0.0, image=self._display[0],
-                           partial=self._partial, nz=self.nz_done, full_render=full)
+                           partial=self._partial, nz=self.nz_done, full_render=full,
+                           depth=finish(self.mode, self._partial)[1])
 
     def _exchange(self, kind, slices, nz, command, local) -> AccumUpdate:
         root = self.root
@@ -450,7 +451,7 @@ class MPIAccumulator:
             exc = RenderError("; ".join(errors))
             root._fail(exc, cluster=False)
             raise exc
-        image, _ = finish(self.mode, composited)
+        image, depth = finish(self.mode, composited)
         self._partial = composited
         self.nz_done = nz
         self.updates += 1
@@ -464,7 +465,7 @@ class MPIAccumulator:
             "composite_bytes": sum(r["bytes_sent"] + r["gather_bytes_sent"] for r in ranks),
             "order": slab.order, "ranks": ranks})
         return AccumUpdate(slices=slices, kernel_ms=kernel_ms, image=image, partial=composited,
-                           nz=nz, full_render=kind == "view" or not self.exact)
+                           nz=nz, full_render=kind == "view" or not self.exact, depth=depth)
 
     def display(self) -> tuple[np.ndarray, int]:
         """The latest composited image and its slice count; never waits."""

@@ -13,12 +13,17 @@
  *   comp_result_packet(&s)            the lanes' pixels in the *partial* form that
  *                                     compositing across slabs and ranks needs:
  *
- *   mode     x              y               z          w
- *   mip      max (-inf: no sample) count    0          0
- *   minip    min (+inf: no sample) count    0          0
- *   average  sum            count           0          0
- *   nearest  value at hit   depth n*dt (um; +inf: no hit)  1 if hit  0
- *   alpha    R              G               B          A      (premultiplied)
+ *   mode     x                      y       z                                 w
+ *   mip      max (-inf: no sample)  count   depth n*dt of the max (um; +inf)  0
+ *   minip    min (+inf: no sample)  count   depth n*dt of the min (um; +inf)  0
+ *   average  sum                    count   0                                 0
+ *   nearest  value at hit           depth n*dt (um; +inf: no hit)   1 if hit  0
+ *   alpha    R                      G       B                                 A (premultiplied)
+ *
+ * MIP/minIP keep where along the ray the extremum lies: the first sample that reaches
+ * it wins (strict comparison), in one ray and across slabs alike (comp_over_packet keeps
+ * the front's on a tie), so accumulation, slabs and ranks give the full render's depth.
+ * It is one more select per sample on a value already in registers.
  *
  * Accumulation (a slab composited onto the image of the volume before it), lane-wise:
  *   partial_load / partial_store      a packet's partial pixels from / to memory
@@ -58,7 +63,11 @@ static inline void comp_init(comp_t* s)
 #else
     s->a1 = (floatL)(0.0f);
 #endif
+#if defined(MODE_MIP) || defined(MODE_MINIP)
+    s->a2 = (floatL)(INFINITY);
+#else
     s->a2 = (floatL)(0.0f);
+#endif
     s->a3 = (floatL)(0.0f);
     s->count = (intL)(0);
 }
@@ -101,10 +110,14 @@ static inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, fl
 {
     s->count += select((intL)(0), (intL)(1), upd);
     upd = upd && (v == v);          /* a NaN sample was skipped (skip.h): count only */
+#if defined(MODE_MIP) || defined(MODE_MINIP)
 #if defined(MODE_MIP)
-    s->a0 = select(s->a0, v, upd && (v > s->a0));
-#elif defined(MODE_MINIP)
-    s->a0 = select(s->a0, v, upd && (v < s->a0));
+    intL win = upd && (v > s->a0);
+#else
+    intL win = upd && (v < s->a0);
+#endif
+    s->a0 = select(s->a0, v, win);
+    s->a2 = select(s->a2, cvt_floatL(n) * dt, win);
 #elif defined(MODE_AVERAGE)
     s->a0 = select(s->a0, s->a0 + v, upd);
 #elif defined(MODE_NEAREST)
@@ -214,7 +227,11 @@ static inline partialL comp_result_packet(const comp_t* s)
 {
     partialL q;
     q.x = s->a0;
-#if defined(MODE_MIP) || defined(MODE_MINIP) || defined(MODE_AVERAGE)
+#if defined(MODE_MIP) || defined(MODE_MINIP)
+    q.y = cvt_floatL(s->count);
+    q.z = s->a2;
+    q.w = (floatL)(0.0f);
+#elif defined(MODE_AVERAGE)
     q.y = cvt_floatL(s->count);
     q.z = (floatL)(0.0f);
     q.w = (floatL)(0.0f);
@@ -230,14 +247,16 @@ static inline partialL comp_result_packet(const comp_t* s)
 static inline partialL comp_over_packet(partialL f, partialL b)
 {
     partialL q;
+#if defined(MODE_MIP) || defined(MODE_MINIP)
 #if defined(MODE_MIP)
-    q.x = select(f.x, b.x, b.x > f.x);
+    intL back = b.x > f.x;       /* a tie keeps the front's, as one ray does */
+#else
+    intL back = b.x < f.x;
+#endif
+    q.x = select(f.x, b.x, back);
     q.y = f.y + b.y;
-    q.z = q.w = (floatL)(0.0f);
-#elif defined(MODE_MINIP)
-    q.x = select(f.x, b.x, b.x < f.x);
-    q.y = f.y + b.y;
-    q.z = q.w = (floatL)(0.0f);
+    q.z = select(f.z, b.z, back);
+    q.w = (floatL)(0.0f);
 #elif defined(MODE_AVERAGE)
     q.x = f.x + b.x;
     q.y = f.y + b.y;
