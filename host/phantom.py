@@ -1,32 +1,49 @@
-"""Procedural phantoms: an LSCEM-like epithelium volume and geometric test shapes.
+"""Procedural phantoms: an LSCEM-like oral mucosa volume and geometric test shapes.
 
 The main entry point, :func:`phantom`, builds a deterministic volume that looks
-like laser-scanning confocal endomicroscopy of oral mucosa: stratified
-squamous epithelium made of polygonal cells with bright membranes and bright
-nuclei, cells that grow larger and flatter with depth, intensity that
-attenuates with depth, and shot noise.  :func:`phantom_slice` gives one slice
-of the same volume on its own (bit-identical to ``phantom(...)[k]``), so an
-acquisition emulator can replay slices one at a time without building the
-whole stack.
+like laser-scanning confocal endomicroscopy (LSCEM, reflectance) of oral
+mucosa, from the surface (slice 0) down:
+
+1. superficial layer: large, flat squamous cells with bright thin membranes,
+   small dim (pyknotic) nuclei and a low cell density;
+2. spinous layer: polygonal cells that get smaller and denser with depth, with
+   more visible nuclei;
+3. basal layer: one to two rows of small, densely packed cells with large
+   bright nuclei sitting on
+4. the basement membrane (BM), a height field: a mean depth plus dome-shaped
+   connective-tissue papillae between rete ridges, so one en-face slice cuts
+   rings of basal cells around papillae;
+5. lamina propria below the BM (and inside the papillae): few cells, wavy
+   bright collagen/elastic fibres and capillary loops inside the papillae;
+6. imaging: attenuation ``exp(-d / L)``, multiplicative unit-mean speckle,
+   shot noise and a dark level.
+
+The epithelium is compressed so that the default 40 slices x 3 um (117 um)
+cross every layer; real oral epithelium is several times thicker (see
+``docs/phantom.md`` and :data:`PHANTOM_VERSION`).
+
+:func:`phantom_slice` gives one slice of the same volume on its own
+(bit-identical to ``phantom(...)[k]``), so an acquisition emulator can replay
+slices one at a time without building the whole stack: everything random is
+either per-volume state (cell centres, papillae; cached) or drawn per slice
+from a generator seeded by ``(seed, purpose, slice index)``.
 
 Volumes are indexed ``(z, y, x)``; ``z`` is depth, slice 0 is the tissue
 surface, and spacings are ``(z, y, x)`` tuples in micrometres.
 
 Model
 -----
-Cell centres are laid out layer by layer (a jittered square lattice per
-layer).  The lateral cell size ``s(d)`` and the layer thickness ``t(d)`` grow
-with depth ``d`` while the aspect ``t/s`` shrinks, so cells get larger and
-flatter.  For a slice at depth ``d`` the cells are the 3-D Voronoi cells of the
-nearby centres in coordinates scaled by ``s(d)`` laterally and ``t(d)``
-axially.  The nearest and second-nearest centre of every pixel are found
-with :class:`scipy.spatial.cKDTree` on a coarse grid (about 2 um); at full
-resolution the exact distance to the bisecting plane of that pair gives the
-membrane (thin bright sheet where nearest and second-nearest distances are
-equal) and the exact distance to the nearest centre gives the nucleus (an
-ellipsoidal blob).  Expected photon counts are attenuated with
-``exp(-d / L)`` and drawn with shot noise from a :class:`numpy.random.Generator`
-seeded by ``(seed, slice index)``.
+Epithelial cells are the 3-D Voronoi cells of a point set whose lateral and
+axial spacing depend on the stratum at each point (jittered lattices per
+stratum, each point kept only where its own stratum applies), so cell size
+changes with depth and around papillae.  The stratum of a point is chosen
+from its height ``h`` above the local BM and its depth ``d``.  Per coarse
+block (about 2 um) the nearest and second-nearest cell centre are found with
+:class:`scipy.spatial.cKDTree`; at full resolution the exact distance to their
+bisecting plane gives the membrane and the distance to the nearest centre the
+nucleus.  The BM height, the collagen fibres (zero sets of band-limited random
+fields, smooth in depth) and the fibroblast nuclei use the same per-block
+linear / quadratic expansions, so no full-size gathers are needed.
 """
 
 from __future__ import annotations
@@ -36,55 +53,93 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
-__all__ = ["PHANTOM_SPACING", "PHANTOM_SHAPE", "phantom", "phantom_slice", "sphere"]
+__all__ = ["PHANTOM_SPACING", "PHANTOM_SHAPE", "PHANTOM_VERSION", "phantom", "phantom_slice",
+           "sphere"]
 
+#: Version of the phantom model: changes whenever the same arguments give other data.
+#: 1: cells growing with depth (until 2026-12); 2: stratified oral mucosa with papillae.
+PHANTOM_VERSION: int = 2
 #: Default voxel spacing of :func:`phantom`, (z, y, x) in micrometres.
 PHANTOM_SPACING: tuple[float, float, float] = (3.0, 0.5, 0.5)
 #: Default shape of :func:`phantom`, (z, y, x) in voxels.
 PHANTOM_SHAPE: tuple[int, int, int] = (40, 1024, 1024)
 
-# --- model parameters (micrometres unless stated) ---------------------------
-_CELL_SIZE_SURFACE = 11.0  # lateral cell spacing at the surface
-_CELL_SIZE_DEEP = 30.0  # lateral cell spacing reached deep down
-_CELL_SIZE_SCALE = 70.0  # depth scale of the growth
-_ASPECT_SURFACE = 0.85  # layer thickness / lateral size at the surface
-_ASPECT_DEEP = 0.35  # ... and deep down (flatter)
-_ATTENUATION_LENGTH = 90.0  # exp(-d / L) signal attenuation
-_MEMBRANE_SIGMA = 0.55  # Gaussian half-width of a membrane
-_NUCLEUS_XY = 0.2  # nucleus radius / lateral cell size
-_NUCLEUS_Z = 0.3  # nucleus half-height / layer thickness
-_COARSE_UM = 2.5  # grid step of the nearest-neighbour search
-_PEAK_PHOTONS = 300.0  # expected photons of a bright surface membrane
+# --- model parameters -----------------------------------------------------------------
+# Lengths in micrometres, brightness relative to _PEAK_PHOTONS before attenuation.
+# Layer structure and cell sizes: Squier & Kremer 2001, "Biology of oral mucosa and
+# esophagus", J Natl Cancer Inst Monogr 29:7-15 (stratified squamous epithelium:
+# basal, prickle/spinous, intermediate/superficial layers; cells flatten and enlarge
+# towards the surface) and usual oral histology.  DEPTHS ARE COMPRESSED: real oral
+# epithelium is ~200-500 um thick depending on the site; here the whole epithelium
+# including papillae fits in ~100 um so that 40 slices x 3 um cross every layer.
+# Brightnesses are chosen for the display (reflectance LSCEM/RCM appearance: bright
+# membranes and keratinised superficial cells, bright basal nuclei, very bright
+# collagen), not measured.
+
+# strata (compressed depths)
+_SUPERFICIAL_DEPTH = 24.0  # superficial layer: 0 .. 24 um below the surface (compressed)
+_BASAL_HEIGHT = 15.0  # basal layer: 0 .. 15 um above the local BM (~2 rows of cells)
+# superficial cells: large flat squames (~40-60 um across, a few um thick; Squier & Kremer)
+_SUP_SIZE = 50.0  # lateral spacing of cell centres
+_SUP_THICK = 4.5  # axial spacing (flat cells)
+# spinous cells: ~25 um shrinking to ~12 um towards the basal layer (oral histology)
+_SPIN_SIZE_TOP = 25.0
+_SPIN_SIZE_BOTTOM = 12.0
+_SPIN_BANDS = 4  # discrete size bands between top and bottom
+_SPIN_ASPECT = 0.75  # axial / lateral spacing (slightly flattened polyhedra)
+# basal cells: small (~8-10 um), cuboidal, large nuclei (high N/C ratio)
+_BASAL_SIZE = 9.0
+_BASAL_THICK = 7.5
+# nuclei: (radius across, half-height) in um, brightness
+_SUP_NUCLEUS = (1.8, 1.5, 0.22)  # small, dim, pyknotic
+_SPIN_NUCLEUS = (3.0, 2.5, 0.50)  # ~6 um nuclei
+_BASAL_NUCLEUS = (3.3, 3.0, 0.80)  # ~6.5 um nuclei in ~9 um cells, bright
+# membranes and cytoplasm (relative brightness, chosen for the display)
+_SUP_MEMBRANE = 0.55
+_SPIN_MEMBRANE = 0.40
+_BASAL_MEMBRANE = 0.30
+_SUP_CYTOPLASM = 0.22  # keratin-rich squames scatter more than deeper cytoplasm
+_SPIN_CYTOPLASM = 0.11
+_BASAL_CYTOPLASM = 0.08
+_MEMBRANE_SIGMA = 0.5  # Gaussian half-width of a membrane (~1 um, LSCEM resolution)
+_JITTER = 0.33  # cell centre jitter, fraction of the lattice spacing
+# basement membrane: rete ridges at _RIDGE_DEPTH, domed papillae rising above them
+_RIDGE_DEPTH = 92.0  # depth of the ridge floors (compressed; real: 200-500 um)
+_RIDGE_WAVE = 4.0  # amplitude of a smooth undulation of the ridge floor
+_PAPILLA_SPACING = 100.0  # papilla centre spacing (order of real papillae, ~50-200 um)
+_PAPILLA_RADIUS = (24.0, 34.0)  # dome radius range at its base
+_PAPILLA_HEIGHT = (32.0, 48.0)  # dome height range above the ridge floor (compressed)
+_BM_BRIGHTNESS = 0.45  # BM seen where the slice cuts it obliquely
+_BM_SIGMA = 1.2  # vertical half-width of the BM sheet
+# lamina propria (chosen for the display; collagen is the brightest scatterer in RCM)
+_LP_BACKGROUND = 0.05  # ground substance
+_FIBRE_BRIGHTNESS = 1.6
+_FIBRE_WIDTH = 0.55  # Gaussian half-width of a fibre
+_FIBRE_ALONG = 20.0  # correlation length along the fibre direction (waviness)
+_FIBRE_ACROSS = 2.5  # ... across (sets the fibre spacing, ~8 um)
+_FIBRE_DZ = 7.0  # depth step of the random field's B-spline nodes (slices correlated)
+_FIBRE_BUNDLES = 30.0  # correlation length of the fibre density modulation
+_FIBRE_SEGMENT = 10.0  # correlation length of the on/off field that cuts fibres into segments
+_LP_CELL_SIZE = 24.0  # fibroblast / inflammatory cell spacing (sparse)
+_LP_CELL_THICK = 12.0
+_LP_NUCLEUS = (4.0, 1.5, 2.0, 0.60)  # long and short radius, half-height, brightness
+_CAPILLARY_RADIUS = 2.5  # capillary lumen radius (capillaries ~5-10 um across)
+_CAPILLARY_OFFSET = 5.0  # loop: ascending and descending limb, +-offset from the axis
+_CAPILLARY_WALL = 0.7  # wall half-width and brightness
+_CAPILLARY_BRIGHTNESS = 0.8
+# imaging
+_ATTENUATION_LENGTH = 110.0  # exp(-d / L); chosen for the display (x0.35 at 117 um)
+_SPECKLE_SHAPE = 8.0  # gamma shape k: unit mean, std 1/sqrt(k) = 0.35
+_SPECKLE_GRAIN = 1.0  # speckle grain (um), about the lateral resolution of LSCEM
+_DARK_PHOTONS = 4.0  # detector dark level (expected photons, not attenuated)
+_COARSE_UM = 2.0  # block edge of the per-block expansions and neighbour search
+_PEAK_PHOTONS = 300.0  # expected photons of relative brightness 1 at the surface
 _FULL_SCALE_FRACTION = 0.7  # that many photons map to 70 % of full scale
 _POISSON_EXACT_BELOW = 12.0  # exact Poisson below, normal approximation above
-_DARK_LEVEL = 0.03  # background (out-of-cell) signal
 _MAX_CELLS = 20_000_000  # refuse absurd fields of view (memory)
-
-
-@dataclass(frozen=True)
-class _Cells:
-    """Cell centres and per-cell properties of one phantom."""
-
-    centres: np.ndarray  # (n, 3) float64, (z, y, x) in um
-    cytoplasm: np.ndarray  # (n,) float32 relative brightness of the cell body
-    nucleus: np.ndarray  # (n,) float32 relative brightness of the nucleus
-    membrane: np.ndarray  # (n,) float32 relative brightness of the membrane
-    z_sorted: np.ndarray  # (n,) centre depths, ascending (for band selection)
-
-
-def _cell_size(depth: float | np.ndarray) -> float | np.ndarray:
-    """Lateral cell size (um) at a depth (um)."""
-    g = 1.0 - np.exp(-np.maximum(depth, 0.0) / _CELL_SIZE_SCALE)
-    return _CELL_SIZE_SURFACE + (_CELL_SIZE_DEEP - _CELL_SIZE_SURFACE) * g
-
-
-def _layer_thickness(depth: float | np.ndarray) -> float | np.ndarray:
-    """Layer thickness (um) at a depth (um): cells flatten with depth."""
-    g = 1.0 - np.exp(-np.maximum(depth, 0.0) / _CELL_SIZE_SCALE)
-    aspect = _ASPECT_SURFACE + (_ASPECT_DEEP - _ASPECT_SURFACE) * g
-    return _cell_size(depth) * aspect
 
 
 def _check_shape_spacing(shape, spacing) -> tuple[tuple[int, int, int], tuple[float, float, float]]:
@@ -103,135 +158,405 @@ def _check_shape_spacing(shape, spacing) -> tuple[tuple[int, int, int], tuple[fl
     return shape, spacing  # type: ignore[return-value]
 
 
+@dataclass(frozen=True)
+class _Grid:
+    """The coarse block grid of a slice: ``by x bx`` blocks of ``step x step`` pixels."""
+
+    step: int
+    by: int
+    bx: int
+    y0: np.ndarray  # (by,) block origin rows, um
+    x0: np.ndarray  # (bx,) block origin columns, um
+    dy: float
+    dx: float
+
+
+@dataclass(frozen=True)
+class _State:
+    """Per-volume state of one phantom (deterministic, cached; never modified)."""
+
+    seed: int
+    grid: _Grid
+    # epithelial cells: centres (z, y, x) um and per-cell properties
+    epi: np.ndarray
+    epi_tree: cKDTree | None
+    epi_props: np.ndarray  # (n, 5) float32: cytoplasm, membrane, nucleus, n_radius, n_half_height
+    # lamina propria cells
+    lp: np.ndarray
+    lp_tree: cKDTree | None
+    lp_props: np.ndarray  # (m, 4) float32: brightness, y radius, x radius, half-height
+    # basement membrane depth per block: value at the block origin and slopes (um / um)
+    bm0: np.ndarray
+    bm_gy: np.ndarray
+    bm_gx: np.ndarray
+    bm_min: float
+    bm_max: float
+    papillae: np.ndarray  # (p, 5): y, x, radius, height, limb angle
+
+
+def _grid(shape, spacing) -> _Grid:
+    _, ny, nx = shape
+    _, dy, dx = spacing
+    step = max(1, int(round(_COARSE_UM / min(dy, dx))))
+    by, bx = -(-ny // step), -(-nx // step)
+    return _Grid(step, by, bx, np.arange(by) * (step * dy), np.arange(bx) * (step * dx), dy, dx)
+
+
+def _lattice(rng, lo: float, hi: float, size: float, thick: float, height: float, width: float):
+    """Jittered hexagon-like lattice of points (z, y, x) in ``lo <= z < hi`` over the field."""
+    margin = 1.5 * size
+    gz = np.arange(lo, hi, thick)
+    gy = np.arange(-margin, height + margin, size * 0.866)
+    gx = np.arange(-margin, width + margin, size)
+    zz, yy, xx = np.meshgrid(gz, gy, gx, indexing="ij")
+    xx = xx + 0.5 * size * ((np.arange(gy.size)[None, :, None] + np.arange(gz.size)[:, None, None]) % 2)
+    n = zz.size
+    j = rng.uniform(-_JITTER, _JITTER, size=(n, 3))
+    return np.stack([zz.ravel() + j[:, 0] * thick, yy.ravel() + j[:, 1] * size,
+                     xx.ravel() + j[:, 2] * size], axis=1)
+
+
+def _lattice_count(lo, hi, size, thick, height, width) -> int:
+    margin = 1.5 * size
+    return (max(0, math.ceil((hi - lo) / thick)) * math.ceil((height + 2 * margin) / (size * 0.866))
+            * math.ceil((width + 2 * margin) / size))
+
+
+def _papillae(rng, height: float, width: float) -> np.ndarray:
+    """Dome papillae on a jittered hexagonal lattice: (p, 5) y, x, radius, height, angle."""
+    s = _PAPILLA_SPACING
+    margin = s + _PAPILLA_RADIUS[1]
+    gy = np.arange(-margin, height + margin, s * 0.866)
+    gx = np.arange(-margin, width + margin, s)
+    yy, xx = np.meshgrid(gy, gx, indexing="ij")
+    xx = xx + 0.5 * s * (np.arange(gy.size)[:, None] % 2)
+    n = yy.size
+    j = rng.uniform(-0.15, 0.15, size=(n, 2)) * s
+    r = rng.uniform(*_PAPILLA_RADIUS, size=n)
+    h = rng.uniform(*_PAPILLA_HEIGHT, size=n)
+    a = rng.uniform(0, math.pi, size=n)
+    return np.stack([yy.ravel() + j[:, 0], xx.ravel() + j[:, 1], r, h, a], axis=1)
+
+
+def _bm_depth(y: np.ndarray, x: np.ndarray, pap: np.ndarray, tree: cKDTree, wave: np.ndarray) -> np.ndarray:
+    """Basement membrane depth (um) at lateral positions (um): ridge floor minus domes."""
+    y = np.asarray(y, dtype=np.float64).ravel()
+    x = np.asarray(x, dtype=np.float64).ravel()
+    base = np.full(y.shape, _RIDGE_DEPTH)
+    for ky, kx, ph, amp in wave:  # smooth undulation of the ridge floor
+        base += amp * np.cos(ky * y + kx * x + ph)
+    k = min(3, pap.shape[0])
+    dist, idx = tree.query(np.stack([y, x], axis=1), k=k)
+    dist, idx = dist.reshape(y.size, k), idx.reshape(y.size, k)
+    u2 = (dist / pap[idx, 2]) ** 2
+    dome = pap[idx, 3] * np.clip(1.0 - u2, 0.0, None) ** 2
+    return base - dome.max(axis=1)
+
+
 @functools.lru_cache(maxsize=8)
-def _cells(shape: tuple[int, int, int], spacing: tuple[float, float, float], seed: int) -> _Cells:
-    """Lay out the cell centres of a phantom (deterministic, cached)."""
+def _state(shape: tuple[int, int, int], spacing: tuple[float, float, float], seed: int) -> _State:
+    """Lay out cells, papillae and the basement membrane of a phantom (deterministic, cached)."""
     nz, ny, nx = shape
     dz, dy, dx = spacing
     depth_max = (nz - 1) * dz
     height, width = ny * dy, nx * dx
-    rng = np.random.default_rng([int(seed), 0x5EED])
-    layers = []
-    total = 0
-    top = -0.5 * _layer_thickness(0.0)  # first layer straddles the surface
-    while True:
-        t = float(_layer_thickness(max(top, 0.0)))
-        if top - t > depth_max + 2.0 * float(_layer_thickness(depth_max)):
-            break
-        s = float(_cell_size(max(top + 0.5 * t, 0.0)))
-        margin = 1.5 * s
-        gy = np.arange(-margin, height + margin, s)
-        gx = np.arange(-margin, width + margin, s)
-        yy, xx = np.meshgrid(gy, gx, indexing="ij")
-        # shift every other row by half a cell: a hexagon-like packing
-        xx = xx + 0.5 * s * (np.arange(gy.size)[:, None] % 2)
-        n = yy.size
-        total += n
-        if total > _MAX_CELLS:
-            raise ValueError(
-                f"phantom field of view {depth_max:.0f} x {height:.0f} x {width:.0f} um "
-                f"needs more than {_MAX_CELLS} cells; use a smaller shape or spacing"
-            )
-        jitter = rng.uniform(-0.33, 0.33, size=(n, 3))
-        zc = top + 0.5 * t + jitter[:, 0] * t * 0.8
-        yc = yy.ravel() + jitter[:, 1] * s
-        xc = xx.ravel() + jitter[:, 2] * s
-        layers.append(np.stack([zc, yc, xc], axis=1))
-        top += t
-    centres = np.concatenate(layers)
-    order = np.argsort(centres[:, 0], kind="stable")
-    centres = centres[order]
-    n = centres.shape[0]
-    cytoplasm = rng.uniform(0.10, 0.28, size=n).astype(np.float32)
-    nucleus = (rng.uniform(0.55, 1.0, size=n) * (rng.random(n) > 0.12)).astype(np.float32)
-    membrane = rng.uniform(0.7, 1.0, size=n).astype(np.float32)
-    arrays = (centres, cytoplasm, nucleus, membrane, centres[:, 0].copy())
+    g = _grid(shape, spacing)
+    rng = np.random.default_rng([int(seed), 0x5EED, PHANTOM_VERSION])
+
+    pap = _papillae(rng, height, width)
+    pap_tree = cKDTree(pap[:, :2])
+    wl = rng.uniform(150.0, 300.0, size=3)
+    wa = rng.uniform(0, 2 * math.pi, size=3)
+    wave = np.stack([2 * math.pi / wl * np.sin(wa), 2 * math.pi / wl * np.cos(wa),
+                     rng.uniform(0, 2 * math.pi, size=3), np.full(3, _RIDGE_WAVE / 3)], axis=1)
+
+    def bm(y, x):
+        return _bm_depth(y, x, pap, pap_tree, wave)
+
+    # BM per block: value at the block centre, slopes by central differences, origin value
+    cy = g.y0 + 0.5 * (g.step - 1) * dy
+    cx = g.x0 + 0.5 * (g.step - 1) * dx
+    yy, xx = np.meshgrid(cy, cx, indexing="ij")
+    e = 0.25
+    c = bm(yy, xx).reshape(yy.shape)
+    gy = (bm(yy + e, xx) - bm(yy - e, xx)).reshape(yy.shape) / (2 * e)
+    gx = (bm(yy, xx + e) - bm(yy, xx - e)).reshape(yy.shape) / (2 * e)
+    bm0 = c - gy * (0.5 * (g.step - 1) * dy) - gx * (0.5 * (g.step - 1) * dx)
+    bm_min = float(c.min()) - 2.0 * g.step * max(dy, dx)
+    bm_max = float(c.max()) + 2.0 * g.step * max(dy, dx)
+
+    # epithelial strata: (lattice z range, size, thickness, keep(d, h), nucleus, membrane, cytoplasm)
+    spin_sizes = _SPIN_SIZE_TOP + (_SPIN_SIZE_BOTTOM - _SPIN_SIZE_TOP) * (
+        (np.arange(_SPIN_BANDS) + 0.5) / _SPIN_BANDS)
+    zlim = depth_max + 2 * _SPIN_SIZE_TOP
+    strata = [((-0.5 * _SUP_THICK, _SUPERFICIAL_DEPTH + _SUP_THICK), _SUP_SIZE, _SUP_THICK,
+               lambda d, h, q: (d < _SUPERFICIAL_DEPTH) & (h >= _BASAL_HEIGHT),
+               _SUP_NUCLEUS, _SUP_MEMBRANE, _SUP_CYTOPLASM)]
+    for i, s in enumerate(spin_sizes):
+        t = s * _SPIN_ASPECT
+        frac = i / max(1, _SPIN_BANDS - 1)
+        memb = _SPIN_MEMBRANE + (_BASAL_MEMBRANE - _SPIN_MEMBRANE) * 0.5 * frac
+        strata.append(((_SUPERFICIAL_DEPTH - t, bm_max - _BASAL_HEIGHT + t), float(s), t,
+                       lambda d, h, q, i=i: (d >= _SUPERFICIAL_DEPTH) & (h >= _BASAL_HEIGHT)
+                       & (np.minimum((q * _SPIN_BANDS).astype(int), _SPIN_BANDS - 1) == _SPIN_BANDS - 1 - i),
+                       _SPIN_NUCLEUS, memb, _SPIN_CYTOPLASM))
+    strata.append(((bm_min - _BASAL_HEIGHT - _BASAL_THICK, bm_max + _BASAL_THICK), _BASAL_SIZE,
+                   _BASAL_THICK, lambda d, h, q: (h >= 0) & (h < _BASAL_HEIGHT),
+                   _BASAL_NUCLEUS, _BASAL_MEMBRANE, _BASAL_CYTOPLASM))
+    lp_range = (bm_min - _LP_CELL_THICK, depth_max + 2 * _LP_CELL_THICK)
+
+    total = _lattice_count(*lp_range, _LP_CELL_SIZE, _LP_CELL_THICK, height, width)
+    for (lo, hi), s, t, *_ in strata:
+        total += _lattice_count(lo, min(hi, zlim), s, t, height, width)
+    if total > _MAX_CELLS:
+        raise ValueError(
+            f"phantom field of view {depth_max:.0f} x {height:.0f} x {width:.0f} um "
+            f"needs more than {_MAX_CELLS} cells; use a smaller shape or spacing"
+        )
+
+    centres, props = [], []
+    for (lo, hi), s, t, keep, (nr, nh, nb), memb, cyto in strata:
+        hi = min(hi, zlim)
+        if hi <= lo:
+            continue
+        p = _lattice(rng, lo, hi, s, t, height, width)
+        b = bm(p[:, 1], p[:, 2])
+        h = b - p[:, 0]
+        span = np.maximum(b - _SUPERFICIAL_DEPTH - _BASAL_HEIGHT, 1e-6)
+        q = np.clip((h - _BASAL_HEIGHT) / span, 0.0, 1.0 - 1e-9)
+        p = p[keep(p[:, 0], h, q)]
+        n = p.shape[0]
+        pr = np.empty((n, 5), dtype=np.float32)
+        pr[:, 0] = cyto * rng.uniform(0.7, 1.3, size=n)
+        pr[:, 1] = memb * rng.uniform(0.8, 1.2, size=n)
+        pr[:, 2] = nb * rng.uniform(0.7, 1.1, size=n) * (rng.random(n) > 0.1)
+        f = rng.uniform(0.85, 1.15, size=n)
+        pr[:, 3] = nr * f
+        pr[:, 4] = nh * f
+        centres.append(p)
+        props.append(pr)
+    epi = np.concatenate(centres) if centres else np.zeros((0, 3))
+    epi_props = np.concatenate(props) if props else np.zeros((0, 5), dtype=np.float32)
+
+    p = _lattice(rng, *lp_range, _LP_CELL_SIZE, _LP_CELL_THICK, height, width)
+    h = bm(p[:, 1], p[:, 2]) - p[:, 0]
+    p = p[(h < -2.0) & (rng.random(p.shape[0]) < 0.6)]
+    m = p.shape[0]
+    lp_props = np.empty((m, 4), dtype=np.float32)
+    lp_props[:, 0] = _LP_NUCLEUS[3] * rng.uniform(0.6, 1.2, size=m)
+    along_y = rng.random(m) < 0.5  # elongated (fibroblast-like) nuclei along y or x
+    long_r = _LP_NUCLEUS[0] * rng.uniform(0.7, 1.2, size=m)
+    short_r = _LP_NUCLEUS[1] * rng.uniform(0.8, 1.3, size=m)
+    lp_props[:, 1] = np.where(along_y, long_r, short_r)
+    lp_props[:, 2] = np.where(along_y, short_r, long_r)
+    lp_props[:, 3] = _LP_NUCLEUS[2]
+
+    arrays = [epi, epi_props, p, lp_props, bm0, gy, gx, pap]
     for arr in arrays:  # shared through the cache: never modify
         arr.setflags(write=False)
-    return _Cells(*arrays)
+    return _State(int(seed), g, epi, cKDTree(epi) if len(epi) >= 2 else None, epi_props,
+                  p, cKDTree(p) if len(p) >= 1 else None, lp_props,
+                  bm0, gy, gx, bm_min, bm_max, pap)
 
 
-def _expected_photons(k: int, shape, spacing, cells: _Cells) -> np.ndarray:
-    """Noise-free expected photon count of slice ``k``.
+class _Blocks:
+    """Per-block coefficients broadcast to full resolution, in the ``(by, step, W)`` layout."""
 
-    Returns a float32 array padded to whole coarse blocks (crop with
-    ``[:ny, :nx]``).  Per coarse block everything is reduced to a few
-    coefficients; full-resolution arrays come from broadcasting those against
-    the in-block pixel offsets, so no full-size gathers are needed.
+    def __init__(self, g: _Grid):
+        f32 = np.float32
+        self.g = g
+        self.u = np.arange(g.step, dtype=f32)[None, :, None]  # in-block row offset, (1, step, 1)
+        self.v = np.tile(np.arange(g.step, dtype=f32), g.bx)[None, :]  # in-block column, (1, W)
+
+    def wide(self, c) -> np.ndarray:
+        """Per-block (by, bx) values repeated along x: (by, 1, bx * step) float32."""
+        return np.repeat(np.asarray(c, dtype=np.float32), self.g.step, axis=1)[:, None, :]
+
+    def plane(self, c0, cu, cv) -> np.ndarray:
+        """The per-block linear function ``c0 + cu * u + cv * v``: (by, step, W) float32."""
+        row = self.wide(c0)[:, 0, :] + self.wide(cv)[:, 0, :] * self.v
+        out = row[:, None, :] + self.wide(cu) * self.u
+        return out
+
+    def blob(self, ey, sy, ex, sx, ez) -> np.ndarray:
+        """``(ey - sy u)^2 + (ex - sx v)^2 + ez`` per block: (by, step, W) float32."""
+        row = (self.wide(ex)[:, 0, :] - self.wide(sx)[:, 0, :] * self.v) ** 2 + self.wide(ez)[:, 0, :]
+        r2 = (self.wide(ey) - self.wide(sy) * self.u) ** 2
+        r2 += row[:, None, :]
+        return r2
+
+
+def _gauss_(x: np.ndarray, scale) -> np.ndarray:
+    """``scale * exp(-x^2 / 2)`` in place."""
+    np.multiply(x, x, out=x)
+    x *= np.float32(-0.5)
+    np.exp(x, out=x)
+    x *= scale
+    return x
+
+
+def _bspline_weights(t: float) -> list[float]:
+    return [(1 - t) ** 3 / 6, (3 * t**3 - 6 * t**2 + 4) / 6, (-3 * t**3 + 3 * t**2 + 3 * t + 1) / 6, t**3 / 6]
+
+
+def _random_field(seed: int, tag: int, depth: float, g: _Grid, sigma_um: tuple[float, float]):
+    """Band-limited Gaussian random field at the block centres, unit variance, smooth in depth.
+
+    Depth: a cubic B-spline through white-noise planes at nodes every _FIBRE_DZ um, each
+    drawn from its own generator, so any depth can be evaluated on its own.  Lateral: a
+    Gaussian filter with ``sigma_um`` (y, x).  Returns the field and its gradient (per um).
     """
-    nz, ny, nx = shape
+    block = g.step * min(g.dy, g.dx)
+    sig = [max(s / block, 0.5) for s in sigma_um]
+    pad = [int(math.ceil(3 * s)) for s in sig]
+    shp = (g.by + 2 * pad[0], g.bx + 2 * pad[1])
+    zu = depth / _FIBRE_DZ
+    j0 = math.floor(zu)
+    w = _bspline_weights(zu - j0)
+    acc = np.zeros(shp, dtype=np.float32)
+    for i, wi in enumerate(w):
+        node = np.random.default_rng([int(seed), 0xF1B, int(tag), j0 - 1 + i + 1000])
+        acc += np.float32(wi) * node.standard_normal(shp, dtype=np.float32)
+    f = ndimage.gaussian_filter(acc, sig, mode="wrap")
+    f = f[pad[0]:pad[0] + g.by, pad[1]:pad[1] + g.bx]
+    f /= np.float32(math.sqrt(sum(x * x for x in w) / (4 * math.pi * sig[0] * sig[1])))
+    fy = np.gradient(f, g.step * g.dy, axis=0) if g.by > 1 else np.zeros_like(f)
+    fx = np.gradient(f, g.step * g.dx, axis=1) if g.bx > 1 else np.zeros_like(f)
+    return f, fy, fx
+
+
+def _expected_photons(k: int, shape, spacing, state: _State) -> np.ndarray:
+    """Noise-free expected photon count of slice ``k`` (speckle included: it is the sample).
+
+    Returns a float32 array padded to whole coarse blocks (crop with ``[:ny, :nx]``).
+    Per coarse block everything is reduced to a few coefficients; full-resolution
+    arrays come from broadcasting those against the in-block pixel offsets.
+    """
+    f32 = np.float32
     dz, dy, dx = spacing
     depth = k * dz
-    s = float(_cell_size(depth))
-    t = float(_layer_thickness(depth))
+    g = state.grid
+    B = _Blocks(g)
+    step, by, bx = g.step, g.by, g.bx
+    y0b, x0b = g.y0[:, None], g.x0[None, :]
+    cy = g.y0 + 0.5 * (step - 1) * dy
+    cx = g.x0 + 0.5 * (step - 1) * dx
+    qyy, qxx = np.meshgrid(cy, cx, indexing="ij")
+    q = np.stack([np.full(qyy.size, depth), qyy.ravel(), qxx.ravel()], axis=1)
 
-    # cell centres near this slice, in scaled coordinates (z - depth) / t, y / s, x / s
-    lo = int(np.searchsorted(cells.z_sorted, depth - 1.8 * t, side="left"))
-    hi = int(np.searchsorted(cells.z_sorted, depth + 1.8 * t, side="right"))
-    cn = (cells.centres[lo:hi] - np.array([depth, 0.0, 0.0])) / np.array([t, s, s])
+    # height above the local basement membrane, per pixel
+    h_bm = B.plane(state.bm0 - depth, state.bm_gy * dy, state.bm_gx * dx)  # (by, step, W)
+    has_epi = depth < state.bm_max and state.epi_tree is not None
+    has_lp = depth > state.bm_min
 
-    # nearest / second-nearest centre at the centre of each coarse block
-    step = max(1, int(round(_COARSE_UM / min(dy, dx))))
-    by, bx = -(-ny // step), -(-nx // step)  # number of blocks (ceil)
-    y0 = np.arange(by) * (step * dy / s)  # block origins, scaled units
-    x0 = np.arange(bx) * (step * dx / s)
-    qy = y0 + 0.5 * (step - 1) * dy / s
-    qx = x0 + 0.5 * (step - 1) * dx / s
-    qyy, qxx = np.meshgrid(qy, qx, indexing="ij")
-    q = np.stack([np.zeros(qyy.size), qyy.ravel(), qxx.ravel()], axis=1)
-    _, nn = cKDTree(cn).query(q, k=2, workers=-1)
-    ia = nn[:, 0].reshape(by, bx)
-    ib = nn[:, 1].reshape(by, bx)
-    a, b = cn[ia], cn[ib]  # (by, bx, 3)
+    out = np.zeros((by, step, bx * step), dtype=f32)
+    if has_epi:
+        _, nn = state.epi_tree.query(q, k=2, workers=-1)
+        ia = nn[:, 0].reshape(by, bx)
+        ib = nn[:, 1].reshape(by, bx)
+        a = state.epi[ia] - np.array([depth, 0.0, 0.0])
+        b = state.epi[ib] - np.array([depth, 0.0, 0.0])
+        pa, pb = state.epi_props[ia], state.epi_props[ib]
+        # membrane: signed distance to the bisector of a and b (> 0 on a's side)
+        n = b - a
+        mid = 0.5 * (a + b)
+        n2 = (n**2).sum(axis=-1)
+        inv = 1.0 / np.sqrt(n2)
+        h0 = (mid[..., 0] * n[..., 0] + (mid[..., 1] - y0b) * n[..., 1]
+              + (mid[..., 2] - x0b) * n[..., 2]) * inv
+        sig = 1.0 / _MEMBRANE_SIGMA
+        hm = B.plane(h0 * sig, -n[..., 1] * inv * dy * sig, -n[..., 2] * inv * dx * sig)
+        # cytoplasm of the cell each pixel is in
+        epi = np.where(hm >= 0, B.wide(pa[..., 0]), B.wide(pb[..., 0]))
+        # membranes seen edge-on are bright; ones the slice cuts tangentially are dimmed
+        lateral = (n[..., 1] ** 2 + n[..., 2] ** 2) / n2
+        epi += _gauss_(hm, B.wide(0.5 * (pa[..., 1] + pb[..., 1]) * lateral**2))
+        del hm
+        # nucleus of the nearest cell: flat-topped ellipsoidal blob
+        r = pa[..., 3].astype(np.float64)
+        r2 = B.blob((a[..., 1] - y0b) / r, dy / r, (a[..., 2] - x0b) / r, dx / r,
+                    (a[..., 0] / pa[..., 4]) ** 2)
+        epi += _gauss_(r2 * r2, B.wide(pa[..., 2]))
+        del r2
+    if has_lp:
+        lp = np.full(out.shape, f32(_LP_BACKGROUND))
+        # collagen / elastic fibres: zero sets of two anisotropic random fields
+        bun, _, _ = _random_field(state.seed, 2, depth, g, (_FIBRE_BUNDLES, _FIBRE_BUNDLES))
+        fade = np.clip((depth - (state.bm0 + 0.5 * (step - 1) * (state.bm_gy * dy + state.bm_gx * dx)))
+                       / 8.0, 0.3, 1.0)  # looser, finer fibres just under the BM
+        # segments: fibres end instead of closing into loops
+        seg, _, _ = _random_field(state.seed, 3, depth, g, (_FIBRE_SEGMENT, _FIBRE_SEGMENT))
+        seg = np.clip(seg + 0.8, 0.0, 1.0)
+        for tag, sigma, sign in ((0, (_FIBRE_ACROSS, _FIBRE_ALONG), 1.0),
+                                 (1, (_FIBRE_ALONG, _FIBRE_ACROSS), -1.0)):
+            f, fy, fx = _random_field(state.seed, tag, depth, g, sigma)
+            gn = np.sqrt(fy**2 + fx**2)
+            # near critical points of the field (small gradient) the zero set is no fibre
+            crisp = np.clip(gn * (2.5 * _FIBRE_ACROSS) - 0.25, 0.0, 1.0)
+            gn = gn * _FIBRE_WIDTH + 1e-6
+            f0 = f - fy * (0.5 * (step - 1) * dy) - fx * (0.5 * (step - 1) * dx)
+            amp = _FIBRE_BRIGHTNESS * fade * seg * crisp * np.clip(0.4 + sign * bun, 0.1, 1.3)
+            lp += _gauss_(B.plane(f0 / gn, fy * dy / gn, fx * dx / gn), B.wide(amp))
+        if state.lp_tree is not None:
+            _, il = state.lp_tree.query(q, k=1, workers=-1)
+            il = il.reshape(by, bx)
+            c = state.lp[il] - np.array([depth, 0.0, 0.0])
+            pc = state.lp_props[il].astype(np.float64)
+            r2 = B.blob((c[..., 1] - y0b) / pc[..., 1], dy / pc[..., 1],
+                        (c[..., 2] - x0b) / pc[..., 2], dx / pc[..., 2], (c[..., 0] / pc[..., 3]) ** 2)
+            lp += _gauss_(r2 * r2, B.wide(pc[..., 0]))
+            del r2
+        _capillaries(lp.reshape(by * step, bx * step), h_bm.reshape(by * step, bx * step),
+                     depth, state, dy, dx)
+        if has_epi:
+            out = np.where(h_bm >= 0, epi, lp)
+        else:
+            out = lp
+    elif has_epi:
+        out = epi
+    # the basement membrane where the slice cuts it obliquely (dome flanks: rings)
+    slope2 = state.bm_gy**2 + state.bm_gx**2
+    h_bm *= f32(1.0 / _BM_SIGMA)
+    out += _gauss_(h_bm, B.wide(_BM_BRIGHTNESS * slope2 / (1.0 + slope2)))
+    del h_bm
+    out = out.reshape(by * step, bx * step)
+    # multiplicative speckle: unit-mean gamma grains of about the resolution
+    grain = max(1, int(round(_SPECKLE_GRAIN / min(dy, dx))))
+    rng = np.random.default_rng([state.seed, 0x5BEC, int(k)])
+    sp = rng.standard_gamma(_SPECKLE_SHAPE, size=(-(-out.shape[0] // grain), -(-out.shape[1] // grain)),
+                            dtype=f32)
+    sp *= f32(_PEAK_PHOTONS * math.exp(-depth / _ATTENUATION_LENGTH) / _SPECKLE_SHAPE)
+    if grain > 1:
+        sp = np.repeat(np.repeat(sp, grain, axis=0), grain, axis=1)
+    out *= sp[: out.shape[0], : out.shape[1]]
+    out += f32(_DARK_PHOTONS)
+    return out
 
-    # membrane: signed physical distance to the bisector of a and b (> 0 on a's side),
-    # linear in the pixel position: h = h0 + cu * u + cv * v for in-block offsets u, v
-    n = b - a
-    m = 0.5 * (a + b)
-    inv_norm = 1.0 / np.sqrt((n[..., 0] / t) ** 2 + (n[..., 1] / s) ** 2 + (n[..., 2] / s) ** 2)
-    y0b, x0b = y0[:, None], x0[None, :]
-    h0 = (m[..., 0] * n[..., 0] + (m[..., 1] - y0b) * n[..., 1] + (m[..., 2] - x0b) * n[..., 2]) * inv_norm
-    cu = -n[..., 1] * inv_norm * (dy / s)
-    cv = -n[..., 2] * inv_norm * (dx / s)
-    f32 = np.float32
-    u = np.arange(step, dtype=f32)[None, :, None]  # in-block row offset, (1, step, 1)
-    v = np.tile(np.arange(step, dtype=f32), bx)[None, :]  # in-block column offset, (1, W)
 
-    def wide(c: np.ndarray) -> np.ndarray:
-        """Per-block (by, bx) values repeated along x: (by, 1, bx * step) float32."""
-        return np.repeat(c.astype(f32), step, axis=1)[:, None, :]
-
-    sig = 1.0 / _MEMBRANE_SIGMA
-    hrow = wide(h0 * sig)[:, 0, :] + wide(cv * sig)[:, 0, :] * v  # (by, W)
-    h = hrow[:, None, :] + wide(cu * sig) * u  # (by, step, W): distance / sigma
-    del hrow
-
-    # per-block amplitudes, already attenuated and in photons
-    gain = _PEAK_PHOTONS * math.exp(-depth / _ATTENUATION_LENGTH)
-    ga, gb = ia + lo, ib + lo
-    out = np.where(h >= 0, wide(cells.cytoplasm[ga] * gain), wide(cells.cytoplasm[gb] * gain))
-    out += f32(_DARK_LEVEL * gain)
-    np.multiply(h, h, out=h)
-    h *= f32(-0.5)
-    np.exp(h, out=h)
-    h *= wide(0.5 * (cells.membrane[ga] + cells.membrane[gb]) * gain)
-    out += h
-    del h
-
-    # nucleus of the nearest cell: ellipsoidal flat-topped blob
-    ey = (a[..., 1] - y0b) / _NUCLEUS_XY
-    ex = (a[..., 2] - x0b) / _NUCLEUS_XY
-    ez = (a[..., 0] / _NUCLEUS_Z) ** 2
-    rrow = (wide(ex)[:, 0, :] - v * f32(dx / s / _NUCLEUS_XY)) ** 2 + wide(ez)[:, 0, :]  # (by, W)
-    r2 = (wide(ey) - u * f32(dy / s / _NUCLEUS_XY)) ** 2  # (by, step, W)
-    r2 += rrow[:, None, :]
-    del rrow
-    np.multiply(r2, r2, out=r2)
-    r2 *= f32(-0.5)
-    np.exp(r2, out=r2)
-    r2 *= wide(cells.nucleus[ga] * (0.75 * gain))
-    out += r2
-    return out.reshape(by * step, bx * step)
+def _capillaries(lp: np.ndarray, h: np.ndarray, depth: float, state: _State, dy: float, dx: float):
+    """Capillary loops in the papillae (in place): dark lumen, bright wall, two limbs."""
+    ny, nx = lp.shape
+    reach = _CAPILLARY_OFFSET + _CAPILLARY_RADIUS + 3 * _CAPILLARY_WALL
+    for py, px, _, ph, ang in state.papillae:
+        tip = _RIDGE_DEPTH - ph
+        if not (tip + 4.0 < depth < _RIDGE_DEPTH + 6.0):
+            continue
+        i0, i1 = max(0, int((py - reach) / dy)), min(ny, int(math.ceil((py + reach) / dy)) + 1)
+        j0, j1 = max(0, int((px - reach) / dx)), min(nx, int(math.ceil((px + reach) / dx)) + 1)
+        if i0 >= i1 or j0 >= j1:
+            continue
+        yy = (np.arange(i0, i1) * dy)[:, None]
+        xx = (np.arange(j0, j1) * dx)[None, :]
+        box = lp[i0:i1, j0:j1]
+        inside = h[i0:i1, j0:j1] < 0
+        for sgn in (1.0, -1.0):
+            ly = py + sgn * _CAPILLARY_OFFSET * math.cos(ang)
+            lx = px + sgn * _CAPILLARY_OFFSET * math.sin(ang)
+            r = np.sqrt((yy - ly) ** 2 + (xx - lx) ** 2).astype(np.float32)
+            wall = np.exp(-0.5 * ((r - _CAPILLARY_RADIUS) / _CAPILLARY_WALL) ** 2) * _CAPILLARY_BRIGHTNESS
+            lumen = r < _CAPILLARY_RADIUS
+            np.copyto(box, np.float32(_LP_BACKGROUND), where=lumen & inside)
+            box += np.where(inside, wall, 0).astype(np.float32)
 
 
 def _noisy_photons(lam: np.ndarray, seed: int, k: int) -> np.ndarray:
@@ -260,8 +585,8 @@ def _check_dtype_bits(dtype, bits: int) -> tuple[np.dtype, int]:
 
 
 def _render_slice(k: int, shape, spacing, seed: int, dtype: np.dtype, bits: int) -> np.ndarray:
-    cells = _cells(shape, spacing, int(seed))
-    photons = _noisy_photons(_expected_photons(k, shape, spacing, cells), seed, k)
+    state = _state(shape, spacing, int(seed))
+    photons = _noisy_photons(_expected_photons(k, shape, spacing, state), seed, k)
     full = np.float32(2**bits - 1)
     # photons -> detector counts in 0..full (a bright surface membrane sits near 70 %)
     photons *= np.float32(_FULL_SCALE_FRACTION * float(full) / _PEAK_PHOTONS)
