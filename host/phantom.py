@@ -263,6 +263,25 @@ def _state(shape: tuple[int, int, int], spacing: tuple[float, float, float], see
     g = _grid(shape, spacing)
     rng = np.random.default_rng([int(seed), 0x5EED, PHANTOM_VERSION])
 
+    # memory guard first, on bounds of the BM depth (before anything field-sized is made)
+    lo_bm = _RIDGE_DEPTH - _RIDGE_WAVE - _PAPILLA_HEIGHT[1] - 1.0
+    hi_bm = _RIDGE_DEPTH + _RIDGE_WAVE + 1.0
+    zlim = depth_max + 2 * _SPIN_SIZE_TOP
+    total = _lattice_count(lo_bm - _LP_CELL_THICK, depth_max + 2 * _LP_CELL_THICK, _LP_CELL_SIZE,
+                           _LP_CELL_THICK, height, width)
+    total += _lattice_count(-0.5 * _SUP_THICK, _SUPERFICIAL_DEPTH + _SUP_THICK, _SUP_SIZE,
+                            _SUP_THICK, height, width)
+    for s in np.linspace(_SPIN_SIZE_TOP, _SPIN_SIZE_BOTTOM, _SPIN_BANDS):
+        total += _lattice_count(_SUPERFICIAL_DEPTH - s, min(zlim, hi_bm), s, s * _SPIN_ASPECT, height, width)
+    total += _lattice_count(lo_bm - _BASAL_HEIGHT - _BASAL_THICK, min(zlim, hi_bm + _BASAL_THICK),
+                            _BASAL_SIZE, _BASAL_THICK, height, width)
+    total += g.by * g.bx // 16  # the per-block BM and field arrays
+    if total > _MAX_CELLS:
+        raise ValueError(
+            f"phantom field of view {depth_max:.0f} x {height:.0f} x {width:.0f} um "
+            f"needs more than {_MAX_CELLS} cells; use a smaller shape or spacing"
+        )
+
     pap = _papillae(rng, height, width)
     pap_tree = cKDTree(pap[:, :2])
     wl = rng.uniform(150.0, 300.0, size=3)
@@ -288,7 +307,6 @@ def _state(shape: tuple[int, int, int], spacing: tuple[float, float, float], see
     # epithelial strata: (lattice z range, size, thickness, keep(d, h), nucleus, membrane, cytoplasm)
     spin_sizes = _SPIN_SIZE_TOP + (_SPIN_SIZE_BOTTOM - _SPIN_SIZE_TOP) * (
         (np.arange(_SPIN_BANDS) + 0.5) / _SPIN_BANDS)
-    zlim = depth_max + 2 * _SPIN_SIZE_TOP
     strata = [((-0.5 * _SUP_THICK, _SUPERFICIAL_DEPTH + _SUP_THICK), _SUP_SIZE, _SUP_THICK,
                lambda d, h, q: (d < _SUPERFICIAL_DEPTH) & (h >= _BASAL_HEIGHT),
                _SUP_NUCLEUS, _SUP_MEMBRANE, _SUP_CYTOPLASM)]
@@ -304,15 +322,6 @@ def _state(shape: tuple[int, int, int], spacing: tuple[float, float, float], see
                    _BASAL_THICK, lambda d, h, q: (h >= 0) & (h < _BASAL_HEIGHT),
                    _BASAL_NUCLEUS, _BASAL_MEMBRANE, _BASAL_CYTOPLASM))
     lp_range = (bm_min - _LP_CELL_THICK, depth_max + 2 * _LP_CELL_THICK)
-
-    total = _lattice_count(*lp_range, _LP_CELL_SIZE, _LP_CELL_THICK, height, width)
-    for (lo, hi), s, t, *_ in strata:
-        total += _lattice_count(lo, min(hi, zlim), s, t, height, width)
-    if total > _MAX_CELLS:
-        raise ValueError(
-            f"phantom field of view {depth_max:.0f} x {height:.0f} x {width:.0f} um "
-            f"needs more than {_MAX_CELLS} cells; use a smaller shape or spacing"
-        )
 
     centres, props = [], []
     for (lo, hi), s, t, keep, (nr, nh, nb), memb, cyto in strata:
