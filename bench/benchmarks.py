@@ -23,11 +23,12 @@ from .lifecycle import (TOL_REL, Benchmark, Outcome, ReferenceCache, Validation,
                         row_stride)
 
 __all__ = ["Context", "Dataset", "RenderBench", "NativeBench", "TransferBench", "BuildBench",
-           "EmptyKernelBench", "AccumulateBench", "FLOPS_PER_SAMPLE", "view_name",
+           "EmptyKernelBench", "AccumulateBench", "PhantomBench", "PHANTOM_LABEL", "FLOPS_PER_SAMPLE", "view_name",
            "POCL_LABEL", "NATIVE_LABEL"]
 
 POCL_LABEL = "CPU emulation (PoCL)"
 NATIVE_LABEL = "native C (CPU)"
+PHANTOM_LABEL = "host CPU (NumPy/SciPy)"
 
 #: Estimated float operations per sample (for arithmetic intensity): trilinear
 #: (7 lerps a*(1-t)+b*t at 4 flops, 3 fractions), the march (3 adds), compositing
@@ -736,4 +737,75 @@ class AccumulateBench(Benchmark):
     def report(self, entry, validation, reps):
         entry.update(series=self.series, x=self.x, x_label=self.x_label)
         entry["full_render"] = self.full_render
+        return entry
+
+
+class PhantomBench(Benchmark):
+    """Phantom generation on the host: ``lscem.phantom.phantom_slice`` of slices spread
+    over the depth (every stratum of the model: superficial, spinous, basal/papillae,
+    lamina propria) of a ``shape`` volume at the default spacing.  ``slice_ms``: mean time
+    per slice; ``slices_per_s`` and ``volume_s`` (shape[0] slices) in the entry.  The
+    per-volume state (cell layout, basement membrane; cached) is built in ``generate`` and
+    timed there as ``state_ms``, so the reps time the per-slice work an emulator replays."""
+
+    kind = "phantom"
+    group = "overhead"
+    label = PHANTOM_LABEL
+    metric = "slice_ms"
+
+    def __init__(self, ctx=None, *, shape=(40, 1024, 1024), slices=4, seed=0):
+        self.ctx, self.shape, self.seed = ctx, tuple(int(s) for s in shape), int(seed)
+        n = max(1, min(int(slices), self.shape[0]))
+        self.slices = sorted({round(i * (self.shape[0] - 1) / max(1, n - 1)) for i in range(n)})
+        self.name = f"phantom build/slice/{shape_name(self.shape[1:])}/of {shape_name(self.shape)}"
+        self.state_ms = None
+
+    def params(self):
+        from lscem.phantom import PHANTOM_SPACING, PHANTOM_VERSION
+
+        return {"shape": list(self.shape), "spacing": list(PHANTOM_SPACING), "slices": self.slices,
+                "seed": self.seed, "dtype": "uint16", "phantom_version": PHANTOM_VERSION}
+
+    def generate(self):
+        import importlib
+
+        ph = importlib.import_module("lscem.phantom")
+        t = time.perf_counter()
+        ph._state(self.shape, ph.PHANTOM_SPACING, self.seed)
+        self.state_ms = (time.perf_counter() - t) * 1e3
+
+    def execute(self):
+        from lscem.phantom import phantom_slice
+
+        times, outs = {}, []
+        for k in self.slices:
+            t = time.perf_counter()
+            outs.append(phantom_slice(k, self.shape, seed=self.seed))
+            times[f"slice{k}_ms"] = (time.perf_counter() - t) * 1e3
+        times["slice_ms"] = float(np.mean(list(times.values())))
+        return Outcome(np.stack(outs), times)
+
+    def validate(self, o):
+        from lscem.phantom import phantom_slice
+
+        ny, nx = self.shape[1:]
+        ok = o.output.shape == (len(self.slices), ny, nx) and o.output.dtype == np.uint16 \
+            and int(o.output.max()) <= 4095
+        # the contract an emulator relies on: a slice on its own is the same bit for bit
+        again = phantom_slice(self.slices[-1], self.shape, seed=self.seed)
+        same = bool(np.array_equal(again, o.output[-1]))
+        ok = ok and same
+        return Validation(ok, 0.0 if ok else 1.0, "slices valid and reproducible (0) or not (1)",
+                          0.0, {"reproducible": same},
+                          "" if ok else "phantom slice has the wrong shape/range or is not reproducible")
+
+    def report(self, entry, validation, reps):
+        from lscem.phantom import PHANTOM_VERSION
+
+        med = entry.get("median")
+        entry["phantom_version"] = PHANTOM_VERSION
+        entry["state_ms"] = self.state_ms
+        if med:
+            entry["slices_per_s"] = 1e3 / med
+            entry["volume_s"] = med * self.shape[0] / 1e3
         return entry

@@ -1,7 +1,8 @@
 """Benchmark records: one JSON file per run, markdown tables, plots, comparisons.
 
 A record (schema ``lscem-bench/1``) holds the run's context -- commit and dirty flag,
-date, platform, CPU, device and PoCL version, the native compiler, the FPGA model's
+date, platform, CPU, device and PoCL version, the phantom model version
+(``phantom_version``: lscem.phantom.PHANTOM_VERSION), the native compiler, the FPGA model's
 assumptions -- and one entry per benchmark (see :mod:`lscem.bench.lifecycle`): every
 parameter and ``-D`` value, every repetition in ms, median/min/max, the validation
 against the reference and the model's prediction.  PoCL figures carry the label
@@ -113,8 +114,10 @@ def device_info(rt) -> dict:
 def new_record(suite: str, *, device: dict, native: dict, settings: dict) -> dict:
     from . import model
     import lscem
+    from lscem.phantom import PHANTOM_VERSION
 
     return {"schema": SCHEMA, "suite": suite, "lscem_version": lscem.__version__,
+            "phantom_version": PHANTOM_VERSION,
             "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "git": git_info(), "platform": platform_info(), "device": device, "native": native,
             "model": model.describe(), "settings": settings, "results": [], "skipped": [],

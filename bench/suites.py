@@ -18,8 +18,10 @@ the native C baseline (vectorised and scalar, MIP and alpha with and without ear
 termination), empty-space skipping and access counts where the renderer has them,
 scaling with image size, brick size, compute units, threads (PoCL in subprocesses with
 POCL_MAX_PTHREAD_COUNT; native C with its thread count), depth (full re-render, and the
-accumulative update where lscem.accumulate exists), and overheads (transfers, program
-build warm and cold, empty-kernel launch).
+accumulative update where lscem.accumulate exists), overheads (transfers, program
+build warm and cold, empty-kernel launch) and the "phantom build" row (host NumPy/SciPy
+time of lscem.phantom.phantom_slice per 1024x1024 slice of the default volume, four
+slices across the strata; the record's ``phantom_version`` says which model).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from .benchmarks import (AccumulateBench, BuildBench, Context, EmptyKernelBench, NativeBench,
-                         RenderBench, TransferBench)
+                         PhantomBench, RenderBench, TransferBench)
 from .lifecycle import PairedBench, run_benchmark
 
 __all__ = ["SUITES", "SuiteConfig", "build_suite", "run_suite", "feature_support", "Item"]
@@ -286,6 +288,8 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
         b = BuildBench(ctx, file="raycast_pipeline.cl", cold=True)
         items.append(Item(b.name, make=lambda b=b: b, reps=3, warmup=0))
     add(EmptyKernelBench, launches=50)
+    # -- the phantom itself (host CPU): one 1024x1024 slice per stratum of the default volume
+    add(PhantomBench, shape=(40, 64, 64) if cfg.name == "tiny" else (40, 1024, 1024))
     return items
 
 

@@ -319,3 +319,18 @@ def test_sphere_center_and_dtype():
     assert ball.sum() == 4  # the centre and its three in-volume neighbours
     with pytest.raises(ValueError):
         sphere((4, 4, 4), (1, 1, 1), -1.0)
+
+
+def test_bench_phantom_row_and_record_version():
+    from lscem.bench import records
+    from lscem.bench.benchmarks import PhantomBench
+    from lscem.bench.lifecycle import run_benchmark
+
+    e = run_benchmark(PhantomBench(shape=(40, 64, 64)), reps=1, warmup=0)
+    assert e["status"] == "ok", e.get("error") or e.get("validation")
+    assert e["kind"] == "phantom" and e["name"].startswith("phantom build/")
+    assert e["params"]["phantom_version"] == PHANTOM_VERSION == e["phantom_version"]
+    assert e["params"]["slices"] == [0, 13, 26, 39]
+    assert e["median"] > 0 and e["slices_per_s"] > 0 and e["volume_s"] > 0
+    rec = records.new_record("tiny", device={}, native={}, settings={})
+    assert rec["phantom_version"] == PHANTOM_VERSION
