@@ -160,6 +160,17 @@ def display_u8(image: np.ndarray, window: tuple[float, float] | None) -> np.ndar
     return np.rint(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
+def _read_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+#: The process's umask, read once at import (reading it means setting it, which is not
+#: thread-safe): written files get the permissions open() would give them.
+_UMASK = _read_umask()
+
+
 def atomic_write(path: Path, write) -> Path:
     """Run ``write(tmp_path)`` and rename the result into place; the temporary file is
     removed whatever happens."""
@@ -170,6 +181,7 @@ def atomic_write(path: Path, write) -> Path:
     os.close(fd)
     try:
         write(Path(tmp))
+        os.chmod(tmp, 0o666 & ~_UMASK)   # mkstemp's 0600 -> what open() would give
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -202,9 +214,11 @@ def _float_planes(mode: str, image: np.ndarray, depth: np.ndarray | None, tiff: 
 
 
 def write_image(path, mode: str, image: np.ndarray, depth: np.ndarray | None = None, *,
-                window: tuple[float, float] | None = None, meta: dict | None = None) -> list[Path]:
+                window: tuple[float, float] | None = None, meta: dict | None = None,
+                z_um: np.ndarray | None = None, z_range_um=None) -> list[Path]:
     """Write a rendered image as its extension says (module docstring); returns the files
-    written (none for /dev/null)."""
+    written (none for /dev/null).  ``z_um`` (tissue depth in µm of each pixel's sample,
+    NaN: none) and ``z_range_um`` (the colour scale) make MIP/minIP's depth-coded PNG."""
     p = check_output(path)
     if p is None:
         return []
@@ -214,7 +228,15 @@ def write_image(path, mode: str, image: np.ndarray, depth: np.ndarray | None = N
         if np.asarray(image).ndim == 2:
             text["window"] = list(check_window(window))
         out = [write_png_u8(p, display_u8(image, window), text)]
-        if depth is not None:
+        if mode in ("mip", "minip"):
+            if z_um is not None:
+                from .pictures import depth_coded, with_depth_legend
+
+                pic = with_depth_legend(depth_coded(image, z_um, window, z_range_um), z_range_um)
+                dpath = p.with_name(p.stem + "-depth.png")
+                out.append(write_png_u8(dpath, pic, {**text, "depth_um_range": list(z_range_um),
+                                                     "colour": "tissue depth of the sample"}))
+        elif depth is not None:
             hit = np.isfinite(depth)
             hi = float(depth[hit].max()) if hit.any() else 0.0
             dwin = (0.0, hi if hi > 0 else 1.0)

@@ -387,6 +387,8 @@ class RenderEvent:
     kernel_ms: float
     wall_ms: float
     t: float              #: seconds since the session's start
+    #: depth along the ray (µm) of each pixel's extremum or hit (AccumUpdate.depth)
+    depth: np.ndarray | None = None
 
 
 def _fault_dict(ev, device: str, index: int, completed: bool) -> dict:
@@ -927,7 +929,7 @@ class Session:
                                         "full_render": bool(getattr(up, "full_render", False))})
         if self.on_render is not None:
             self._call(self.on_render, RenderEvent(new, nz, up.image, float(up.kernel_ms),
-                                                   wall, t))
+                                                   wall, t, getattr(up, "depth", None)))
 
     def _overview(self) -> None:
         cfg = self.config
@@ -1064,9 +1066,11 @@ class Session:
 # --------------------------------------------------------------------------
 def replay_accumulation(renderer, data, spacing, capacity: int, view: View, mode: str,
                         counts, *, mode_kw: dict | None = None,
-                        accumulator_factory: Callable | None = None) -> dict[int, np.ndarray]:
+                        accumulator_factory: Callable | None = None,
+                        with_depth: bool = False) -> dict:
     """The live image after each of `counts` slices, by replaying ``data`` (z, y, x)
-    into a fresh growing volume of `capacity` slices and accumulating.
+    into a fresh growing volume of `capacity` slices and accumulating (``with_depth``:
+    ``(image, depth)`` pairs, the depth as AccumUpdate.depth).
 
     A session's renders coalesce when rendering falls behind, so some slice counts have
     no live image of their own; this gives them (the same images the live accumulation
@@ -1084,7 +1088,13 @@ def replay_accumulation(renderer, data, spacing, capacity: int, view: View, mode
                 raise ValueError(f"slice count {n} outside 1..{len(data)}")
             while vol.nz < n:
                 vol.append(data[vol.nz])
-            out[n] = np.array(acc.update().image, copy=True)
+            up = acc.update()
+            img = np.array(up.image, copy=True)
+            if with_depth:
+                dep = getattr(up, "depth", None)
+                out[n] = (img, None if dep is None else np.array(dep, copy=True))
+            else:
+                out[n] = img
     finally:
         if hasattr(acc, "close"):
             acc.close()

@@ -5,14 +5,25 @@ One writer for the single-process session (``lscem acquire``) and the MPI one (r
 
     OUT/recording.tif          the session's Recording (lscem.recording), never given up
     OUT/slices/acc-NNNN.png    the live image after NNNN slices, through the display window
+                               (the pure image: what ``lscem render`` writes)
+    OUT/slices/depth-NNNN.png  mip/minip/nearest: the same, depth-coded (lscem.pictures):
+                               hue the tissue depth of each pixel's sample on one scale
+                               (the session's planned depth), a colour bar below
+    OUT/newest.png             the newest slice as acquired, through the display window
+    OUT/side.png               x-z section (thin-slab MIP about the middle row), aspect-
+                               correct, filling downwards slice by slice
     OUT/live.tif               --raw: the live image after every slice, float32 (Recording)
-    OUT/overview.png           the latest overview render
-    OUT/accumulation.gif       the live images as an animation
+    OUT/overview.png           the latest oblique overview render (depth-coded where the
+                               mode has a depth)
+    OUT/accumulation.gif       the live images as an animation (the depth-coded ones where
+                               there are)
+    OUT/montage.png            the last live image, overview, newest slice and side view
+                               side by side, captioned: the session at a glance
     OUT/session.json           the report (with the display window and what was lost)
 
 Nothing is lost that was acquired.  When the disk fills, what is optional gives way, in
-this order: the raw live frames, then the live PNGs and the overview, then the
-animation -- never the recording.  Before each optional write :meth:`SessionOutputs.room`
+the order of :data:`OPTIONAL`: the raw live frames first, the montage last -- never the
+recording.  Before each optional write :meth:`SessionOutputs.room`
 checks that the free space left would still hold the rest of the recording (the slices
 still to come) and the report (:data:`REPORT_RESERVE`); a write that fails anyway (ENOSPC
 or another OSError) removes its temporary file and disables that output.  Every output
@@ -42,7 +53,11 @@ REPORT_RESERVE = 1 << 20
 RECORD_PAGE_OVERHEAD = 16384
 
 #: The optional outputs, in the order they give way when the disk fills.
-OPTIONAL = ("raw", "live", "overview", "animation")
+OPTIONAL = ("raw", "depth", "live", "newest", "side", "overview", "animation", "montage")
+
+#: Half-thickness (µm) of the slab of rows the side view takes the maximum over: about one
+#: basal cell, so the section shows cells rather than one noisy row.
+SIDE_HALF_UM = 5.0
 
 
 def check_session_folder(out, *, overwrite: bool) -> Path:
@@ -77,11 +92,18 @@ class SessionOutputs:
         Pixel bytes of one recorded slice (:data:`RECORD_PAGE_OVERHEAD` is added).
     recorded : callable
         Slices recorded so far (the free-space check keeps room for the rest).
+    data_window : (lo, hi), optional
+        The data's window (full scale of its bit depth) for the newest slice and the
+        side view where ``window`` is None (alpha).
+    geometry : lscem.view.RayGeometry, optional
+        The live view's ray geometry (over the whole planned stack): with it the live
+        image's depth map becomes tissue depth, and ``slices/depth-NNNN.png`` is written.
     """
 
     def __init__(self, out, *, window, image_shape, slices: int, slice_bytes: int,
                  recorded, mode: str, frame_ms: int = 120, overwrite: bool = False,
-                 raw: bool = False, spacing=(1.0, 1.0, 1.0), step_um: float = 1.0):
+                 raw: bool = False, spacing=(1.0, 1.0, 1.0), step_um: float = 1.0,
+                 geometry=None, data_window=None):
         self.out = Path(out)
         self.slices_dir = self.out / "slices"
         self.window = None if window is None else (float(window[0]), float(window[1]))
@@ -92,28 +114,41 @@ class SessionOutputs:
         self.recorded = recorded
         self.image_shape = tuple(image_shape)
         self.frames: dict[int, np.ndarray] = {}       # nz -> 8-bit live picture
+        self.coded: dict[int, np.ndarray] = {}        # nz -> depth-coded live picture
+        # the session's voxel: the relay step in z, the imager's pixel in y and x
+        self.spacing = (float(step_um), float(spacing[1]), float(spacing[2]))
+        self.geometry = geometry
+        # the slices' own pictures (newest, side): the display window; alpha has none,
+        # so the data's full scale (lscem.outputs.default_window)
+        self.grey = self.window or (None if data_window is None else
+                                    (float(data_window[0]), float(data_window[1])))
+        # one colour scale for the session: slice 0 .. the last planned slice, in µm
+        self.z_range = (0.0, max(1e-6, (self.slices - 1) * float(step_um)))
+        self.last: dict[str, np.ndarray] = {}         # newest picture of each output
         self.written: dict[str, object] = {}
         self.lost: list[dict] = []
         self.disabled: dict[str, str] = {}            # output -> why it gave way
         self.out.mkdir(parents=True, exist_ok=True)
         if overwrite and self.slices_dir.is_dir():
-            for old in self.slices_dir.glob("acc-*.png"):
-                old.unlink()
+            for pattern in ("acc-*.png", "depth-*.png"):
+                for old in self.slices_dir.glob(pattern):
+                    old.unlink()
         # --raw: the live image after slice 1, 2, ... as float32 pages, in slice order
         # (coalesced renders leave gaps that the backfill fills; pages wait for them)
         self._raw = None
         self._raw_pending: dict[int, np.ndarray] = {}
         self._raw_next = 1
         self._raw_spec = (spacing, step_um, overwrite) if raw else None
+        self.step_um = float(step_um)
 
     # ------------------------------------------------------------------ space
     def _reserve(self) -> int:
         left = max(0, self.slices - int(self.recorded()))
         return left * self.slice_bytes + REPORT_RESERVE
 
-    def _png_bytes(self) -> int:
+    def _png_bytes(self, rgb: bool = False) -> int:
         h, w = self.image_shape[:2]
-        return h * w * (3 if len(self.image_shape) == 3 else 1) + 4096
+        return h * w * (3 if rgb or len(self.image_shape) == 3 else 1) + 65536
 
     def room(self, output: str, nbytes: int) -> bool:
         """Whether ``output`` may write ``nbytes`` now (see the module docstring): false
@@ -155,14 +190,34 @@ class SessionOutputs:
     def picture(self, image: np.ndarray) -> np.ndarray:
         return display_u8(image, self.window)
 
-    def live(self, image: np.ndarray, nz: int) -> None:
+    def coded_picture(self, image: np.ndarray, depth: np.ndarray | None, geometry
+                      ) -> np.ndarray | None:
+        """The depth-coded picture (with its colour bar) of a grey image whose depth map
+        (µm along the rays of ``geometry``) is known; None otherwise."""
+        if depth is None or geometry is None or self.window is None or image.ndim != 2:
+            return None
+        from .pictures import depth_coded, with_depth_legend
+
+        z_um = geometry.sample_z(depth) * self.spacing[0]
+        return with_depth_legend(depth_coded(image, z_um, self.window, self.z_range),
+                                 self.z_range)
+
+    def live(self, image: np.ndarray, nz: int, depth: np.ndarray | None = None) -> None:
         """The live image after ``nz`` slices: kept for the animation, written as PNG
-        (and, with --raw, as float32 pages of live.tif)."""
+        (and, with --raw, as float32 pages of live.tif); with its depth map also as the
+        depth-coded PNG."""
         u8 = self.picture(image)
         self.frames[nz] = u8
         path = self.slices_dir / f"acc-{nz:04d}.png"
         self._write("live", path, self._png_bytes(),
                     lambda p: write_png_u8(p, u8, self._meta(nz)))
+        coded = self.coded_picture(image, depth, self.geometry)
+        if coded is not None:
+            self.coded[nz] = coded
+            dpath = self.slices_dir / f"depth-{nz:04d}.png"
+            self._write("depth", dpath, self._png_bytes(rgb=True),
+                        lambda p: write_png_u8(p, coded, {**self._meta(nz),
+                                                          "depth_um_range": list(self.z_range)}))
         if self._raw_spec is not None:
             self._raw_pending[nz] = np.asarray(image, np.float32)
             self._raw_flush()
@@ -205,11 +260,67 @@ class SessionOutputs:
             self._raw.close()
             self._raw = None
 
-    def overview(self, image: np.ndarray, nz: int) -> None:
+    def overview(self, image: np.ndarray, nz: int, depth: np.ndarray | None = None,
+                 geometry=None) -> None:
+        """The oblique overview: depth-coded where its mode has a depth map, else grey."""
         path = self.out / "overview.png"
-        if self._write("overview", path, self._png_bytes(),
-                       lambda p: write_png_u8(p, self.picture(image), self._meta(nz))):
+        pic = self.coded_picture(image, depth, geometry)
+        if pic is None:
+            pic = self.picture(image)
+        self.last["overview"] = pic
+        if self._write("overview", path, self._png_bytes(rgb=True),
+                       lambda p: write_png_u8(p, pic, self._meta(nz))):
             self.written["overview"] = str(path)
+
+    def newest(self, slice2d: np.ndarray, k: int) -> None:
+        """Slice ``k`` (0-based) as acquired, through the display window."""
+        from .outputs import default_window, display_u8
+
+        win = self.grey or default_window(np.asarray(slice2d))
+
+        pic = display_u8(slice2d, win)
+        self.last["newest"] = pic
+        path = self.out / "newest.png"
+        if self._write("newest", path, pic.size + 65536,
+                       lambda p: write_png_u8(p, pic, {"slice": int(k) + 1, "window": list(win),
+                                                       "depth_um": float(k) * self.step_um})):
+            self.written["newest"] = str(path)
+
+    def side(self, data: np.ndarray, nz: int) -> None:
+        """The x-z section of the ``nz`` slices so far (lscem.pictures.side_view)."""
+        from .outputs import default_window
+        from .pictures import side_view, with_depth_axis
+
+        win = self.grey or default_window(np.asarray(data[:nz]))
+        sec = side_view(data, nz, self.spacing, win, total=self.slices, half_um=SIDE_HALF_UM)
+        pic = with_depth_axis(sec, self.spacing[0], sec.shape[0] // self.slices, nz)
+        self.last["side"] = pic
+        path = self.out / "side.png"
+        if self._write("side", path, pic.size + 65536,
+                       lambda p: write_png_u8(p, pic, {"slices": int(nz), "window": list(win),
+                                                       "half_um": SIDE_HALF_UM})):
+            self.written["side"] = str(path)
+
+    def montage(self) -> None:
+        """montage.png: the last live image (depth-coded where it is), the overview, the
+        newest slice and the side view, captioned."""
+        from .pictures import montage
+
+        if not self.frames:
+            return
+        nz = max(self.frames)
+        top = [(self.coded.get(nz, self.frames[nz]), f"live {self.mode}, {nz} slices")]
+        for key, cap in (("overview", "overview"), ("newest", f"slice {nz} as acquired")):
+            if key in self.last:
+                top.append((self.last[key], cap))
+        rows = [top]
+        if "side" in self.last:
+            rows.append([(self.last["side"], "side view (x-z section, middle rows)")])
+        pic = montage(rows)
+        path = self.out / "montage.png"
+        if self._write("montage", path, pic.size + 65536,
+                       lambda p: write_png_u8(p, pic, {"slices": int(nz)})):
+            self.written["montage"] = str(path)
 
     def animation(self) -> None:
         if not self.frames:
@@ -217,7 +328,7 @@ class SessionOutputs:
         from PIL import Image
 
         counts = sorted(self.frames)
-        frames = [self.frames[c] for c in counts]
+        frames = [self.coded.get(c, self.frames[c]) for c in counts]
         path = self.out / "accumulation.gif"
 
         def gif(p):
@@ -239,9 +350,9 @@ class SessionOutputs:
         return m
 
     # ------------------------------------------------------------------ report
-    def slice_pngs(self) -> list[str]:
-        return [str(self.slices_dir / f"acc-{c:04d}.png") for c in sorted(self.frames)
-                if (self.slices_dir / f"acc-{c:04d}.png").is_file()]
+    def slice_pngs(self, prefix: str = "acc") -> list[str]:
+        return [str(self.slices_dir / f"{prefix}-{c:04d}.png") for c in sorted(self.frames)
+                if (self.slices_dir / f"{prefix}-{c:04d}.png").is_file()]
 
     def report_fields(self) -> dict:
         """``display`` (the window) and ``lost`` (what gave way and why) for the report."""
@@ -252,6 +363,9 @@ class SessionOutputs:
     def outputs(self, recording) -> dict:
         out = {"recording": str(recording), "report": str(self.out / "session.json"),
                "slices": self.slice_pngs()}
+        coded = self.slice_pngs("depth")
+        if coded:
+            out["depth_slices"] = coded
         out.update(self.written)
         return out
 

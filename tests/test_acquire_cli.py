@@ -38,10 +38,19 @@ def test_acquire_writes_every_output(tmp_path, capsys):
     for k in range(1, 7):
         with Image.open(out / "slices" / f"acc-{k:04d}.png") as im:
             assert im.size == (48, 40)
-    with Image.open(out / "overview.png") as im:
-        assert im.size == (40, 32)
-    with Image.open(out / "accumulation.gif") as gif:
-        assert gif.format == "GIF" and gif.size == (48, 40) and gif.n_frames == 6
+        # mip has a depth: the depth-coded live image, with its colour bar below
+        with Image.open(out / "slices" / f"depth-{k:04d}.png") as im:
+            assert im.mode == "RGB" and im.size[0] == 48 and im.size[1] > 40
+    with Image.open(out / "overview.png") as im:            # depth-coded, bar below
+        assert im.mode == "RGB" and im.size[0] == 40 and im.size[1] > 32
+    with Image.open(out / "accumulation.gif") as gif:       # of the depth-coded frames
+        assert gif.format == "GIF" and gif.size[0] == 48 and gif.n_frames == 6
+    with Image.open(out / "newest.png") as im:              # the last slice as acquired
+        assert im.size == (64, 64)
+        np.testing.assert_array_equal(
+            np.asarray(im), np.rint(np.clip(data[-1] / 4095.0, 0, 1) * 255).astype(np.uint8))
+    for name in ("side.png", "montage.png"):
+        assert (out / name).is_file()
     assert not list(out.rglob("*.tmp*"))
     rep = json.loads((out / "session.json").read_text())
     assert rep["lscem_session"] == 1 and rep["error"] is None
@@ -52,8 +61,9 @@ def test_acquire_writes_every_output(tmp_path, capsys):
     assert len(rep["slices"]) == 6
     assert {"capture_ms", "transfer_ms", "record_ms", "render_ms", "timestamp"} <= set(
         rep["slices"][0])
-    assert set(rep["outputs"]) >= {"recording", "report", "slices", "overview", "animation"}
-    assert len(rep["outputs"]["slices"]) == 6
+    assert set(rep["outputs"]) >= {"recording", "report", "slices", "depth_slices", "newest",
+                                   "side", "overview", "animation", "montage"}
+    assert len(rep["outputs"]["slices"]) == len(rep["outputs"]["depth_slices"]) == 6
     assert "coalesced_updates" in rep["renders"]
     assert rep["devices"]["imager"]["usb"]["idProduct"] == 1
 
@@ -68,7 +78,8 @@ def test_acquire_refuses_to_overwrite_a_recording(tmp_path, capsys):
     assert read_recording(tmp_path / "out" / "recording.tif")[0].shape[0] == 3
     # stale images of the earlier, longer session are gone
     assert sorted(p.name for p in (tmp_path / "out" / "slices").iterdir()) == [
-        "acc-0001.png", "acc-0002.png", "acc-0003.png"]
+        "acc-0001.png", "acc-0002.png", "acc-0003.png",
+        "depth-0001.png", "depth-0002.png", "depth-0003.png"]
 
 
 def test_fatal_fault_exits_nonzero_and_keeps_outputs(tmp_path, capsys):
@@ -82,7 +93,7 @@ def test_fatal_fault_exits_nonzero_and_keeps_outputs(tmp_path, capsys):
     out = tmp_path / "out"
     data, _, _, _ = read_recording(out / "recording.tif")
     np.testing.assert_array_equal(data, phantom((6, 64, 64))[:3])
-    assert [p.name for p in sorted((out / "slices").iterdir())] == [
+    assert [p.name for p in sorted((out / "slices").glob("acc-*"))] == [
         "acc-0001.png", "acc-0002.png", "acc-0003.png"]
     assert (out / "overview.png").is_file() and (out / "accumulation.gif").is_file()
     rep = json.loads((out / "session.json").read_text())

@@ -111,8 +111,9 @@ def add_acquire_parser(subparsers) -> argparse.ArgumentParser:
         description="Capture slices from the imager (emulated on the built-in phantom by "
                     "default), step the relay after each, record every slice crash-safely, "
                     "and composite each into a live image as it arrives.",
-        epilog="Outputs in --out: recording.tif, slices/acc-NNNN.png, overview.png, "
-               "accumulation.gif, session.json. Exit status 0 when every slice was acquired, "
+        epilog="Outputs in --out: recording.tif, slices/acc-NNNN.png (the live image), "
+               "slices/depth-NNNN.png (depth-coded), newest.png, side.png, overview.png, "
+               "accumulation.gif, montage.png, session.json. Exit status 0 when every slice was acquired, "
                "1 on a device (or render) error -- the outputs are still written --, 2 on a "
                "usage error, 130 when interrupted.")
     g = p.add_argument_group("acquisition")
@@ -279,7 +280,7 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
     from ..outputs import OutputError
     from ..session import Session, SessionConfig, open_emulated, open_usb, replay_accumulation
     from ..session_outputs import SessionOutputs, check_session_folder
-    from ..view import View
+    from ..view import View, ray_geometry
 
     # ---- everything is checked before any work
     try:
@@ -352,7 +353,7 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
                       backend=rig.backend, overwrite=args.overwrite,
                       accumulator_factory=accumulator_factory,
                       on_render=lambda ev: events.put(("render", ev)),
-                      on_overview=lambda fr, nz: events.put(("overview", fr.image, nz)))
+                      on_overview=lambda fr, nz: events.put(("overview", fr, nz)))
     w, h = view.size
     itemsize = 1 if bits == 8 else 2
     if stack is not None:
@@ -363,7 +364,8 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
                           image_shape=(h, w, 4) if cfg.mode == "alpha" else (h, w), slices=n,
                           slice_bytes=sh * sw * itemsize, overwrite=args.overwrite,
                           recorded=lambda: session.recording.count if session.recording else 0,
-                          raw=args.raw, spacing=spacing, step_um=z_step)
+                          raw=args.raw, spacing=spacing, step_um=z_step,
+                          data_window=(0.0, float((1 << bits) - 1)))
     printed: set[int] = set()
     interrupted = aborted = False
 
@@ -392,15 +394,30 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
                 printed.add(k)
                 say(slice_line(k, pending.pop(k)))
 
+    def live_geometry():
+        """The live view's rays over the whole planned stack (as the accumulator's)."""
+        if outs.geometry is None and session.volume is not None:
+            v = session.volume
+            outs.geometry = ray_geometry(cfg.view, (max(2, v.global_shape[0]),)
+                                         + tuple(v.global_shape[1:]), v.spacing)
+        return outs.geometry
+
     def handle(item) -> None:
         if item[0] == "render":
             ev = item[1]
-            outs.live(ev.image, ev.nz)
+            if ev.depth is not None:
+                live_geometry()
+            outs.live(ev.image, ev.nz, ev.depth)
+            data = session.volume.data
+            if 0 < ev.nz <= len(data):
+                outs.newest(data[ev.nz - 1], ev.nz - 1)
+                outs.side(data, ev.nz)
             for k in ev.slices:
                 if k not in printed and k < len(session.records):
                     pending[k] = ev.slices
         elif item[0] == "overview":
-            outs.overview(item[1], item[2])
+            fr = item[1]
+            outs.overview(fr.image, item[2], fr.depth, fr.geometry)
         flush()
 
     src_name = desc["source"] if desc["source"] in ("phantom", "usb") else Path(desc["source"]).name
@@ -451,14 +468,19 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
             missing = [c for c in range(1, nz + 1) if c not in outs.frames]
             if missing and not args.no_backfill and session.render_error is None:
                 imgs = replay_accumulation(renderer, vol.data, vol.spacing, vol.capacity,
-                                           cfg.view, cfg.mode, missing, mode_kw=session.render_kw())
-                for c, im in imgs.items():
-                    outs.live(im, c)
+                                           cfg.view, cfg.mode, missing, mode_kw=session.render_kw(),
+                                           with_depth=True)
+                for c, (im, dep) in imgs.items():
+                    if dep is not None:
+                        live_geometry()
+                    outs.live(im, c, dep)
                 backfilled = sorted(imgs)
             outs.animation()
             if cfg.overview_view is not None and nz >= 2 and session.overview_nz < nz \
                     and session.render_error is None and "overview" not in outs.disabled:
-                outs.overview(session.render().image, nz)
+                fr = session.render()
+                outs.overview(fr.image, nz, fr.depth, fr.geometry)
+            outs.montage()
     except KeyboardInterrupt:
         aborted = interrupted = True
         print("aborting: writing the report", file=sys.stderr, flush=True)

@@ -276,15 +276,28 @@ def load_report_options(path) -> dict:
     return out
 
 
-def write_render_outputs(out: Path | None, mode: str, frame, window, meta: dict) -> dict:
+def tissue_depth(frame, spacing) -> tuple[np.ndarray, tuple[float, float]]:
+    """(µm below slice 0 of each pixel's sample, the volume's depth range) of a frame
+    with a depth map (a Frame, or an MPIFrame on the root)."""
+    geom = getattr(frame, "geometry", None) or frame.local.geometry
+    dz = float(spacing[0])
+    return geom.sample_z(frame.depth) * dz, (0.0, max(dz, (geom.dims[2] - 1) * dz))
+
+
+def write_render_outputs(out: Path | None, mode: str, frame, window, meta: dict,
+                         spacing=None) -> dict:
     """Write the render (by extension, lscem.outputs); returns the JSON fields
-    ``outputs`` (every file written) and, for nearest's PNG, ``depth_png``."""
+    ``outputs`` (every file written) and, for a PNG with a depth picture (nearest; mip
+    and minip given ``spacing``), ``depth_png``."""
     from ..outputs import write_image
 
     if out is None:
         return {"outputs": []}
+    kw = {}
+    if mode in ("mip", "minip") and spacing is not None and frame.depth is not None:
+        kw["z_um"], kw["z_range_um"] = tissue_depth(frame, spacing)
     try:
-        files = write_image(out, mode, frame.image, frame.depth, window=window, meta=meta)
+        files = write_image(out, mode, frame.image, frame.depth, window=window, meta=meta, **kw)
     except OSError as e:
         raise CliError(f"-o {out}: cannot write ({e.strerror or e})") from None
     extra = {"outputs": [str(f) for f in files]}

@@ -147,7 +147,8 @@ def _run(comm, args, state) -> int:
     if rank != 0:
         return 0
     f = frames[-1]
-    extra = write_render_outputs(out, args.mode, f, window, {"input": desc.get("input")})
+    extra = write_render_outputs(out, args.mode, f, window, {"input": desc.get("input")},
+                                 spacing=spacing)
     out = out if out is not None else "/dev/null"
     # critical path of a frame: the slowest rank's device time
     ms = [max(r["kernel_ms"] for r in fr.ranks) for fr in frames]

@@ -54,7 +54,7 @@ def cmd_render(args) -> int:
     f = frames[-1]
     window = opts["window"]
     meta = {"input": desc["input"]}
-    extra = write_render_outputs(out, args.mode, f, window, meta)
+    extra = write_render_outputs(out, args.mode, f, window, meta, spacing=vol.spacing)
     ms = [x.kernel_ms for x in frames]
     shown = str(out) if out is not None else "/dev/null"
     if args.json:

@@ -22,7 +22,7 @@ Data flow of one frame on ``p`` ranks::
     composite(comm, partial, op, order=visibility_order(bounds, dstep_z), timeout=...)
       |   mip->max, minip->min, average->sum, nearest->nearest, alpha->over
       v
-    root: lscem.render.finish(mode, composited) -> image (+ depth for nearest)
+    root: lscem.render.finish(mode, composited) -> image (+ depth: nearest, mip, minip)
 
 Why there is no seam: the sample grid is global (:mod:`lscem.view`: sample ``n`` of a
 ray lies at ``n * dt`` from a plane fixed by the whole volume), and a slab with
@@ -371,7 +371,7 @@ class MPIFrame:
 
     mode: str
     image: np.ndarray | None     #: as Frame.image of a single-process render
-    depth: np.ndarray | None     #: nearest only
+    depth: np.ndarray | None     #: as Frame.depth (nearest, mip, minip)
     partial: np.ndarray | None   #: the composited partial image (composite.h form)
     local: Any                   #: this rank's lscem.Frame (its slab's partial image)
     order: list                  #: ranks front to back
