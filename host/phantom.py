@@ -82,18 +82,20 @@ PHANTOM_SHAPE: tuple[int, int, int] = (40, 1024, 1024)
 # strata (compressed depths)
 _SUPERFICIAL_DEPTH = 24.0  # superficial layer: 0 .. 24 um below the surface (compressed)
 _BASAL_HEIGHT = 15.0  # basal layer: 0 .. 15 um above the local BM (~2 rows of cells)
-# superficial cells: large flat squames (~40-60 um across, a few um thick; Squier & Kremer)
+# superficial cells: large flat squames, ~40-60 um across and a few um thick (usual oral
+# histology figures; flattening towards the surface: Squier & Kremer 2001)
 _SUP_SIZE = 50.0  # lateral spacing of cell centres
 _SUP_THICK = 4.5  # axial spacing (flat cells)
-# spinous cells: ~25 um shrinking to ~12 um towards the basal layer (oral histology)
+# spinous cells: ~25 um shrinking to ~12 um towards the basal layer (usual histology figures)
 _SPIN_SIZE_TOP = 25.0
 _SPIN_SIZE_BOTTOM = 12.0
-_SPIN_BANDS = 4  # discrete size bands between top and bottom
-_SPIN_ASPECT = 0.75  # axial / lateral spacing (slightly flattened polyhedra)
-# basal cells: small (~8-10 um), cuboidal, large nuclei (high N/C ratio)
+_SPIN_BANDS = 4  # discrete size bands between top and bottom (model choice)
+_SPIN_ASPECT = 0.75  # axial / lateral spacing (slightly flattened polyhedra; chosen)
+# basal cells: small (~8-10 um), cuboidal, large nuclei (high N/C ratio; Squier & Kremer 2001
+# for the basal layer, sizes usual histology figures)
 _BASAL_SIZE = 9.0
 _BASAL_THICK = 7.5
-# nuclei: (radius across, half-height) in um, brightness
+# nuclei: (radius across, half-height) in um, brightness (sizes typical, brightness chosen)
 _SUP_NUCLEUS = (1.8, 1.5, 0.22)  # small, dim, pyknotic
 _SPIN_NUCLEUS = (3.0, 2.5, 0.50)  # ~6 um nuclei
 _BASAL_NUCLEUS = (3.3, 3.0, 0.80)  # ~6.5 um nuclei in ~9 um cells, bright
@@ -105,38 +107,38 @@ _SUP_CYTOPLASM = 0.22  # keratin-rich squames scatter more than deeper cytoplasm
 _SPIN_CYTOPLASM = 0.11
 _BASAL_CYTOPLASM = 0.08
 _MEMBRANE_SIGMA = 0.5  # Gaussian half-width of a membrane (~1 um, LSCEM resolution)
-_JITTER = 0.33  # cell centre jitter, fraction of the lattice spacing
+_JITTER = 0.33  # cell centre jitter, fraction of the lattice spacing (chosen)
 # basement membrane: rete ridges at _RIDGE_DEPTH, domed papillae rising above them
-_RIDGE_DEPTH = 92.0  # depth of the ridge floors (compressed; real: 200-500 um)
-_RIDGE_WAVE = 4.0  # amplitude of a smooth undulation of the ridge floor
-_PAPILLA_SPACING = 100.0  # papilla centre spacing (order of real papillae, ~50-200 um)
-_PAPILLA_RADIUS = (24.0, 34.0)  # dome radius range at its base
-_PAPILLA_HEIGHT = (32.0, 48.0)  # dome height range above the ridge floor (compressed)
-_BM_BRIGHTNESS = 0.45  # BM seen where the slice cuts it obliquely
-_BM_SIGMA = 1.2  # vertical half-width of the BM sheet
+_RIDGE_DEPTH = 92.0  # depth of the ridge floors (compressed; real epithelium ~200-500 um)
+_RIDGE_WAVE = 4.0  # amplitude of a smooth undulation of the ridge floor (chosen)
+_PAPILLA_SPACING = 100.0  # papilla centre spacing (chosen: ~25 papillae in the 512 um field)
+_PAPILLA_RADIUS = (24.0, 34.0)  # dome radius range at its base (chosen)
+_PAPILLA_HEIGHT = (32.0, 48.0)  # dome height above the ridge floor (compressed, chosen)
+_BM_BRIGHTNESS = 0.45  # BM seen where the slice cuts it obliquely (chosen)
+_BM_SIGMA = 1.2  # vertical half-width of the BM sheet (chosen)
 # lamina propria (chosen for the display; collagen is the brightest scatterer in RCM)
 _LP_BACKGROUND = 0.05  # ground substance
 _FIBRE_BRIGHTNESS = 1.6
 _FIBRE_WIDTH = 0.55  # Gaussian half-width of a fibre
 _FIBRE_ALONG = 20.0  # correlation length along the fibre direction (waviness)
 _FIBRE_ACROSS = 2.5  # ... across (sets the fibre spacing, ~8 um)
-_FIBRE_DZ = 7.0  # depth step of the random field's B-spline nodes (slices correlated)
+_FIBRE_DZ = 7.0  # depth step of the fields' B-spline nodes (consecutive slices correlated)
 _FIBRE_BUNDLES = 30.0  # correlation length of the fibre density modulation
 _FIBRE_SEGMENT = 10.0  # correlation length of the on/off field that cuts fibres into segments
-_LP_CELL_SIZE = 24.0  # fibroblast / inflammatory cell spacing (sparse)
+_LP_CELL_SIZE = 24.0  # fibroblast / inflammatory cell lattice (sparse; 60 % kept; chosen)
 _LP_CELL_THICK = 12.0
 _LP_NUCLEUS = (4.0, 1.5, 2.0, 0.60)  # long and short radius, half-height, brightness
-_CAPILLARY_RADIUS = 2.5  # capillary lumen radius (capillaries ~5-10 um across)
-_CAPILLARY_OFFSET = 5.0  # loop: ascending and descending limb, +-offset from the axis
-_CAPILLARY_WALL = 0.7  # wall half-width and brightness
+_CAPILLARY_RADIUS = 2.5  # capillary lumen radius (capillaries are ~5-10 um across)
+_CAPILLARY_OFFSET = 5.0  # loop: ascending and descending limb, +-offset from the axis (chosen)
+_CAPILLARY_WALL = 0.7  # Gaussian half-width of the wall (chosen)
 _CAPILLARY_BRIGHTNESS = 0.8
 # imaging
 _ATTENUATION_LENGTH = 110.0  # exp(-d / L); chosen for the display (x0.35 at 117 um)
-_SPECKLE_SHAPE = 8.0  # gamma shape k: unit mean, std 1/sqrt(k) = 0.35
+_SPECKLE_SHAPE = 8.0  # gamma shape k: unit mean, std 1/sqrt(k) = 0.35 (chosen)
 _SPECKLE_GRAIN = 1.0  # speckle grain (um), about the lateral resolution of LSCEM
-_DARK_PHOTONS = 4.0  # detector dark level (expected photons, not attenuated)
-_COARSE_UM = 2.0  # block edge of the per-block expansions and neighbour search
-_PEAK_PHOTONS = 300.0  # expected photons of relative brightness 1 at the surface
+_DARK_PHOTONS = 4.0  # detector dark level (expected photons, not attenuated; chosen)
+_COARSE_UM = 2.0  # block edge of the per-block expansions and neighbour search (speed)
+_PEAK_PHOTONS = 300.0  # expected photons of relative brightness 1 at the surface (v1 value)
 _FULL_SCALE_FRACTION = 0.7  # that many photons map to 70 % of full scale
 _POISSON_EXACT_BELOW = 12.0  # exact Poisson below, normal approximation above
 _MAX_CELLS = 20_000_000  # refuse absurd fields of view (memory)
