@@ -34,8 +34,9 @@ __all__ = ["DEPTH_STOPS", "depth_colors", "depth_coded", "with_depth_legend", "s
            "with_depth_axis", "montage", "caption_font"]
 
 #: Colour stops of the depth code, (fraction of the depth range, (r, g, b) in 0..1): red
-#: at the surface through yellow, green and cyan to blue at the deepest.  Each stop has
-#: its largest channel at 1, so a pixel's brightness is the image's, whatever its depth.
+#: at the surface through yellow, green and cyan to blue at the deepest.  Colours between
+#: stops are interpolated and scaled to a largest channel of 1, so a pixel's brightness
+#: (its largest channel) is the image's, whatever its depth.
 DEPTH_STOPS: tuple = (
     (0.00, (1.00, 0.30, 0.20)),
     (0.25, (1.00, 0.85, 0.15)),
@@ -53,6 +54,7 @@ def depth_colors(frac: np.ndarray) -> np.ndarray:
     fin = np.isfinite(f)
     fc = np.clip(np.where(fin, f, 0.0), 0.0, 1.0)
     out = np.stack([np.interp(fc, xs, cs[:, c]) for c in range(3)], axis=-1)
+    out /= out.max(axis=-1, keepdims=True)      # between stops too: brightest channel 1
     out[~fin] = 0.0
     return out.astype(np.float32)
 
