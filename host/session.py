@@ -116,6 +116,13 @@ class SessionConfig:
         Shortest time between overview refreshes; None: ``max(interval_s, 0.5)``.
     metadata : dict
         Extra JSON-serialisable information stored in the recording and the report.
+    attenuation : {"off", "auto"} or float
+        Depth-attenuation compensation (:mod:`lscem.attenuation`): "off" (default: the
+        volume holds the data as measured), "auto" (a causal fit of signal against
+        depth) or a fixed ``mu`` in 1/µm (gain ``exp(mu * z)``).  The gain is applied as
+        each slice enters the volume (so the live image, the overview and MPI ranks see
+        compensated slices); the recording keeps the raw slices; each slice's gain is in
+        its report record and the report's ``attenuation`` section.
     """
 
     slices: int = 40
@@ -135,9 +142,13 @@ class SessionConfig:
     overview_mode: str | None = None
     overview_every_s: float | None = None
     metadata: dict = dataclasses.field(default_factory=dict)
+    attenuation: str | float = "off"
 
     def check(self) -> None:
         from . import params as _params
+        from .attenuation import parse_mode
+
+        self.attenuation = parse_mode(self.attenuation)   # ValueError on a bad value
 
         if not 1 <= int(self.slices) <= 0xFFFF:
             raise ValueError(f"slices must be in 1..65535, got {self.slices}")
@@ -184,6 +195,7 @@ class SessionConfig:
             "overview_view": _view_dict(self.overview_view) if self.overview_view else None,
             "overview_mode": self.overview_mode or self.mode,
             "overview_every_s": self.overview_period_s,
+            "attenuation": self.attenuation,
         }
 
 
@@ -333,6 +345,7 @@ class SliceRecord:
     render_wall_ms: float | None = None  #: wall time of that update
     render_batch: list | None = None     #: slices absorbed by that update
     faults: list = dataclasses.field(default_factory=list)
+    gain: float | None = None     #: depth-attenuation gain applied in the volume
 
     @property
     def capture_ms(self) -> float:
@@ -478,6 +491,11 @@ class Session:
         self._render_failed = False
         self._view_requests: list = []    # (view, event, result holder) for the render thread
         self._stop_requested_at: float | None = None
+        from .attenuation import Compensator
+
+        #: per-slice depth-attenuation gains (lscem.attenuation), given on the render thread
+        self.compensator = Compensator(self.config.attenuation,
+                                       max_value=float((1 << int(self.config.bits)) - 1))
 
     # ------------------------------------------------------------------ public
     @property
@@ -892,7 +910,9 @@ class Session:
 
     def _ingest(self, inbox) -> None:
         for rec, data in inbox:
-            self.volume.append(data)
+            # depth-attenuation gain, fixed once given; the recording holds the raw slice
+            rec.gain = self.compensator.gain_for(rec.index, rec.depth_um, data)
+            self.volume.append(self.compensator.apply(data, rec.gain))
             rec.t_appended = self._now()
 
     def _update(self) -> None:
@@ -1027,6 +1047,7 @@ class Session:
             "stopped": stopped,
             "stop_requested_at": self._stop_requested_at,
             "callback_errors": getattr(self, "callback_errors", []),
+            "attenuation": self.compensator.as_dict(),
             "outputs": outputs or {},
             "totals": {
                 "slices": n,

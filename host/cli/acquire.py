@@ -147,6 +147,7 @@ def add_acquire_parser(subparsers) -> argparse.ArgumentParser:
                    help="composite the live image over MPI ranks, each holding a z slab "
                         "(run under mpiexec; rank 0 runs the devices and the recording; "
                         "see docs/mpi.md)")
+    _cli.add_attenuation_arg(p, group=g)
 
     f = p.add_argument_group("emulator faults (robustness demo)")
     f.add_argument("--fault", type=_fault, action="append", default=[], metavar="KIND=N,...",
@@ -326,7 +327,7 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
         view=view, mode=args.mode, mode_kw=mode_kw,
         overview_view=None if args.no_overview else View(
             rotate=args.overview_rotate, size=tuple(args.overview_size)),
-        metadata={"source": desc})
+        metadata={"source": desc}, attenuation=args.attenuation)
     try:
         cfg.check()
     except ValueError as exc:
@@ -510,6 +511,14 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
         print(f"lscem: error: {err['type']}: {err['message']} -- kept the {err['slices_kept']} "
               f"completed slice(s) of {n} in {rec_path}", file=sys.stderr)
         status = 1
+    att = rep.get("attenuation") or {}
+    if att.get("mode", "off") != "off":
+        gains = att.get("gains") or [1.0]
+        mu = att.get("mu_per_um")
+        print(f"attenuation {att['mode']}: mu {'-' if mu is None else f'{mu:.4g}'} /µm, gains "
+              f"{min(gains):.3g}..{max(gains):.3g}"
+              f"{', capped at ' + format(att['max_gain'], 'g') if att.get('capped') else ''}"
+              f" (the recording keeps the raw slices)", flush=True)
     if session.render_error is not None:
         print(f"lscem: error: rendering failed: {session.render_error['type']}: "
               f"{session.render_error['message']} -- all {nz} slices are in {rec_path}",

@@ -361,3 +361,26 @@ def idle_timeout(timeout) -> float | None:
     from ..cluster.online import DEFAULT_IDLE_TIMEOUT
 
     return max(DEFAULT_IDLE_TIMEOUT, 10.0 * timeout)
+
+
+def add_attenuation_arg(p, *, group=None, offline: bool = False) -> None:
+    """``--attenuation auto|off|MU`` (depth-attenuation compensation, lscem.attenuation):
+    parsed to "off", "auto" or a float mu in 1/µm; anything else is a usage error."""
+
+    def _attenuation(text: str):
+        from ..attenuation import parse_mode
+
+        try:
+            return parse_mode(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"must be auto, off or MU (a finite number >= 0, in 1/µm), got {text!r}") from None
+
+    how = ("fit over the whole stack, gains applied before rendering" if offline else
+           "a causal fit of the slices so far, each slice's gain fixed as it arrives; the "
+           "recording keeps the raw slices")
+    (group or p).add_argument(
+        "--attenuation", type=_attenuation, default="off", metavar="auto|off|MU",
+        help=f"depth-attenuation compensation: gain exp(mu*z) per slice, z from the first "
+             f"slice; auto: mu fitted ({how}; mu >= 0, gain <= 8); MU: a fixed mu in 1/µm; "
+             f"off (default: the data as measured, comparable between runs)")

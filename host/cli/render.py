@@ -15,8 +15,8 @@ import statistics
 import time
 
 from .. import params as _params
-from .common import (DEFAULT_OUT, CliError, add_input_args, add_render_args, add_view_args,
-                     load_input, mode_options, output_path, param_overrides, renderer_from_args,
+from .common import (DEFAULT_OUT, CliError, add_attenuation_arg, add_input_args,
+                     add_render_args, add_view_args, load_input, mode_options, output_path, param_overrides, renderer_from_args,
                      view_from_args, write_render_outputs)
 
 __all__ = ["add_parsers", "cmd_devices", "cmd_render", "cmd_build", "cmd_emit"]
@@ -43,6 +43,14 @@ def cmd_render(args) -> int:
         raise CliError("--repeat must be at least 1")
     out = output_path(args)                      # before any work
     vol, desc = load_input(args)
+    attenuation = None
+    if getattr(args, "attenuation", "off") != "off":
+        from ..attenuation import compensate_stack
+        from ..volume import Volume
+
+        # offline: one fit over the whole stack, gains applied before rendering
+        data, attenuation = compensate_stack(vol.data, float(vol.spacing[0]), args.attenuation)
+        vol = Volume(data, vol.spacing)
     opts = mode_options(args, vol)
     view = view_from_args(args)
     r = renderer_from_args(args)
@@ -75,6 +83,7 @@ def cmd_render(args) -> int:
             rec["threshold"] = f.threshold
         if f.tf is not None:
             rec["tf"] = f.tf.to_json()
+        rec["attenuation"] = attenuation if attenuation is not None else {"mode": "off"}
         print(json.dumps(rec))
     else:
         win = f", window {window[0]:g}..{window[1]:g}" if window else ""
@@ -82,6 +91,10 @@ def cmd_render(args) -> int:
               f"({args.mode}{win}, {view.size[0]}x{view.size[1]}, {r.strategy.name}/{r.layout}) on "
               f"{r.device_info.device} [{r.device_info.platform_version}]: "
               f"{statistics.median(ms):.1f} ms/frame, {f.samples / (statistics.median(ms) * 1e3):.0f} Msamples/s")
+        if attenuation is not None:
+            mu = attenuation["mu_per_um"]
+            print(f"attenuation {attenuation['mode']}: mu {'-' if mu is None else f'{mu:.4g}'} "
+                  f"/µm, gains {min(attenuation['gains']):.3g}..{max(attenuation['gains']):.3g}")
     return 0
 
 
@@ -156,6 +169,7 @@ def add_parsers(sub) -> None:
     add_input_args(r)
     add_view_args(r)
     add_render_args(r)
+    add_attenuation_arg(r, offline=True)
     r.set_defaults(func=cmd_render)
 
     b = sub.add_parser("build", help="build a kernel program and save its binary with a sidecar "
