@@ -53,7 +53,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 __all__ = ["PHANTOM_SPACING", "PHANTOM_SHAPE", "PHANTOM_VERSION", "phantom", "phantom_slice",
@@ -122,6 +121,7 @@ _FIBRE_BRIGHTNESS = 1.6
 _FIBRE_WIDTH = 0.55  # Gaussian half-width of a fibre
 _FIBRE_ALONG = 20.0  # correlation length along the fibre direction (waviness)
 _FIBRE_ACROSS = 2.5  # ... across (sets the fibre spacing, ~8 um)
+_FIBRE_TWIST = math.radians(0.5)  # the fibre directions turn by 0.5 degree per um of depth
 _FIBRE_DZ = 7.0  # depth step of the fields' B-spline nodes (consecutive slices correlated)
 _FIBRE_BUNDLES = 30.0  # correlation length of the fibre density modulation
 _FIBRE_SEGMENT = 10.0  # correlation length of the on/off field that cuts fibres into segments
@@ -194,6 +194,7 @@ class _State:
     bm_min: float
     bm_max: float
     papillae: np.ndarray  # (p, 5): y, x, radius, height, limb angle
+    fibre_angles: tuple[float, float]  # directions of the two fibre families at the surface (rad)
 
 
 def _grid(shape, spacing) -> _Grid:
@@ -362,12 +363,15 @@ def _state(shape: tuple[int, int, int], spacing: tuple[float, float, float], see
     lp_props[:, 2] = np.where(along_y, short_r, long_r)
     lp_props[:, 3] = _LP_NUCLEUS[2]
 
+    a0 = float(rng.uniform(0.0, math.pi))
+    angles = (a0, a0 + float(rng.uniform(math.pi / 3, math.pi / 2)))
+
     arrays = [epi, epi_props, p, lp_props, bm0, gy, gx, pap]
     for arr in arrays:  # shared through the cache: never modify
         arr.setflags(write=False)
     return _State(int(seed), g, epi, cKDTree(epi) if len(epi) >= 2 else None, epi_props,
                   p, cKDTree(p) if len(p) >= 1 else None, lp_props,
-                  bm0, gy, gx, bm_min, bm_max, pap)
+                  bm0, gy, gx, bm_min, bm_max, pap, angles)
 
 
 class _Blocks:
@@ -410,26 +414,47 @@ def _bspline_weights(t: float) -> list[float]:
     return [(1 - t) ** 3 / 6, (3 * t**3 - 6 * t**2 + 4) / 6, (-3 * t**3 + 3 * t**2 + 3 * t + 1) / 6, t**3 / 6]
 
 
-def _random_field(seed: int, tag: int, depth: float, g: _Grid, sigma_um: tuple[float, float]):
+@functools.lru_cache(maxsize=64)
+def _node_spectrum(seed: int, tag: int, j: int, shp: tuple[int, int]) -> np.ndarray:
+    """Spectrum (rfft2) of the white-noise plane of node ``j`` of field ``tag`` (cached)."""
+    node = np.random.default_rng([seed, 0xF1B, tag, j + 1000])
+    spec = np.fft.rfft2(node.standard_normal(shp, dtype=np.float32)).astype(np.complex64)
+    spec.setflags(write=False)
+    return spec
+
+
+def _random_field(seed: int, tag: int, depth: float, g: _Grid, sigma_um: tuple[float, float],
+                  angle: float | None = None):
     """Band-limited Gaussian random field at the block centres, unit variance, smooth in depth.
 
     Depth: a cubic B-spline through white-noise planes at nodes every _FIBRE_DZ um, each
     drawn from its own generator, so any depth can be evaluated on its own.  Lateral: a
-    Gaussian filter with ``sigma_um`` (y, x).  Returns the field and its gradient (per um).
+    Gaussian filter with ``sigma_um`` (y, x), or, with ``angle``, ``sigma_um`` (along,
+    across) about the direction ``angle`` (rad from the x axis, applied in Fourier space).
+    Returns the field and its gradient (per um).
     """
     block = g.step * min(g.dy, g.dx)
     sig = [max(s / block, 0.5) for s in sigma_um]
-    pad = [int(math.ceil(3 * s)) for s in sig]
+    pad = [int(math.ceil(1.5 * max(sig)))] * 2  # keeps the periodic wrap away from the field
     shp = (g.by + 2 * pad[0], g.bx + 2 * pad[1])
     zu = depth / _FIBRE_DZ
     j0 = math.floor(zu)
     w = _bspline_weights(zu - j0)
-    acc = np.zeros(shp, dtype=np.float32)
+    acc = None
     for i, wi in enumerate(w):
-        node = np.random.default_rng([int(seed), 0xF1B, int(tag), j0 - 1 + i + 1000])
-        acc += np.float32(wi) * node.standard_normal(shp, dtype=np.float32)
-    f = ndimage.gaussian_filter(acc, sig, mode="wrap")
-    f = f[pad[0]:pad[0] + g.by, pad[1]:pad[1] + g.bx]
+        term = _node_spectrum(int(seed), int(tag), j0 - 1 + i, shp) * np.complex64(wi)
+        acc = term if acc is None else acc + term
+    # Gaussian filter in Fourier space (its cost does not grow with sigma)
+    ky = 2 * np.pi * np.fft.fftfreq(shp[0])[:, None]
+    kx = 2 * np.pi * np.fft.rfftfreq(shp[1])[None, :]
+    if angle is None:
+        h = np.exp(-0.5 * ((sig[0] * ky) ** 2 + (sig[1] * kx) ** 2))
+    else:
+        ka = ky * math.sin(angle) + kx * math.cos(angle)
+        kc = ky * math.cos(angle) - kx * math.sin(angle)
+        h = np.exp(-0.5 * ((sig[0] * ka) ** 2 + (sig[1] * kc) ** 2))
+    f = np.fft.irfft2(acc * h.astype(np.float32), s=shp).astype(np.float32)
+    f = np.ascontiguousarray(f[pad[0]:pad[0] + g.by, pad[1]:pad[1] + g.bx])
     f /= np.float32(math.sqrt(sum(x * x for x in w) / (4 * math.pi * sig[0] * sig[1])))
     fy = np.gradient(f, g.step * g.dy, axis=0) if g.by > 1 else np.zeros_like(f)
     fx = np.gradient(f, g.step * g.dx, axis=1) if g.bx > 1 else np.zeros_like(f)
@@ -459,10 +484,20 @@ def _expected_photons(k: int, shape, spacing, state: _State) -> np.ndarray:
     h_bm = B.plane(state.bm0 - depth, state.bm_gy * dy, state.bm_gx * dx)  # (by, step, W)
     has_epi = depth < state.bm_max and state.epi_tree is not None
     has_lp = depth > state.bm_min
+    # blocks wholly on one side of the BM need no neighbour search for the other side
+    # (the height is linear within a block: centre value +- slope x half-diagonal)
+    h_c = (state.bm0 + 0.5 * (step - 1) * (state.bm_gy * dy + state.bm_gx * dx) - depth).ravel()
+    reach = ((np.abs(state.bm_gy) * (0.5 * step * dy) + np.abs(state.bm_gx) * (0.5 * step * dx)).ravel()
+             + 0.5)
+    need_epi = h_c > -reach
+    need_lp = h_c < reach
 
     out = np.zeros((by, step, bx * step), dtype=f32)
     if has_epi:
-        _, nn = state.epi_tree.query(q, k=2, workers=-1)
+        nn = np.zeros((by * bx, 2), dtype=np.intp)
+        nn[:, 1] = 1
+        if need_epi.any():
+            nn[need_epi] = state.epi_tree.query(q[need_epi], k=2, workers=-1)[1]
         ia = nn[:, 0].reshape(by, bx)
         ib = nn[:, 1].reshape(by, bx)
         a = state.epi[ia] - np.array([depth, 0.0, 0.0])
@@ -498,9 +533,9 @@ def _expected_photons(k: int, shape, spacing, state: _State) -> np.ndarray:
         # segments: fibres end instead of closing into loops
         seg, _, _ = _random_field(state.seed, 3, depth, g, (_FIBRE_SEGMENT, _FIBRE_SEGMENT))
         seg = np.clip(seg + 0.8, 0.0, 1.0)
-        for tag, sigma, sign in ((0, (_FIBRE_ACROSS, _FIBRE_ALONG), 1.0),
-                                 (1, (_FIBRE_ALONG, _FIBRE_ACROSS), -1.0)):
-            f, fy, fx = _random_field(state.seed, tag, depth, g, sigma)
+        for tag, sign in ((0, 1.0), (1, -1.0)):
+            angle = state.fibre_angles[tag] + depth * _FIBRE_TWIST
+            f, fy, fx = _random_field(state.seed, tag, depth, g, (_FIBRE_ALONG, _FIBRE_ACROSS), angle)
             gn = np.sqrt(fy**2 + fx**2)
             # near critical points of the field (small gradient) the zero set is no fibre
             crisp = np.clip(gn * (2.5 * _FIBRE_ACROSS) - 0.25, 0.0, 1.0)
@@ -509,7 +544,9 @@ def _expected_photons(k: int, shape, spacing, state: _State) -> np.ndarray:
             amp = _FIBRE_BRIGHTNESS * fade * seg * crisp * np.clip(0.4 + sign * bun, 0.1, 1.3)
             lp += _gauss_(B.plane(f0 / gn, fy * dy / gn, fx * dx / gn), B.wide(amp))
         if state.lp_tree is not None:
-            _, il = state.lp_tree.query(q, k=1, workers=-1)
+            il = np.zeros(by * bx, dtype=np.intp)
+            if need_lp.any():
+                il[need_lp] = state.lp_tree.query(q[need_lp], k=1, workers=-1)[1]
             il = il.reshape(by, bx)
             c = state.lp[il] - np.array([depth, 0.0, 0.0])
             pc = state.lp_props[il].astype(np.float64)
@@ -599,7 +636,7 @@ def _render_slice(k: int, shape, spacing, seed: int, dtype: np.dtype, bits: int)
     state = _state(shape, spacing, int(seed))
     photons = _noisy_photons(_expected_photons(k, shape, spacing, state), seed, k)
     full = np.float32(2**bits - 1)
-    # photons -> detector counts in 0..full (a bright surface membrane sits near 70 %)
+    # photons -> detector counts in 0..full (relative brightness 1 at the surface sits at 70 %)
     photons *= np.float32(_FULL_SCALE_FRACTION * float(full) / _PEAK_PHOTONS)
     np.rint(photons, out=photons)
     np.minimum(photons, full, out=photons)
@@ -663,7 +700,12 @@ def phantom(
     bits: int = 12,
     spacing: tuple[float, float, float] = PHANTOM_SPACING,
 ) -> np.ndarray:
-    """Build a deterministic LSCEM-like volume of oral mucosa epithelium.
+    """Build a deterministic LSCEM-like volume of oral mucosa (model version 2).
+
+    From the surface down: superficial squames, spinous cells shrinking with depth,
+    basal cells on a papillary basement membrane, and lamina propria with collagen
+    fibres; the epithelium is compressed so that the default 117 um cross every layer
+    (see the module docstring and ``docs/phantom.md``).
 
     Parameters
     ----------
