@@ -43,7 +43,7 @@ import numpy as np
 
 __all__ = ["Fit", "Compensator", "depth_profile", "background_level", "fit_attenuation",
            "apply", "compensate_stack", "parse_mode", "DEFAULT_MAX_GAIN", "DEFAULT_MIN_SLICES",
-           "BACKGROUND_PERCENTILE", "FIXED_GAIN_LIMIT"]
+           "BACKGROUND_PERCENTILE", "FIXED_GAIN_LIMIT", "PROFILE_BIN"]
 
 #: Percentile of a slice's pixels taken as its background (dark level, offset).
 BACKGROUND_PERCENTILE = 5.0
@@ -56,72 +56,88 @@ DEFAULT_MIN_SLICES = 4
 #: Largest gain of a fixed ``mu`` (against overflow: beyond it every non-zero count of
 #: a 16-bit slice saturates anyway).
 FIXED_GAIN_LIMIT = 1e6
-#: Pixels the background percentile is estimated from at most (a regular subsample:
-#: deterministic, and ~7 ms instead of ~45 ms for a 1024x1024 slice).
-_BACKGROUND_SAMPLES = 1 << 16
+#: Block size (pixels, both axes) a slice is averaged in before its level is taken
+#: (:func:`depth_profile`): cuts the noise floor of the level by that factor.
+PROFILE_BIN = 4
 
 
 # --------------------------------------------------------------------------
 # the signal level of one slice
 # --------------------------------------------------------------------------
-def background_level(slice_, percentile: float = BACKGROUND_PERCENTILE) -> float:
-    """The slice's background: the `percentile` th percentile of its finite pixels.
+def _binned(a: np.ndarray, b: int) -> np.ndarray:
+    """Block means of ``b x b`` pixels over the last two axes (float; the rows and
+    columns left over are dropped; an axis shorter than ``b`` is not binned)."""
+    if a.ndim < 2:
+        return a.astype(np.float64).ravel()
+    by = b if a.shape[-2] >= b else 1
+    bx = b if a.shape[-1] >= b else 1
+    h, w = (a.shape[-2] // by) * by, (a.shape[-1] // bx) * bx
+    f = a[..., :h, :w].astype(np.float32 if a.dtype.itemsize <= 2 or a.dtype == np.float32
+                              else np.float64)
+    if by == bx == 1:
+        return f
+    f = f.reshape(a.shape[:-2] + (h // by, by, w // bx, bx))
+    return f.mean(axis=(-3, -1), dtype=np.float64)
 
-    Estimated on a regular subsample of at most 65536 pixels (every ``s`` th row and
-    column) for large slices.  NaN when the slice has no finite pixel.
-    """
+
+def background_level(slice_, percentile: float = BACKGROUND_PERCENTILE,
+                     bin_px: int = PROFILE_BIN) -> float:
+    """The slice's background: the `percentile` th percentile of its finite
+    ``bin_px x bin_px`` block means (see :func:`depth_profile`).  NaN when no block is
+    finite."""
     a = np.asarray(slice_)
-    if a.ndim >= 2:
-        n = a.shape[-1] * a.shape[-2]
-        s = max(1, int(math.ceil(math.sqrt(n / _BACKGROUND_SAMPLES))))
-        a = a[..., ::s, ::s]
-    a = a.ravel()
-    if a.dtype.kind == "f":
-        a = a[np.isfinite(a)]
-    if a.size == 0:
+    f = _binned(a, int(bin_px)).ravel()
+    f = f[np.isfinite(f)] if f.dtype.kind == "f" and a.dtype.kind == "f" else f
+    if f.size == 0:
         return math.nan
-    return float(np.percentile(a, percentile))
+    return float(np.percentile(f, percentile))
 
 
-def depth_profile(slice_, percentile: float = BACKGROUND_PERCENTILE) -> float:
+def depth_profile(slice_, percentile: float = BACKGROUND_PERCENTILE,
+                  bin_px: int = PROFILE_BIN) -> float:
     """A robust signal level of one slice: the mean excess over its background.
 
-    ``level = mean(max(x - b, 0))`` over all finite pixels ``x``, where ``b`` is
-    :func:`background_level` (the 5th percentile).
+    The slice is averaged in blocks of ``bin_px x bin_px`` pixels (default 4); with
+    ``m`` the block means and ``b`` their 5th percentile (:func:`background_level`),
+    ``level = mean(max(m - b, 0))``.
 
-    Why this statistic: under the model ``x = b0 + s * exp(-mu z)`` (a depth-independent
-    dark level/offset ``b0`` plus structure ``s`` attenuated with depth) both the
-    percentile and the mean excess scale exactly with ``exp(-mu z)`` after the offset is
-    removed, so ``log(level)`` is linear in depth with slope ``-mu``, whatever fraction
-    of the field the structure covers.  The percentile ignores hot pixels and a few
-    saturated ones; the mean uses every pixel, so it is far less noisy than a high
-    percentile; the clamp at 0 keeps the (noise-only) pixels below the background from
-    cancelling signal.  Saturated pixels under-state shallow levels (the fit then
-    under-estimates ``mu``: compensation errs on the weak side).
+    Why this statistic: under the model ``x = b0 + s * exp(-mu z) + noise`` (a
+    depth-independent dark level/offset ``b0`` plus structure ``s`` attenuated with
+    depth) the excess over the background scales with ``exp(-mu z)`` whatever fraction
+    of the field the structure covers, so ``log(level)`` is linear in depth with slope
+    ``-mu``.  The mean uses every pixel (far less noisy than a high percentile, which
+    also saturates first); the percentile ignores hot and saturated pixels; the clamp
+    at 0 keeps blocks below the background from cancelling signal.  Noise leaves a
+    floor: the background blocks' excess over their own 5th percentile, about 1.6
+    noise standard deviations of a block mean, which biases deep (dim) levels up and
+    ``mu`` down -- the block means cut it by ``bin_px`` (in the synthetic test, 4x4
+    blocks take the mean error of mu from -12 % to -3 %).  Saturated pixels under-state
+    shallow levels, which also errs on the weak side.
 
     Parameters
     ----------
     slice_ : array_like
-        One slice (any shape; usually ``(y, x)``), integer or float.
+        One slice ``(y, x)``, integer or float.
     percentile : float
         Background percentile (default :data:`BACKGROUND_PERCENTILE`).
+    bin_px : int
+        Block size in pixels (default :data:`PROFILE_BIN`; 1: no binning).
 
     Returns
     -------
     float
-        The level, >= 0 (0 for a uniform slice; NaN when no pixel is finite).
+        The level, >= 0 (0 for a uniform slice; NaN when no block is finite).
     """
     a = np.asarray(slice_)
-    bg = background_level(a, percentile)
-    if not math.isfinite(bg):
-        return math.nan
-    f = a.astype(np.float32 if a.dtype.itemsize <= 2 or a.dtype == np.float32 else np.float64)
-    f = f - f.dtype.type(bg)
-    np.maximum(f, 0, out=f)
+    f = _binned(a, int(bin_px))
     if f.dtype.kind == "f" and a.dtype.kind == "f":
         f = f[np.isfinite(f)]
-        if f.size == 0:
-            return math.nan
+    f = f.ravel()
+    if f.size == 0:
+        return math.nan
+    bg = f.dtype.type(np.percentile(f, percentile))
+    f = f - bg
+    np.maximum(f, 0, out=f)
     return float(f.mean(dtype=np.float64))
 
 
@@ -475,6 +491,7 @@ class Compensator:
                 "clip_max": self.max_value,
                 "reference_depth_um": self.reference_um,
                 "background_percentile": BACKGROUND_PERCENTILE,
+                "profile_bin_px": PROFILE_BIN,
                 "slices": list(self.indices),
                 "depths_um": list(self.depths_um),
                 "levels": [v if math.isfinite(v) else None for v in self.levels],
