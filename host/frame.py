@@ -23,7 +23,7 @@ import re
 import numpy as np
 
 __all__ = ["FrameLayoutError", "frame_fields", "frame_dtype", "layout_record", "check_device",
-           "device_dtype", "probe_source", "pack"]
+           "device_dtype", "probe_source", "pack", "clip_planes_max", "clip_fields"]
 
 
 class FrameLayoutError(RuntimeError):
@@ -64,6 +64,24 @@ def frame_fields(text: str | None = None) -> list[tuple[str, str]]:
     return fields
 
 
+def clip_planes_max(text: str | None = None) -> int:
+    """How many clip planes frame_t holds: its fields ``plane0``, ``plane1``, ...; checked
+    against frame.h's ``CLIP_PLANES``, so the count is written once in the declaration."""
+    if text is None:
+        if "clip_planes" not in _cache:
+            _cache["clip_planes"] = clip_planes_max(_header_text())
+        return _cache["clip_planes"]
+    names = [n for _, n in frame_fields(text)]
+    k = 0
+    while f"plane{k}" in names:
+        k += 1
+    m = re.search(r"#define\s+CLIP_PLANES\s+(\d+)", text)
+    if not m or int(m.group(1)) != k:
+        raise FrameLayoutError(f"kernels/include/frame.h: CLIP_PLANES must equal the {k} "
+                               f"plane fields of frame_t")
+    return k
+
+
 def frame_dtype() -> np.dtype:
     """The dtype of frame_t by the OpenCL C alignment rules (a vector of n lanes aligns
     to its size), computed on the host alone."""
@@ -90,6 +108,19 @@ def layout_record(dtype: np.dtype | None = None) -> dict:
     """sizeof and field offsets, as a binary's sidecar records them."""
     dt = dtype or frame_dtype()
     return {"size": dt.itemsize, "offsets": {n: int(dt.fields[n][1]) for n in dt.names}}
+
+
+def clip_fields(geom) -> dict:
+    """frame_t's clip fields (nplanes, clip_box, clip_lo, clip_hi, plane0 ..) of a
+    RayGeometry."""
+    k = clip_planes_max()
+    planes = np.asarray(geom.planes, np.float64).reshape(-1, 4)
+    out = {"nplanes": planes.shape[0], "clip_box": int(geom.clip_box is not None),
+           "clip_lo": geom.clip_box[0] if geom.clip_box is not None else np.zeros(3),
+           "clip_hi": geom.clip_box[1] if geom.clip_box is not None else np.zeros(3)}
+    for i in range(k):
+        out[f"plane{i}"] = planes[i] if i < planes.shape[0] else np.zeros(4)
+    return out
 
 
 def probe_source() -> str:

@@ -52,14 +52,47 @@ def reference_geometry(view, shape_zyx, spacing_zyx):
     return p00, du, dv, dstep, float(dt)
 
 
-def _ranges(p, d, bounds, dtype):
-    """Sample index range per ray, arithmetic in ``dtype``."""
+def _clip_constraints(view, spacing_zyx):
+    """The view's clip box and planes as (a, e, lo, hi) constraints lo <= a.p + e <= hi on
+    index-space positions p (x, y, z): written from the View's definition (µm from voxel
+    (0, 0, 0); planes keep n.p >= d)."""
+    sp = np.array(spacing_zyx[::-1], dtype=np.float64)
+    out = []
+    box = getattr(view, "clip_box", None)
+    if box is not None:
+        z0, z1, y0, y1, x0, x1 = box
+        for axis, (lo, hi) in enumerate(((x0, x1), (y0, y1), (z0, z1))):
+            a = np.zeros(3)
+            a[axis] = 1.0
+            out.append((a, lo / sp[axis], hi / sp[axis]))
+    for nx_, ny_, nz_, d in getattr(view, "clip_planes", ()):
+        n = np.array([nx_, ny_, nz_], dtype=np.float64)
+        norm = np.sqrt(n @ n)
+        out.append((n / norm * sp, d / norm, np.inf))
+    return out
+
+
+def _ranges(p, d, bounds, dtype, clip=()):
+    """Sample index range per ray, arithmetic in ``dtype``: the bounds per axis (lo, hi,
+    lower bound open), then the clip constraints along their projections."""
+    nmin, nmax = _interval(p, d, bounds, dtype, clip)
+    cnt = nmax - nmin + 1
+    ok = np.isfinite(cnt) & (cnt > 0)
+    return np.where(ok, nmin, 0).astype(np.int64), np.where(ok, cnt, 0).astype(np.int64)
+
+
+def _interval(p, d, bounds, dtype, clip=()):
+    """(nmin, nmax) per ray, arithmetic in ``dtype`` (+-inf where unbounded)."""
     p = p.astype(dtype)
     nmin = np.full(p.shape[:-1], -np.inf, dtype)
     nmax = np.full(p.shape[:-1], np.inf, dtype)
-    for a, (lo, hi, lopen) in enumerate(bounds):
-        da = dtype(d[a])
-        pa = p[..., a]
+    cons = [(p[..., a], dtype(d[a]), lo, hi, lopen) for a, (lo, hi, lopen) in enumerate(bounds)]
+    for a, lo, hi in clip:
+        a = a.astype(dtype)
+        s = (a[0] * p[..., 0] + a[1] * p[..., 1]) + a[2] * p[..., 2]
+        ds = (a[0] * dtype(d[0]) + a[1] * dtype(d[1])) + a[2] * dtype(d[2])
+        cons.append((s, ds, lo, hi, 0))
+    for pa, da, lo, hi, lopen in cons:
         lo, hi = dtype(lo), dtype(hi)
         if da != 0:
             x = (lo - pa) / da
@@ -74,9 +107,7 @@ def _ranges(p, d, bounds, dtype):
             inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
             nmin = np.where(inside, nmin, np.inf)
             nmax = np.where(inside, nmax, -np.inf)
-    cnt = nmax - nmin + 1
-    ok = np.isfinite(cnt) & (cnt > 0)
-    return np.where(ok, nmin, 0).astype(np.int64), np.where(ok, cnt, 0).astype(np.int64)
+    return nmin, nmax
 
 
 def _ranges_exact(p, d, bounds):
@@ -130,8 +161,9 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
     p32 = (p00.astype(f32) + px * du.astype(f32)) + py * dv.astype(f32)   # kernel order
     bounds = [(0.0, nx - 1.0, 0), (0.0, ny - 1.0, 0),
               (float(z_offset), float(z_offset + nzl - 1), 1 if z_offset > 0 else 0)]
-    n0, cnt = _ranges(p32, dstep.astype(f32), bounds, f32)
-    n0_64, cnt_64 = _ranges(p32.astype(np.float64), dstep, bounds, np.float64)
+    clip = _clip_constraints(view, spacing)
+    n0, cnt = _ranges(p32, dstep.astype(f32), bounds, f32, clip)
+    n0_64, cnt_64 = _ranges(p32.astype(np.float64), dstep, bounds, np.float64, clip)
     ambiguous = int(np.count_nonzero((n0 != n0_64) | (cnt != cnt_64)))
     p = p32.astype(np.float64)
     if march == "fixed":
@@ -142,6 +174,12 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
         fbounds = [(int(round(lo * one)), int(round(hi * one)), lopen)
                    for lo, hi, lopen in bounds]
         n0, cnt = _ranges_exact(p_fix, d_fix, fbounds)
+        if clip:   # the clip is decided on the float32 positions, as for the float march
+            cmin, cmax = _interval(p32, dstep.astype(f32), [], f32, clip)
+            lo = np.maximum(n0, np.clip(cmin, -1e9, 1e9).astype(np.int64))
+            hi = np.minimum(n0 + cnt - 1, np.clip(cmax, -1e9, 1e9).astype(np.int64))
+            ok = (cnt > 0) & (hi >= lo)
+            n0, cnt = np.where(ok, lo, 0), np.where(ok, hi - lo + 1, 0)
     out = np.zeros((h, w, 4))
     if mode == "mip":
         out[..., 0] = -np.inf

@@ -463,7 +463,8 @@ class Renderer:
             p00=g.p00, du=g.du, dv=g.dv, dstep=g.dstep, cp=job.cp,
             nx=nx, ny=ny, nz=max(dv.nz, 2), z0=vol.z_offset,
             width=w, height=h, lo_open=lo_open, acc=acc,
-            z_lo=z_lo, z_hi=z_hi, dt=g.dt, nbx=nbx, nby=nby, sbx=sb[0], sby=sb[1], sbz=sb[2])
+            z_lo=z_lo, z_hi=z_hi, dt=g.dt, nbx=nbx, nby=nby, sbx=sb[0], sby=sb[1], sbz=sb[2],
+            **_frame.clip_fields(g))
         frame_buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
                               hostbuf=frame)
         lanes = job.values["LANES"]
@@ -562,9 +563,38 @@ def sample_ranges(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int,
             inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
             nmin = np.where(inside, nmin, np.inf)
             nmax = np.where(inside, nmax, -np.inf)
+    nmin, nmax = _clip_ranges(geom, p, nmin, nmax)
     cnt = nmax - nmin + 1
     ok = np.isfinite(cnt) & (cnt > 0)
     return np.where(ok, nmin, 0).astype(np.int64), np.where(ok, cnt, 0).astype(np.int64)
+
+
+def _axis_range(pa, d, lo, hi, nmin, nmax):
+    """lo <= pa + n d <= hi narrows [nmin, nmax] (float64; hi may be inf)."""
+    if d > 0:
+        nmin = np.maximum(nmin, np.ceil((lo - pa) / d))
+        nmax = np.minimum(nmax, np.floor((hi - pa) / d))
+    elif d < 0:
+        nmax = np.minimum(nmax, np.floor((lo - pa) / d))
+        nmin = np.maximum(nmin, np.ceil((hi - pa) / d))
+    else:
+        inside = (pa >= lo) & (pa <= hi)
+        nmin = np.where(inside, nmin, np.inf)
+        nmax = np.where(inside, nmax, -np.inf)
+    return nmin, nmax
+
+
+def _clip_ranges(geom: RayGeometry, p, nmin, nmax):
+    """ray.h's clip_range on the float64 model: the box, then each plane."""
+    d = geom.dstep
+    if geom.clip_box is not None:
+        for a in range(3):
+            nmin, nmax = _axis_range(p[..., a], d[a], geom.clip_box[0][a], geom.clip_box[1][a],
+                                     nmin, nmax)
+    for a, b, c, e in np.asarray(geom.planes).reshape(-1, 4):
+        s = a * p[..., 0] + b * p[..., 1] + c * p[..., 2]
+        nmin, nmax = _axis_range(s, a * d[0] + b * d[1] + c * d[2], e, np.inf, nmin, nmax)
+    return nmin, nmax
 
 
 _FIX_LIMIT = 1 << 30
@@ -604,6 +634,11 @@ def _fixed_sample_ranges(geom: RayGeometry, z_lo, z_hi, lo_open, fix_bits):
             mx = np.where(inside, big, -big)
         nmin = np.maximum(nmin, mn)
         nmax = np.minimum(nmax, mx)
+    # the clip, on the float positions (ray_samples_fixed)
+    cmin, cmax = _clip_ranges(geom, p32.astype(np.float64), np.full(nmin.shape, -np.inf),
+                              np.full(nmin.shape, np.inf))
+    nmin = np.maximum(nmin, np.clip(cmin, -big, big).astype(np.int64))
+    nmax = np.minimum(nmax, np.clip(cmax, -big, big).astype(np.int64))
     ok = nmax >= nmin
     return np.where(ok, nmin, 0), np.where(ok, nmax - nmin + 1, 0)
 

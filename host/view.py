@@ -71,6 +71,13 @@ class View:
         Shift of the image centre on the screen, in µm (x right, y down).
     step : float
         Sample spacing along the ray in voxels (max-norm in index space).
+    clip_box : (z0, z1, y0, y1, x0, x1) or None
+        Only samples inside this box are taken: µm from the centre of voxel (0, 0, 0),
+        along the volume's axes; ``z0 <= z1`` and so on.
+    clip_planes : sequence of (nx, ny, nz, d)
+        Up to ``lscem.frame.clip_planes_max()`` (6) planes; each keeps the samples at
+        positions p (µm from voxel (0, 0, 0), x, y, z) with ``n . p >= d``: the half-space
+        the normal points into, as VTK's clipping planes.  The normal need not be unit.
     """
 
     rotate: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -78,6 +85,8 @@ class View:
     zoom: float = 1.0
     pan: tuple[float, float] = (0.0, 0.0)
     step: float = 1.0
+    clip_box: tuple | None = None
+    clip_planes: tuple = ()
 
     def __post_init__(self):
         rot = tuple(float(a) for a in self.rotate)
@@ -102,10 +111,45 @@ class View:
         object.__setattr__(self, "pan", pan)
         object.__setattr__(self, "zoom", float(self.zoom))
         object.__setattr__(self, "step", float(self.step))
+        object.__setattr__(self, "clip_box", _check_box(self.clip_box))
+        object.__setattr__(self, "clip_planes", _check_planes(self.clip_planes))
 
     def replace(self, **changes) -> "View":
         """A copy with some fields changed."""
         return dataclasses.replace(self, **changes)
+
+
+def _check_box(box):
+    if box is None:
+        return None
+    try:
+        b = tuple(float(v) for v in box)
+    except (TypeError, ValueError):
+        raise ViewError(f"clip_box must be six numbers z0,z1,y0,y1,x0,x1 in µm, got {box!r}") from None
+    if len(b) != 6 or not all(math.isfinite(v) for v in b):
+        raise ViewError(f"clip_box must be six finite numbers z0,z1,y0,y1,x0,x1 in µm, got {box!r}")
+    for axis, (lo, hi) in zip("zyx", (b[0:2], b[2:4], b[4:6])):
+        if lo > hi:
+            raise ViewError(f"clip_box: {axis}0 = {lo:g} µm is above {axis}1 = {hi:g} µm")
+    return b
+
+
+def _check_planes(planes):
+    from .frame import clip_planes_max
+
+    try:
+        ps = tuple(tuple(float(v) for v in p) for p in planes)
+    except (TypeError, ValueError):
+        raise ViewError(f"clip_planes must be (nx, ny, nz, d) tuples, got {planes!r}") from None
+    limit = clip_planes_max()
+    if len(ps) > limit:
+        raise ViewError(f"{len(ps)} clip planes given; the kernels take at most {limit}")
+    for p in ps:
+        if len(p) != 4 or not all(math.isfinite(v) for v in p):
+            raise ViewError(f"a clip plane is four finite numbers nx,ny,nz,d, got {p!r}")
+        if math.hypot(*p[:3]) == 0:
+            raise ViewError(f"clip plane {p!r} has a zero normal")
+    return ps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,6 +169,10 @@ class RayGeometry:
     dims: tuple[int, int, int]  #: (nx, ny, nz)
     width: int
     height: int
+    #: clip box in index space, (2, 3): lo and hi (x, y, z); None: no box
+    clip_box: np.ndarray | None = None
+    #: clip planes in index space, (k, 4): samples with a.p >= e are taken
+    planes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4)))
 
     @property
     def max_samples(self) -> int:
@@ -208,5 +256,15 @@ def ray_geometry(view: View, shape_zyx: Sequence[int], spacing_zyx: Sequence[flo
         v[np.abs(v) < 1e-12] = 0.0
         return v
 
+    box = None
+    if view.clip_box is not None:
+        z0, z1, y0, y1, x0, x1 = view.clip_box
+        box = np.array([[x0, y0, z0], [x1, y1, z1]]) / sp
+    planes = np.zeros((len(view.clip_planes), 4))
+    for i, (a, b, c, d) in enumerate(view.clip_planes):
+        nrm = np.array([a, b, c]) / math.hypot(a, b, c)      # unit normal in µm space
+        planes[i, :3] = nrm * sp                               # n . (sp * p_idx) >= d
+        planes[i, 3] = d / math.hypot(a, b, c)
     return RayGeometry(p00=p00, du=snap(du), dv=snap(dv), dstep=snap(dstep), dt=dt, pixel=pix,
-                       direction=ez, dims=(nx, ny, nz), width=w, height=h)
+                       direction=ez, dims=(nx, ny, nz), width=w, height=h, clip_box=box,
+                       planes=planes)

@@ -40,12 +40,18 @@ def renderer(request, runtime):
     return Renderer(variant=variant, runtime=runtime, MARCH=march or "float")
 
 
+#: a clip box and two planes (µm) that cut every slab: accumulation stays exact with them
+CLIP = {"clip_box": (1.0, 15.0, 1.5, 14.0, 0.0, 13.7),
+        "clip_planes": ((0.2, 0.1, 1.0, 3.1), (1.0, -1.0, 0.3, -6.0))}
+
+
+@pytest.mark.parametrize("clip", [{}, CLIP], ids=["", "clipped"])
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("rot", VIEWS)
-def test_accumulation_equals_full_render(renderer, mode, rot):
+def test_accumulation_equals_full_render(renderer, mode, rot, clip):
     stack = smooth_volume((9, 27, 31), np.uint16, seed=11)
     spacing = (2.0, 0.6, 0.5)
-    view = lscem.View(rotate=rot, size=(30, 26), zoom=0.9)
+    view = lscem.View(rotate=rot, size=(30, 26), zoom=0.9, **clip)
     below = lscem.ray_geometry(view, stack.shape, spacing).dstep[2] < 0
     kw = _kw(mode, below)
     vol = lscem.Volume.growing(stack.shape[1:], stack.shape[0], stack.dtype, spacing)

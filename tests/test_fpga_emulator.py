@@ -390,3 +390,15 @@ def test_intels_cpu_runtime_renders_what_pocl_does(runtime, vol, variant):
         got = r.render(vol, view, mode, **_kw(mode))
         _assert_same(got, _reference(runtime, vol, view, mode, layout=r.layout,
                                      march=got.params["MARCH"]), vol)
+
+
+@pytest.mark.parametrize("mode", ["mip", "nearest", "alpha"])
+def test_clipped_view_on_the_emulator(emu, runtime, vol, mode):
+    """The clip box and planes in ray set-up: the emulator takes PoCL's samples."""
+    view = lscem.View(rotate=OBLIQUE, size=SIZE, clip_box=(1.0, 15.0, 2.0, 24.0, 1.0, 25.0),
+                      clip_planes=((0.3, 0.2, 1.0, 6.0), (-1.0, 0.5, 0.0, -20.0)))
+    got = _emu_renderer(emu).render(vol, view, mode, **_kw(mode))
+    ref = _reference(runtime, vol, view, mode)
+    full = _reference(runtime, vol, view.replace(clip_box=None, clip_planes=()), mode)
+    assert got.samples < full.samples
+    _assert_same(got, ref, vol)

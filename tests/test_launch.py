@@ -90,9 +90,22 @@ def test_frame_layout_from_the_header():
     names = [n for _, n in fields]
     assert names[:5] == ["p00", "du", "dv", "dstep", "cp"] and len(names) == len(set(names))
     dt = frame.frame_dtype()
-    # OpenCL C rules by hand: five float4 (80 bytes), then 4-byte scalars
+    # OpenCL C rules by hand: five float4 (80 bytes), 4-byte scalars in groups of four
+    # (so no padding), then the clip box and planes, float4 each
     assert dt.fields["cp"][1] == 64 and dt.fields["nx"][1] == 80
-    assert dt.itemsize % 16 == 0 and dt.itemsize == 80 + 4 * (len(names) - 5)
+    vec = [n for c, n in fields if c == "float4"]
+    assert vec[5:] == ["clip_lo", "clip_hi"] + [f"plane{i}" for i in range(6)]
+    nscalar = len(names) - len(vec)
+    assert nscalar % 4 == 0 and dt.fields["clip_lo"][1] == 80 + 4 * nscalar
+    assert dt.itemsize == 16 * len(vec) + 4 * nscalar
+    assert frame.clip_planes_max() == 6
+
+
+def test_clip_plane_count_is_declared_once():
+    text = (frame.frame_fields.__globals__["_header_text"])()
+    assert frame.clip_planes_max(text) == 6
+    with pytest.raises(frame.FrameLayoutError, match="CLIP_PLANES"):
+        frame.clip_planes_max(text.replace("#define CLIP_PLANES 6", "#define CLIP_PLANES 5"))
 
 
 def test_frame_layout_checked_on_the_device(runtime):

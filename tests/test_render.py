@@ -258,3 +258,79 @@ def test_renderer_releases_device_buffers_of_dropped_volumes(runtime):
     gc.collect()
     assert all(ref() is None for ref in refs)
     assert len(r._volumes) == 0 and len(r._thresholds) == 0
+
+
+CLIPS = [
+    {"clip_box": (5.0, 31.0, 3.5, 18.0, 4.0, 19.5)},
+    {"clip_planes": ((0.3, -0.2, 1.0, 12.0),)},
+    {"clip_box": (0.0, 40.0, 2.0, 21.0, 0.0, 23.0),
+     "clip_planes": ((1.0, 0.0, 0.0, 3.3), (-0.5, 1.0, 0.7, -4.0), (0.0, 0.0, -1.0, -30.0))},
+]
+
+
+@pytest.mark.parametrize("march", ["float", "fixed"])
+@pytest.mark.parametrize("mode", ["mip", "average", "nearest", "alpha"])
+@pytest.mark.parametrize("rot", [(0, 0, 0), (30, 20, 0), (-50, 10, 70), (180, 0, 0)])
+@pytest.mark.parametrize("clip", CLIPS, ids=["box", "plane", "box+3planes"])
+def test_clipped_render_matches_reference(renderers, runtime, clip, rot, mode, march):
+    """Clip box and planes (µm) against the reference's own reading of them: the same
+    samples (exact counts) and values."""
+    dtype = np.uint16
+    stack = smooth_volume((20, 33, 47), dtype)
+    vol = lscem.Volume(stack, spacing=SPACING)
+    view = lscem.View(rotate=rot, size=(40, 30), zoom=0.8, step=0.8, **clip)
+    kw = _kw(mode, dtype)
+    r = renderers[("ndrange", "cubic")] if march == "float" else \
+        Renderer(layout="cubic", runtime=runtime, MARCH="fixed")
+    f = r.render(vol, view, mode, **kw)
+    g = f.geometry
+    ref, info = reference_render(stack, SPACING, view, mode,
+                                 geometry=(g.p00, g.du, g.dv, g.dstep, g.dt), march=march,
+                                 fix_bits=f.params["FIX_BITS"], **kw)
+    _, unclipped = reference_render(stack, SPACING, view.replace(clip_box=None, clip_planes=()), mode,
+                               geometry=(g.p00, g.du, g.dv, g.dstep, g.dt), march=march,
+                               fix_bits=f.params["FIX_BITS"], **kw)
+    assert f.samples == info["samples"] > 0
+    assert info["samples"] < unclipped["samples"]          # the clip does take samples away
+    if mode == "alpha":
+        np.testing.assert_allclose(f.partial, ref, rtol=0, atol=1e-5)
+        return
+    tol = 2e-5 * value_range(dtype)
+    np.testing.assert_allclose(f.image, reference_finish(mode, ref), rtol=0, atol=tol)
+    if mode in ("mip", "average"):
+        np.testing.assert_array_equal(f.partial[..., 1], ref[..., 1])
+    if mode == "nearest":
+        np.testing.assert_array_equal(f.partial[..., 2], ref[..., 2])
+
+
+@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: "-".join(v))
+def test_clipped_variants_agree(renderers, variant):
+    stack = smooth_volume((18, 31, 26), np.uint16, seed=3)
+    vol = lscem.Volume(stack, spacing=(1.5, 0.6, 0.6))
+    view = lscem.View(rotate=(35, -25, 10), size=(29, 23), zoom=0.9, **CLIPS[2])
+    base = renderers[("ndrange", "cubic")].render(vol, view, "mip").partial
+    np.testing.assert_array_equal(renderers[variant].render(vol, view, "mip").partial, base)
+
+
+def test_clip_plane_through_a_ball_leaves_a_disc_of_known_radius(runtime):
+    """A solid ball of radius R cut by the plane z >= zc (a distance h below its centre)
+    seen from above: the first hit is on the cut face, a disc of radius sqrt(R^2 - h^2);
+    outside it the ball's own surface, deeper."""
+    from lscem.phantom import sphere
+
+    spacing, R, h = (1.0, 0.5, 0.5), 20.0, 12.0
+    shape = (60, 120, 120)
+    centre = (29.5, 29.75, 29.75)
+    ball = sphere(shape, spacing, R, center_um=centre)
+    vol = lscem.Volume(ball, spacing)
+    zc = centre[0] - h
+    f = Renderer(runtime=runtime).render(
+        vol, lscem.View(size=(120, 120), step=0.25, clip_planes=((0, 0, 1, zc),)), "nearest",
+        threshold=0.5)
+    z = f.geometry.sample_z(f.depth) * spacing[0]
+    face = np.abs(z - zc) <= 0.25                      # within one step of the cut
+    r_meas = np.sqrt(face.sum() * spacing[1] * spacing[2] / np.pi)
+    assert r_meas == pytest.approx(np.sqrt(R**2 - h**2), abs=0.5)
+    hit = np.isfinite(z)
+    assert (z[hit] >= zc - 1e-3).all()                 # nothing taken above the plane
+    assert np.sqrt(hit.sum() * 0.25 / np.pi) == pytest.approx(R, abs=0.5)   # the ball's outline

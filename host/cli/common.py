@@ -75,6 +75,17 @@ def _size(text):
     return parse_size(text)
 
 
+def _clip_box(text):
+    return _floats(text, 6, "--clip-box")
+
+
+def _clip_plane(text):
+    v = _floats(text, 4, "--clip-plane")
+    if not any(v[:3]):
+        raise argparse.ArgumentTypeError(f"--clip-plane {text!r}: the normal NX,NY,NZ is zero")
+    return v
+
+
 def _shape3(text: str) -> tuple[int, int, int]:
     try:
         parts = tuple(int(t) for t in text.lower().split("x"))
@@ -96,6 +107,13 @@ def add_view_args(p: argparse.ArgumentParser, *, size_default=(512, 512)) -> Non
     g.add_argument("--zoom", type=float, default=1.0, help="magnification; 1 fits the x-y extent (default 1)")
     g.add_argument("--pan", type=_pan, default=(0.0, 0.0), metavar="X,Y", help="image centre shift in µm")
     g.add_argument("--step", type=float, default=1.0, help="sample step in voxels (default 1)")
+    g.add_argument("--clip-box", type=_clip_box, default=None, metavar="Z0,Z1,Y0,Y1,X0,X1",
+                   help="take only samples inside this box, in µm from the centre of voxel "
+                        "(0,0,0) along the stack's axes")
+    g.add_argument("--clip-plane", type=_clip_plane, action="append", default=[],
+                   metavar="NX,NY,NZ,D",
+                   help="take only samples p (µm from voxel (0,0,0), x,y,z) with n.p >= D, the "
+                        "side the normal points into (repeatable, up to 6)")
 
 
 def add_render_args(p: argparse.ArgumentParser) -> None:
@@ -169,7 +187,9 @@ def load_input(args):
 def view_from_args(args):
     from ..view import View
 
-    return View(rotate=args.rotate, size=tuple(args.size), zoom=args.zoom, pan=args.pan, step=args.step)
+    return View(rotate=args.rotate, size=tuple(args.size), zoom=args.zoom, pan=args.pan, step=args.step,
+                clip_box=getattr(args, "clip_box", None),
+                clip_planes=tuple(getattr(args, "clip_plane", ()) or ()))
 
 
 def output_path(args) -> Path | None:

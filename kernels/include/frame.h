@@ -31,6 +31,11 @@
  *   dt                 micrometres between samples along the ray
  *   nbx, nby           cubic layout: bricks along x and y
  *   sbx, sby, sbz      SKIP=1: blocks of the skip table along x, y, z (skip.h)
+ *   nplanes            clip planes in use, 0 .. CLIP_PLANES (plane0 .. plane<nplanes-1>)
+ *   clip_box           1: only samples inside clip_lo <= p <= clip_hi (x, y, z) are taken
+ *   clip_lo, clip_hi   the clip box, index space (x, y, z, 0)
+ *   plane0 .. plane5   clip planes (a, b, c, e), index space: samples with
+ *                      a x + b y + c z >= e are taken (ray.h, clip_range)
  *
  * -D parameters read: none.
  */
@@ -45,9 +50,27 @@ typedef struct {
     int width, height, lo_open, acc;
     float z_lo, z_hi, dt, pad0;
     int nbx, nby, sbx, sby;
-    int sbz, pad1, pad2, pad3;
+    int sbz, nplanes, clip_box, pad3;
+    float4 clip_lo, clip_hi;
+    float4 plane0, plane1, plane2, plane3, plane4, plane5;
 } frame_t;
 /* FRAME_FIELDS_END */
+
+/* Clip planes frame_t holds: the fields plane0 .. plane<CLIP_PLANES-1> (the host counts
+ * them in the declaration above; this checks the two agree). */
+#define CLIP_PLANES 6
+
+static inline float4 frame_plane(const frame_t* f, int i)
+{
+    switch (i) {
+    case 0: return f->plane0;
+    case 1: return f->plane1;
+    case 2: return f->plane2;
+    case 3: return f->plane3;
+    case 4: return f->plane4;
+    default: return f->plane5;
+    }
+}
 
 /* The frame as kernels take it: FRAME_ARG in the parameter list, then
  * `const frame_t f = *frame;` at the top. */

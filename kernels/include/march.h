@@ -61,7 +61,7 @@ static inline packet_t packet_setup(const frame_t* f, int px0, int py,
 #if defined(MARCH_FIXED)
     const mstep_t d = march_step(f);
     const mpos3L p0 = ray_origin_fixed(p);
-    ray_samples_fixed(p0, d, f, px0, &n0, &cnt);
+    ray_samples_fixed(p0, d, f, px0, p, &n0, &cnt);
 #else
     ray_samples(p, f, px0, &n0, &cnt);
 #endif

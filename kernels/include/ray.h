@@ -19,6 +19,12 @@
  * same operands on both sides, so neighbouring slabs never both take, nor both miss, a
  * sample.
  *
+ * Clipping (clip_range) narrows the same interval, in ray set-up only, so the march loop
+ * is unchanged: the clip box is three more axis ranges, and a plane a.p >= e is one along
+ * the projection s = a.P + n (a.dstep).  The clip is decided on the float sample
+ * positions P + n*dstep for both marches, by the same operations in every slab of a ray,
+ * so slabs and accumulation still take each sample exactly once.
+ *
  * A packet (lanes.h) is LANES consecutive pixels of a row; everything here is
  * lane-wise, with the per-axis step dstep shared by all lanes.
  */
@@ -117,6 +123,24 @@ static inline pos3L ray_origin(const frame_t* f, int px0, int py)
     return p;
 }
 
+/* The clip box and planes of the frame narrow each lane's admissible [nmin, nmax]. */
+static inline void clip_range(pos3L p, const frame_t* f, floatL* nmin, floatL* nmax)
+{
+    if (f->clip_box) {
+        n_range_axis(p.x, f->dstep.x, f->clip_lo.x, f->clip_hi.x, 0, nmin, nmax);
+        n_range_axis(p.y, f->dstep.y, f->clip_lo.y, f->clip_hi.y, 0, nmin, nmax);
+        n_range_axis(p.z, f->dstep.z, f->clip_lo.z, f->clip_hi.z, 0, nmin, nmax);
+    }
+    for (int i = 0; i < CLIP_PLANES; i++) {     /* bounded: set-up, not the march */
+        if (i < f->nplanes) {
+            float4 a = frame_plane(f, i);
+            floatL s = (a.x * p.x + a.y * p.y) + a.z * p.z;
+            float ds = (a.x * f->dstep.x + a.y * f->dstep.y) + a.z * f->dstep.z;
+            n_range_axis(s, ds, a.w, LSCEM_NBIG, 0, nmin, nmax);
+        }
+    }
+}
+
 /* First sample index and sample count of each lane's ray (count 0: the ray misses)
  * inside x in [0, nx-1], y in [0, ny-1], z in [z_lo, z_hi] (lower bound open if
  * lo_open).  Lanes at or beyond the image's right edge get count 0. */
@@ -126,6 +150,7 @@ static inline void ray_samples(pos3L p, const frame_t* f, int px0, intL* n0, int
     n_range_axis(p.x, f->dstep.x, 0.0f, (float)(f->nx - 1), 0, &nmin, &nmax);
     n_range_axis(p.y, f->dstep.y, 0.0f, (float)(f->ny - 1), 0, &nmin, &nmax);
     n_range_axis(p.z, f->dstep.z, f->z_lo, f->z_hi, f->lo_open, &nmin, &nmax);
+    clip_range(p, f, &nmin, &nmax);
     floatL inside = select((floatL)(0.0f), (floatL)(1.0f),
                            (nmax >= nmin) && ((float)px0 + LANE_INDEX < (float)f->width));
     *n0 = cvt_intL(nmin);
@@ -173,11 +198,16 @@ static inline void n_range_axis_fixed(intL p, int d, int lo, int hi, int lo_open
     *nmax = min(*nmax, mx);
 }
 
-/* ray_samples for the fixed-point march: decided on the integer positions. */
+/* ray_samples for the fixed-point march: decided on the integer positions (the clip on
+ * the float ones, pf, as ray_samples does). */
 static inline void ray_samples_fixed(mpos3L p, mstep_t d, const frame_t* f, int px0,
-                                     intL* n0, intL* count)
+                                     pos3L pf, intL* n0, intL* count)
 {
     intL nmin = (intL)(-LSCEM_NBIG_INT), nmax = (intL)(LSCEM_NBIG_INT);
+    floatL cmin = (floatL)(-LSCEM_NBIG), cmax = (floatL)(LSCEM_NBIG);
+    clip_range(pf, f, &cmin, &cmax);
+    nmin = cvt_intL(cmin);
+    nmax = cvt_intL(cmax);
     n_range_axis_fixed(p.x, d.x, 0, (f->nx - 1) << FIX_BITS, 0, &nmin, &nmax);
     n_range_axis_fixed(p.y, d.y, 0, (f->ny - 1) << FIX_BITS, 0, &nmin, &nmax);
     n_range_axis_fixed(p.z, d.z, convert_int_rte(f->z_lo * FIX_ONE),

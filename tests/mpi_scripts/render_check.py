@@ -36,6 +36,9 @@ VIEWS = [
     {"rotate": (90, 0, 0)},         # zero z component: rays parallel to the slabs
     {"rotate": (200, 30, 10)},      # oblique, from below
     {"rotate": (20, -35, 5), "step": 0.7, "zoom": 1.3, "pan": (1.5, -2.0)},
+    # clipped: a box and two planes cut across the slab boundaries
+    {"rotate": (25, 15, 0), "clip_box": (2.0, 40.0, 1.0, 20.0, 0.0, 22.0),
+     "clip_planes": ((0.2, 0.1, 1.0, 9.0), (1.0, -1.0, 0.3, -5.0))},
 ]
 MODES = ["mip", "minip", "average", "nearest", "alpha"]
 SIZE = (40, 32)
