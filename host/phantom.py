@@ -414,7 +414,7 @@ def _bspline_weights(t: float) -> list[float]:
     return [(1 - t) ** 3 / 6, (3 * t**3 - 6 * t**2 + 4) / 6, (-3 * t**3 + 3 * t**2 + 3 * t + 1) / 6, t**3 / 6]
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=24)  # 4 fields x 4 nodes per slice, plus slack; ~8 MB by default
 def _node_spectrum(seed: int, tag: int, j: int, shp: tuple[int, int]) -> np.ndarray:
     """Spectrum (rfft2) of the white-noise plane of node ``j`` of field ``tag`` (cached)."""
     node = np.random.default_rng([seed, 0xF1B, tag, j + 1000])
