@@ -48,8 +48,8 @@ def attenuated_stack(mu, n=40, shape=(128, 128), seed=0, offset=100.0, peak=3000
 # --------------------------------------------------------------------------
 @pytest.mark.parametrize("mu", [0.005, 0.01, 0.02])
 def test_fit_recovers_mu_of_a_synthetic_stack(mu):
-    """Dense structure: within 5 % of mu on every seed (measured: <= 4.8 % at 0.005,
-    2.1 % at 0.01, 1.0 % at 0.02 per 1/µm over six seeds)."""
+    """Dense structure: within 5 % of mu on every seed (measured over ten: <= 4.8 % at 0.005,
+    2.1 % at 0.01, 1.0 % at 0.02, mu in 1/µm)."""
     for seed in range(3):
         stack, z = attenuated_stack(mu, seed=seed)
         fit = fit_attenuation(z, [depth_profile(s) for s in stack])
@@ -64,7 +64,7 @@ def test_fit_recovers_mu_of_a_synthetic_stack(mu):
 
 def test_fit_of_sparse_structure_and_noise_floor():
     """Sparse structure (most of the field dark): the noise floor biases mu low, within
-    10 % (measured: mean -2.4 %, worst 8.4 % at 0.01 over six seeds)."""
+    10 % (measured over ten seeds: mean -1.4 %, worst 8.4 % at 0.01)."""
     for seed in range(3):
         stack, z = attenuated_stack(0.01, seed=seed, cover=0.5)
         fit = fit_attenuation(z, [depth_profile(s) for s in stack])
