@@ -150,14 +150,13 @@ def check_window(window) -> tuple[float, float]:
 def display_u8(image: np.ndarray, window: tuple[float, float] | None) -> np.ndarray:
     """The 8-bit picture: grey through ``window`` (non-finite black), or premultiplied
     RGBA ``(H, W, 4)`` composited over black as RGB."""
+    from .display import to_u8, unit_levels
+
     img = np.asarray(image, np.float64)
     if img.ndim == 3:
-        x = img[..., :3]
-    else:
-        lo, hi = check_window(window)
-        x = (img - lo) / (hi - lo)
-    x = np.nan_to_num(x, nan=0.0, posinf=1.0, neginf=0.0)
-    return np.rint(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
+        return to_u8(img[..., :3])
+    lo, hi = check_window(window)
+    return to_u8(unit_levels(img, lo, hi))
 
 
 def _read_umask() -> int:

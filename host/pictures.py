@@ -59,6 +59,13 @@ def depth_colors(frac: np.ndarray) -> np.ndarray:
     return out.astype(np.float32)
 
 
+def _check_window(window) -> tuple[float, float]:
+    lo, hi = (float(v) for v in window)
+    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+        raise ValueError(f"the display window needs finite LO < HI, got {lo:g},{hi:g}")
+    return lo, hi
+
+
 def _check_range(z_range_um) -> tuple[float, float]:
     z0, z1 = (float(z) for z in z_range_um)
     if not (math.isfinite(z0) and math.isfinite(z1) and z1 > z0):
@@ -80,16 +87,16 @@ def depth_coded(image: np.ndarray, z_um: np.ndarray, window, z_range_um) -> np.n
     z_range_um : (lo, hi)
         Depths mapped to the first and the last colour of :data:`DEPTH_STOPS`.
     """
-    from .outputs import check_window
+    from .display import unit_levels
 
     img = np.asarray(image, np.float64)
     z = np.asarray(z_um, np.float64)
     if img.ndim != 2 or z.shape != img.shape:
         raise ValueError(f"image and depth must be two images of one shape, got {img.shape} "
                          f"and {z.shape}")
-    lo, hi = check_window(window)
+    lo, hi = _check_window(window)
     z0, z1 = _check_range(z_range_um)
-    v = np.clip(np.nan_to_num((img - lo) / (hi - lo), nan=0.0, posinf=1.0, neginf=0.0), 0, 1)
+    v = unit_levels(img, lo, hi)
     rgb = depth_colors((z - z0) / (z1 - z0)) * v[..., None]
     return np.rint(rgb * 255.0).astype(np.uint8)
 
@@ -158,7 +165,7 @@ def side_view(data: np.ndarray, nz: int, spacing, window, *, total: int | None =
     out (default ``nz``); those not yet acquired are black, so the picture keeps its size
     and fills downwards as a session goes on.
     """
-    from .outputs import display_u8
+    from .display import to_u8, unit_levels
 
     dz, dy, dx = (float(s) for s in spacing)
     total = int(total if total is not None else nz)
@@ -176,7 +183,8 @@ def side_view(data: np.ndarray, nz: int, spacing, window, *, total: int | None =
     out = np.zeros((total * rep, nx), np.uint8)
     if nz:
         sec = np.asarray(data[:nz, r0:r1, :]).max(axis=1)           # (nz, x)
-        out[: nz * rep] = np.repeat(display_u8(sec, window), rep, axis=0)
+        lo, hi = _check_window(window)
+        out[: nz * rep] = np.repeat(to_u8(unit_levels(sec, lo, hi)), rep, axis=0)
     return out
 
 

@@ -293,6 +293,11 @@ def test_cli_tiff_read_by_rank0_and_errors(tmp_path):
     assert se.count("lscem: error:") == 1
     assert "cannot split a stack of 4 slices (3 cells between slices) over 4 MPI ranks" in se
     assert not (tmp_path / "x.png").exists()
+    # a flag the MPI render does not apply is refused, not ignored
+    code, so, se = _cli(2, "--phantom-shape", "4x20x20", "--attenuation", "auto", "-o",
+                        tmp_path / "a.png")
+    assert code == 2 and se.count("lscem: error:") == 1, se
+    assert "--attenuation is not supported with render --mpi" in se
 
 
 # ----------------------------------------------------------------------- failures

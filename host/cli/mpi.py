@@ -125,6 +125,10 @@ def _run(comm, args, state) -> int:
     rank, size = comm.Get_rank(), comm.Get_size()
     if args.repeat < 1:
         raise CliError("--repeat must be at least 1")
+    if getattr(args, "attenuation", "off") != "off":
+        # the whole-stack fit would need every rank's slice levels on one rank first
+        raise CliError("--attenuation is not supported with render --mpi yet: compensate "
+                       "with lscem render (one process) or lscem acquire --mpi")
     out = output_path(args)                      # before any work, on every rank alike
     timeout = mpi_timeout(args)
     view = view_from_args(args)
