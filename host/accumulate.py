@@ -118,12 +118,20 @@ class Accumulator:
 
             gshape = self.volume.global_shape
             g = ray_geometry(self.view, (max(gshape[0], 2),) + gshape[1:], self.volume.spacing)
-            return g.dstep[2] != 0
-        return self._job.geometry.dstep[2] != 0
+            return g.z_order != 0
+        return self._job.geometry.z_order != 0
 
     def _prepare(self) -> None:
         if self._job is None:
-            self._job = self.renderer.prepare(self.volume, self.view, self.mode, **self._kw)
+            job = self.renderer.prepare(self.volume, self.view, self.mode, **self._kw)
+            g = job.geometry
+            if g.perspective and g.z_order == 0:
+                raise RenderError(
+                    f"accumulating a perspective view needs every ray to cross the slices in "
+                    f"order: the eye above slice 0 or below the last; it is at slice "
+                    f"{g.p00[2]:.1f} of 0..{g.dims[2] - 1} (move it with distance= or "
+                    f"rotate=, or render the volume in full)")
+            self._job = job
             # the block table would change with every slice: accumulate without skipping
             self._job.values = {**self._job.values, "SKIP": 0}
             # keep what defaults resolved to, for view changes
@@ -157,7 +165,7 @@ class Accumulator:
             if not self.exact or first == 0:
                 ms = self._launch(*self._span(0, nz), acc=0)
                 return self._result(slices, ms, not self.exact)
-            behind = self._job.geometry.dstep[2] > 0
+            behind = self._job.geometry.z_order > 0
             ms = self._launch(*self._span(first, nz), acc=1 if behind else 2)
             return self._result(slices, ms, False)
 

@@ -122,6 +122,13 @@ PARAMS: dict[str, Param] = {
             lambda v: isinstance(v, int) and 8 <= v <= 20, "8..20",
         ),
         Param(
+            "PERSPECTIVE", 0,
+            "Ray set-up for a perspective view (1: every ray from the eye, a step of its "
+            "own, computed once per ray; the march still only adds) or a parallel one (0). "
+            "Chosen per render from the view.",
+            lambda v: v in (0, 1), "0 or 1",
+        ),
+        Param(
             "MODE", "mip",
             "Compositing mode compiled into the pipeline.",
             lambda v: v in MODES, "one of " + ", ".join(MODES),

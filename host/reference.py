@@ -29,13 +29,27 @@ __all__ = ["reference_geometry", "reference_render", "reference_finish"]
 
 
 def reference_geometry(view, shape_zyx, spacing_zyx):
-    """(p00, du, dv, dstep, dt) in index space (x, y, z order), float64."""
+    """(p00, du, dv, dstep, dt) in index space (x, y, z order), float64; for a
+    perspective view (eye, ddu, ddv, dir00, dt, n_eye): pixel (px, py) looks along
+    dir00 + px*ddu + py*ddv from the eye, its sample 0 n_eye steps of dt µm out."""
     nz, ny, nx = shape_zyx
     sp = np.array(spacing_zyx[::-1], dtype=np.float64)
     n = np.array([nx, ny, nz], dtype=np.float64)
     rot = Rotation.from_euler("xyz", view.rotate, degrees=True).as_matrix()  # Rz Ry Rx
     ex, ey, ez = rot.T[:, 0], rot.T[:, 1], rot.T[:, 2]
     w, h = view.size
+    if getattr(view, "perspective", None) is not None:
+        fov = np.radians(view.perspective)
+        pitch = 2 * np.tan(fov / 2) / view.zoom / max(h - 1, 1)   # per unit distance
+        half_diag = np.linalg.norm((n - 1) * sp) / 2
+        dist = view.distance if view.distance is not None else half_diag / np.sin(fov / 2)
+        eye = (n - 1) / 2 * sp + view.pan[0] * ex + view.pan[1] * ey - dist * ez
+        dt = view.step / np.max(np.abs(ez / sp))
+        dir00 = (ez - (w - 1) / 2 * pitch * ex - (h - 1) / 2 * pitch * ey) / sp
+        out = [eye / sp, pitch * ex / sp, pitch * ey / sp, dir00]
+        for v in out[1:]:
+            v[np.abs(v) < 1e-12] = 0.0
+        return (*out, float(dt), float(max(0, np.floor((dist - half_diag) / dt) - 1)))
     pitch = max((nx - 1) * sp[0] / max(w - 1, 1), (ny - 1) * sp[1] / max(h - 1, 1)) / view.zoom
     centre = (n - 1) / 2 * sp                      # µm, origin at voxel (0,0,0)
     # plane through voxel (0,0,0) perpendicular to ez: points x with x . ez = 0
@@ -82,51 +96,50 @@ def _ranges(p, d, bounds, dtype, clip=()):
 
 
 def _interval(p, d, bounds, dtype, clip=()):
-    """(nmin, nmax) per ray, arithmetic in ``dtype`` (+-inf where unbounded)."""
+    """(nmin, nmax) per ray, arithmetic in ``dtype`` (+-inf where unbounded); ``d`` one
+    step (3,) for all rays or one per ray (H, W, 3)."""
     p = p.astype(dtype)
+    d = np.broadcast_to(np.asarray(d).astype(dtype), p.shape)
     nmin = np.full(p.shape[:-1], -np.inf, dtype)
     nmax = np.full(p.shape[:-1], np.inf, dtype)
-    cons = [(p[..., a], dtype(d[a]), lo, hi, lopen) for a, (lo, hi, lopen) in enumerate(bounds)]
+    cons = [(p[..., a], d[..., a], lo, hi, lopen) for a, (lo, hi, lopen) in enumerate(bounds)]
     for a, lo, hi in clip:
         a = a.astype(dtype)
         s = (a[0] * p[..., 0] + a[1] * p[..., 1]) + a[2] * p[..., 2]
-        ds = (a[0] * dtype(d[0]) + a[1] * dtype(d[1])) + a[2] * dtype(d[2])
+        ds = (a[0] * d[..., 0] + a[1] * d[..., 1]) + a[2] * d[..., 2]
         cons.append((s, ds, lo, hi, 0))
     for pa, da, lo, hi, lopen in cons:
         lo, hi = dtype(lo), dtype(hi)
-        if da != 0:
+        with np.errstate(divide="ignore", invalid="ignore"):
             x = (lo - pa) / da
             y = (hi - pa) / da
-            if da > 0:
-                nmin = np.maximum(nmin, np.floor(x) + 1 if lopen else np.ceil(x))
-                nmax = np.minimum(nmax, np.floor(y))
-            else:
-                nmax = np.minimum(nmax, np.ceil(x) - 1 if lopen else np.floor(x))
-                nmin = np.maximum(nmin, np.ceil(y))
-        else:
-            inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
-            nmin = np.where(inside, nmin, np.inf)
-            nmax = np.where(inside, nmax, -np.inf)
+        inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
+        mn = np.where(da > 0, np.floor(x) + 1 if lopen else np.ceil(x),
+                      np.where(da < 0, np.ceil(y), np.where(inside, -np.inf, np.inf)))
+        mx = np.where(da > 0, np.floor(y),
+                      np.where(da < 0, np.ceil(x) - 1 if lopen else np.floor(x),
+                               np.where(inside, np.inf, -np.inf)))
+        nmin = np.maximum(nmin, mn)
+        nmax = np.minimum(nmax, mx)
     return nmin, nmax
 
 
 def _ranges_exact(p, d, bounds):
     """Sample index range per ray for integer positions p + n*d (the fixed-point march):
-    lo (<) <= p + n*d <= hi exactly, by Python's floor division."""
+    lo (<) <= p + n*d <= hi exactly, by Python's floor division; ``d`` (3,) or per ray."""
+    d = np.broadcast_to(d, p.shape)
     nmin = np.full(p.shape[:-1], -(10 ** 9), np.int64)
     nmax = np.full(p.shape[:-1], 10 ** 9, np.int64)
     for a, (lo, hi, lopen) in enumerate(bounds):
-        da, pa = int(d[a]), p[..., a]
-        if da > 0:
-            nmin = np.maximum(nmin, (lo - pa) // da + 1 if lopen else -((pa - lo) // da))
-            nmax = np.minimum(nmax, (hi - pa) // da)
-        elif da < 0:
-            nmax = np.minimum(nmax, -((pa - lo) // da) - 1 if lopen else (lo - pa) // da)
-            nmin = np.maximum(nmin, -((pa - hi) // da))
-        else:
-            inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
-            nmin = np.where(inside, nmin, 10 ** 9)
-            nmax = np.where(inside, nmax, -(10 ** 9))
+        da, pa = d[..., a], p[..., a]
+        dd = np.where(da == 0, 1, da)
+        inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
+        up_mn = (lo - pa) // dd + 1 if lopen else -((pa - lo) // dd)
+        dn_mx = -((pa - lo) // dd) - 1 if lopen else (lo - pa) // dd
+        nmin = np.maximum(nmin, np.where(da > 0, up_mn, np.where(
+            da < 0, -((pa - hi) // dd), np.where(inside, -(10 ** 9), 10 ** 9))))
+        nmax = np.minimum(nmax, np.where(da > 0, (hi - pa) // dd, np.where(
+            da < 0, dn_mx, np.where(inside, 10 ** 9, -(10 ** 9)))))
     ok = nmax >= nmin
     return np.where(ok, nmin, 0), np.where(ok, nmax - nmin + 1, 0)
 
@@ -152,17 +165,33 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
     gnz = global_nz if global_nz is not None else z_offset + nzl
     if geometry is None:
         geometry = reference_geometry(view, (gnz, ny, nx), spacing)
+    persp = getattr(view, "perspective", None) is not None
     p00, du, dv, dstep, dt = (np.asarray(g, np.float64) if i < 4 else float(g)
-                              for i, g in enumerate(geometry))
+                              for i, g in enumerate(geometry[:5]))
     w, h = view.size
     f32 = np.float32
     px = np.arange(w, dtype=f32)[None, :, None]
     py = np.arange(h, dtype=f32)[:, None, None]
-    p32 = (p00.astype(f32) + px * du.astype(f32)) + py * dv.astype(f32)   # kernel order
+    if persp:
+        # kernel order (ray.h): dir = (dir00 + px*ddu) + py*ddv, scaled to dt µm, sample 0
+        # at eye + n_eye * D, all in float32; values at the float64 step of the same ray
+        n_eye = float(geometry[5])
+        sp32 = np.array(spacing[::-1], dtype=f32)
+        d = (dstep.astype(f32) + px * du.astype(f32)) + py * dv.astype(f32)
+        m = d * sp32
+        d32 = d * (f32(dt) / np.sqrt((m[..., 0] * m[..., 0] + m[..., 1] * m[..., 1])
+                                     + m[..., 2] * m[..., 2]))[..., None]
+        p32 = p00.astype(f32) + f32(n_eye) * d32
+        d64 = (dstep + px.astype(np.float64) * du) + py.astype(np.float64) * dv
+        d64 = d64 * (dt / np.linalg.norm(d64 * np.array(spacing[::-1]), axis=-1))[..., None]
+        dstep = d64
+    else:
+        p32 = (p00.astype(f32) + px * du.astype(f32)) + py * dv.astype(f32)   # kernel order
+        d32 = dstep.astype(f32)
     bounds = [(0.0, nx - 1.0, 0), (0.0, ny - 1.0, 0),
               (float(z_offset), float(z_offset + nzl - 1), 1 if z_offset > 0 else 0)]
     clip = _clip_constraints(view, spacing)
-    n0, cnt = _ranges(p32, dstep.astype(f32), bounds, f32, clip)
+    n0, cnt = _ranges(p32, d32, bounds, f32, clip)
     n0_64, cnt_64 = _ranges(p32.astype(np.float64), dstep, bounds, np.float64, clip)
     ambiguous = int(np.count_nonzero((n0 != n0_64) | (cnt != cnt_64)))
     p = p32.astype(np.float64)
@@ -170,12 +199,12 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
         # the kernel's integers: P0 and D rounded once, the samples inside decided on them
         one = 2.0 ** int(fix_bits)
         p_fix = np.clip(np.rint(p * one), -2.0 ** 30, 2.0 ** 30).astype(np.int64)
-        d_fix = np.rint(dstep.astype(f32).astype(np.float64) * one).astype(np.int64)
+        d_fix = np.rint(np.asarray(d32, np.float64) * one).astype(np.int64)
         fbounds = [(int(round(lo * one)), int(round(hi * one)), lopen)
                    for lo, hi, lopen in bounds]
         n0, cnt = _ranges_exact(p_fix, d_fix, fbounds)
         if clip:   # the clip is decided on the float32 positions, as for the float march
-            cmin, cmax = _interval(p32, dstep.astype(f32), [], f32, clip)
+            cmin, cmax = _interval(p32, d32, [], f32, clip)
             lo = np.maximum(n0, np.clip(cmin, -1e9, 1e9).astype(np.int64))
             hi = np.minimum(n0 + cnt - 1, np.clip(cmax, -1e9, 1e9).astype(np.int64))
             ok = (cnt > 0) & (hi >= lo)
@@ -202,9 +231,10 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
             break
         n = (n0 + i)[act]
         if march == "fixed":
-            pos = (p_fix[act] + n[:, None] * d_fix[None, :]) / one
+            df = np.broadcast_to(d_fix, p_fix.shape)[act]
+            pos = (p_fix[act] + n[:, None] * df) / one
         else:
-            pos = p[act] + n[:, None] * dstep[None, :]
+            pos = p[act] + n[:, None] * np.broadcast_to(dstep, p.shape)[act]
         coords = np.stack([pos[:, 2] - z_offset, pos[:, 1], pos[:, 0]])
         coords[0] = np.clip(coords[0], 0, nzl - 1)
         coords[1] = np.clip(coords[1], 0, ny - 1)

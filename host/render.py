@@ -261,9 +261,10 @@ class Renderer:
             raise RenderError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
         if layout not in _params.LAYOUTS + ("auto",):
             raise RenderError(f"unknown layout {layout!r}; choose from auto, {', '.join(_params.LAYOUTS)}")
-        for k in ("MODE", "VOXEL_TYPE", "LAYOUT"):
+        for k in ("MODE", "VOXEL_TYPE", "LAYOUT", "PERSPECTIVE"):
             if k in build:
-                raise RenderError(f"{k} is chosen per render (mode=, the volume's dtype, layout=)")
+                raise RenderError(f"{k} is chosen per render (mode=, the volume's dtype, "
+                                  f"layout=, the view)")
         self.rt = runtime or Runtime(device)
         if layout == "auto":
             layout = "linear" if self.rt.device.type & cl.device_type.CPU else "cubic"
@@ -279,7 +280,7 @@ class Renderer:
         self.variant, self.layout = variant, layout
         if bin_ is not None:
             self.base_params = {k: v for k, v in bin_.params.items()
-                                if k not in ("MODE", "VOXEL_TYPE")}
+                                if k not in ("MODE", "VOXEL_TYPE", "PERSPECTIVE")}
         else:
             if skip:
                 build["SKIP"] = 1
@@ -327,9 +328,10 @@ class Renderer:
         return self.rt.info
 
     # ------------------------------------------------------------------ helpers
-    def params_for(self, mode: str, dtype) -> dict:
+    def params_for(self, mode: str, dtype, perspective: bool = False) -> dict:
         dt = np.dtype(dtype).name
-        values = _params.resolve(None, **{**self.base_params, "MODE": mode, "VOXEL_TYPE": dt})
+        values = _params.resolve(None, **{**self.base_params, "MODE": mode, "VOXEL_TYPE": dt,
+                                          "PERSPECTIVE": int(bool(perspective))})
         if self.binary is not None:
             try:
                 self.binary.check_values(values)
@@ -416,7 +418,7 @@ class Renderer:
                 f"{view.size[0]}x{view.size[1]} rays of up to {per_ray} samples make up to "
                 f"{total} samples, more than the limit of {MAX_FRAME_SAMPLES} per frame "
                 f"(lscem.render.MAX_FRAME_SAMPLES): use a smaller image or a larger step")
-        values = self.params_for(mode, vol.dtype)
+        values = self.params_for(mode, vol.dtype, perspective=geom.perspective)
         if values["MARCH"] == "fixed":
             limit = 1 << (30 - values["FIX_BITS"])
             if max(gshape) >= limit:
@@ -460,7 +462,9 @@ class Renderer:
         keys, sb = self._skip_table(job) if job.values["SKIP"] else (self._dummy(), (0, 0, 0))
         # the slices actually on the device: another thread may append meanwhile
         frame = _frame.pack(
-            p00=g.p00, du=g.du, dv=g.dv, dstep=g.dstep, cp=job.cp,
+            p00=g.p00, du=g.ddu if g.perspective else g.du, dv=g.ddv if g.perspective else g.dv,
+            dstep=g.dir00 if g.perspective else g.dstep, spacing=g.spacing, n_eye=g.n_eye,
+            cp=job.cp,
             nx=nx, ny=ny, nz=max(dv.nz, 2), z0=vol.z_offset,
             width=w, height=h, lo_open=lo_open, acc=acc,
             z_lo=z_lo, z_hi=z_hi, dt=g.dt, nbx=nbx, nby=nby, sbx=sb[0], sby=sb[1], sbz=sb[2],
@@ -538,62 +542,83 @@ def _fix_bits(values: dict) -> int | None:
 
 def sample_ranges(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int,
                   fix_bits: int | None = None):
-    """(first sample, samples) per ray inside [0,nx-1] x [0,ny-1] x [z_lo, z_hi], each
-    (H, W) int64: a float64 model of ray.h's float bounds, or, with ``fix_bits``
-    (MARCH=fixed), exactly the kernel's integer decision (ray_samples_fixed)."""
+    """(first sample, samples) per ray inside [0,nx-1] x [0,ny-1] x [z_lo, z_hi] and the
+    clip, each (H, W) int64: a float64 model of ray.h's float bounds, or, with
+    ``fix_bits`` (MARCH=fixed), exactly the kernel's integer decision
+    (ray_samples_fixed); perspective rays with each ray's own step."""
     if fix_bits is not None:
         return _fixed_sample_ranges(geom, z_lo, z_hi, lo_open, int(fix_bits))
-    p = geom.origins()
+    if geom.perspective:
+        p32, d32 = _rays32(geom)
+        p, d = p32.astype(np.float64), d32.astype(np.float64)
+    else:
+        p, d = geom.origins(), geom.steps()
     nmin = np.full(p.shape[:2], -np.inf)
     nmax = np.full(p.shape[:2], np.inf)
     nx, ny, _ = geom.dims
     bounds = [(0.0, nx - 1.0, 0), (0.0, ny - 1.0, 0), (z_lo, z_hi, lo_open)]
     for a, (lo, hi, lopen) in enumerate(bounds):
-        d = geom.dstep[a]
-        pa = p[..., a]
-        if d > 0:
-            x, y = (lo - pa) / d, (hi - pa) / d
-            nmin = np.maximum(nmin, np.floor(x) + 1 if lopen else np.ceil(x))
-            nmax = np.minimum(nmax, np.floor(y))
-        elif d < 0:
-            x, y = (lo - pa) / d, (hi - pa) / d
-            nmax = np.minimum(nmax, np.ceil(x) - 1 if lopen else np.floor(x))
-            nmin = np.maximum(nmin, np.ceil(y))
-        else:
-            inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
-            nmin = np.where(inside, nmin, np.inf)
-            nmax = np.where(inside, nmax, -np.inf)
-    nmin, nmax = _clip_ranges(geom, p, nmin, nmax)
+        nmin, nmax = _axis_range(p[..., a], d[..., a], lo, hi, nmin, nmax, lopen)
+    nmin, nmax = _clip_ranges(geom, p, d, nmin, nmax)
     cnt = nmax - nmin + 1
     ok = np.isfinite(cnt) & (cnt > 0)
     return np.where(ok, nmin, 0).astype(np.int64), np.where(ok, cnt, 0).astype(np.int64)
 
 
-def _axis_range(pa, d, lo, hi, nmin, nmax):
-    """lo <= pa + n d <= hi narrows [nmin, nmax] (float64; hi may be inf)."""
-    if d > 0:
-        nmin = np.maximum(nmin, np.ceil((lo - pa) / d))
-        nmax = np.minimum(nmax, np.floor((hi - pa) / d))
-    elif d < 0:
-        nmax = np.minimum(nmax, np.floor((lo - pa) / d))
-        nmin = np.maximum(nmin, np.ceil((hi - pa) / d))
-    else:
-        inside = (pa >= lo) & (pa <= hi)
-        nmin = np.where(inside, nmin, np.inf)
-        nmax = np.where(inside, nmax, -np.inf)
-    return nmin, nmax
+def _steps32(geom: RayGeometry) -> np.ndarray:
+    """Each ray's step as the kernels compute it in float32 (ray.h): the frame's dstep,
+    or, perspective, ray_step_perspective's (dir00 + px*ddu) + py*ddv scaled to dt."""
+    f32 = np.float32
+    if not geom.perspective:
+        return np.broadcast_to(np.asarray(geom.dstep, np.float64).astype(f32),
+                               (geom.height, geom.width, 3))
+    c = {k: np.asarray(getattr(geom, k), np.float64).astype(f32)
+         for k in ("dir00", "ddu", "ddv", "spacing")}
+    px = np.arange(geom.width, dtype=f32)[None, :, None]
+    py = np.arange(geom.height, dtype=f32)[:, None, None]
+    d = (c["dir00"] + px * c["ddu"]) + py * c["ddv"]
+    m = d * c["spacing"]
+    k = f32(geom.dt) / np.sqrt((m[..., 0] * m[..., 0] + m[..., 1] * m[..., 1]) + m[..., 2] * m[..., 2])
+    return d * k[..., None]
 
 
-def _clip_ranges(geom: RayGeometry, p, nmin, nmax):
+def _rays32(geom: RayGeometry):
+    """(sample-0 positions, steps), (H, W, 3) float32 each, as the kernels compute them
+    (ray.h: ray_origin, or perspective: p00 + n_eye * D)."""
+    f32 = np.float32
+    d32 = _steps32(geom)
+    g4 = {k: np.asarray(getattr(geom, k), np.float64).astype(f32) for k in ("p00", "du", "dv")}
+    if geom.perspective:
+        return g4["p00"] + f32(geom.n_eye) * d32, d32
+    px = np.arange(geom.width, dtype=f32)[None, :, None]
+    py = np.arange(geom.height, dtype=f32)[:, None, None]
+    return (g4["p00"] + px * g4["du"]) + py * g4["dv"], d32
+
+
+def _axis_range(pa, d, lo, hi, nmin, nmax, lopen=0):
+    """lo (<) <= pa + n d <= hi narrows [nmin, nmax] (float64; d per ray or one for
+    all; hi may be inf)."""
+    d = np.broadcast_to(d, np.shape(pa))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x, y = (lo - pa) / d, (hi - pa) / d
+    up_mn = np.floor(x) + 1 if lopen else np.ceil(x)
+    dn_mx = np.ceil(x) - 1 if lopen else np.floor(x)
+    inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
+    mn = np.where(d > 0, up_mn, np.where(d < 0, np.ceil(y), np.where(inside, -np.inf, np.inf)))
+    mx = np.where(d > 0, np.floor(y), np.where(d < 0, dn_mx, np.where(inside, np.inf, -np.inf)))
+    return np.maximum(nmin, mn), np.minimum(nmax, mx)
+
+
+def _clip_ranges(geom: RayGeometry, p, d, nmin, nmax):
     """ray.h's clip_range on the float64 model: the box, then each plane."""
-    d = geom.dstep
     if geom.clip_box is not None:
         for a in range(3):
-            nmin, nmax = _axis_range(p[..., a], d[a], geom.clip_box[0][a], geom.clip_box[1][a],
-                                     nmin, nmax)
+            nmin, nmax = _axis_range(p[..., a], d[..., a], geom.clip_box[0][a],
+                                     geom.clip_box[1][a], nmin, nmax)
     for a, b, c, e in np.asarray(geom.planes).reshape(-1, 4):
         s = a * p[..., 0] + b * p[..., 1] + c * p[..., 2]
-        nmin, nmax = _axis_range(s, a * d[0] + b * d[1] + c * d[2], e, np.inf, nmin, nmax)
+        ds = a * d[..., 0] + b * d[..., 1] + c * d[..., 2]
+        nmin, nmax = _axis_range(s, ds, e, np.inf, nmin, nmax)
     return nmin, nmax
 
 
@@ -603,16 +628,13 @@ _FIX_LIMIT = 1 << 30
 def _fixed_sample_ranges(geom: RayGeometry, z_lo, z_hi, lo_open, fix_bits):
     """The fixed-point march's sample ranges, in int64: sample-0 positions from the
     kernel's float32 arithmetic ((p00 + px*du) + py*dv), scaled by 2^fix_bits and
-    rounded to nearest even, clamped to +-2^30; per axis the n with lo (<) <= P + n*D <=
-    hi, by floor division."""
+    rounded to nearest even, clamped to +-2^30; each ray's step likewise; per axis the n
+    with lo (<) <= P + n*D <= hi, by floor division; the clip on the float positions."""
     f32 = np.float32
     one = float(1 << fix_bits)
-    g4 = {k: np.asarray(getattr(geom, k), np.float64).astype(f32) for k in ("p00", "du", "dv", "dstep")}
-    px = np.arange(geom.width, dtype=f32)[None, :, None]
-    py = np.arange(geom.height, dtype=f32)[:, None, None]
-    p32 = (g4["p00"] + px * g4["du"]) + py * g4["dv"]
+    p32, d32 = _rays32(geom)
     P = np.clip(np.rint(p32.astype(np.float64) * one), -_FIX_LIMIT, _FIX_LIMIT).astype(np.int64)
-    D = np.rint(g4["dstep"].astype(np.float64) * one).astype(np.int64)
+    D = np.broadcast_to(np.rint(d32.astype(np.float64) * one).astype(np.int64), P.shape)
     big = 1_000_000_000
     nmin = np.full(P.shape[:2], -big, np.int64)
     nmax = np.full(P.shape[:2], big, np.int64)
@@ -621,22 +643,18 @@ def _fixed_sample_ranges(geom: RayGeometry, z_lo, z_hi, lo_open, fix_bits):
     zh = int(np.rint(float(f32(z_hi)) * one))
     for a, (lo, hi, lopen) in enumerate([(0, (nx - 1) << fix_bits, 0),
                                         (0, (ny - 1) << fix_bits, 0), (zl, zh, lo_open)]):
-        d, pa = int(D[a]), P[..., a]
-        if d > 0:
-            mn = (lo - pa) // d + 1 if lopen else -((pa - lo) // d)
-            mx = (hi - pa) // d
-        elif d < 0:
-            mx = -((pa - lo) // d) - 1 if lopen else (lo - pa) // d
-            mn = -((pa - hi) // d)
-        else:
-            inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
-            mn = np.where(inside, -big, big)
-            mx = np.where(inside, big, -big)
+        d, pa = D[..., a], P[..., a]
+        dd = np.where(d == 0, 1, d)
+        up_mn = (lo - pa) // dd + 1 if lopen else -((pa - lo) // dd)
+        dn_mx = -((pa - lo) // dd) - 1 if lopen else (lo - pa) // dd
+        inside = ((pa > lo) if lopen else (pa >= lo)) & (pa <= hi)
+        mn = np.where(d > 0, up_mn, np.where(d < 0, -((pa - hi) // dd), np.where(inside, -big, big)))
+        mx = np.where(d > 0, (hi - pa) // dd, np.where(d < 0, dn_mx, np.where(inside, big, -big)))
         nmin = np.maximum(nmin, mn)
         nmax = np.minimum(nmax, mx)
     # the clip, on the float positions (ray_samples_fixed)
-    cmin, cmax = _clip_ranges(geom, p32.astype(np.float64), np.full(nmin.shape, -np.inf),
-                              np.full(nmin.shape, np.inf))
+    cmin, cmax = _clip_ranges(geom, p32.astype(np.float64), d32.astype(np.float64),
+                              np.full(nmin.shape, -np.inf), np.full(nmin.shape, np.inf))
     nmin = np.maximum(nmin, np.clip(cmin, -big, big).astype(np.int64))
     nmax = np.minimum(nmax, np.clip(cmax, -big, big).astype(np.int64))
     ok = nmax >= nmin

@@ -78,6 +78,14 @@ class View:
         Up to ``lscem.frame.clip_planes_max()`` (6) planes; each keeps the samples at
         positions p (µm from voxel (0, 0, 0), x, y, z) with ``n . p >= d``: the half-space
         the normal points into, as VTK's clipping planes.  The normal need not be unit.
+    perspective : float or None
+        Full field of view in degrees across the image height (0 < fov < 180): rays
+        from an eye instead of parallel ones.  ``zoom`` narrows it (tan(fov/2) / zoom),
+        ``pan`` moves the eye across the screen (µm).
+    distance : float or None
+        Perspective: the eye's distance from the volume centre in µm, along the view
+        direction (default: the volume's half-diagonal / sin(fov/2), so that the whole
+        volume is in view).
     """
 
     rotate: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -87,6 +95,8 @@ class View:
     step: float = 1.0
     clip_box: tuple | None = None
     clip_planes: tuple = ()
+    perspective: float | None = None
+    distance: float | None = None
 
     def __post_init__(self):
         rot = tuple(float(a) for a in self.rotate)
@@ -113,6 +123,19 @@ class View:
         object.__setattr__(self, "step", float(self.step))
         object.__setattr__(self, "clip_box", _check_box(self.clip_box))
         object.__setattr__(self, "clip_planes", _check_planes(self.clip_planes))
+        if self.perspective is not None:
+            fov = float(self.perspective)
+            if not (math.isfinite(fov) and 0 < fov < 180):
+                raise ViewError(f"perspective field of view must be in (0, 180) degrees, "
+                                f"got {self.perspective!r}")
+            object.__setattr__(self, "perspective", fov)
+        if self.distance is not None:
+            if self.perspective is None:
+                raise ViewError("distance is the perspective eye's; give perspective= too")
+            dist = float(self.distance)
+            if not (math.isfinite(dist) and dist > 0):
+                raise ViewError(f"distance must be a positive number of µm, got {self.distance!r}")
+            object.__setattr__(self, "distance", dist)
 
     def replace(self, **changes) -> "View":
         """A copy with some fields changed."""
@@ -173,10 +196,44 @@ class RayGeometry:
     clip_box: np.ndarray | None = None
     #: clip planes in index space, (k, 4): samples with a.p >= e are taken
     planes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4)))
+    #: µm per index step along x, y, z
+    spacing: np.ndarray = dataclasses.field(default_factory=lambda: np.ones(3))
+    #: perspective: p00 is the eye and pixel (px, py) looks along dir00 + px*ddu + py*ddv
+    #: (index space), each ray's step that direction scaled to dt µm (du, dv are zero;
+    #: dstep is the central ray's step)
+    perspective: bool = False
+    dir00: np.ndarray | None = None
+    ddu: np.ndarray | None = None
+    ddv: np.ndarray | None = None
+    #: perspective: sample 0 of each ray lies n_eye of its steps from the eye
+    n_eye: float = 0.0
+
+    @property
+    def z_order(self) -> int:
+        """+1 where every ray that enters the volume crosses the slices in increasing z
+        (parallel: dstep_z > 0; perspective: the eye above slice 0), -1 in decreasing z
+        (looking from below), 0 where no single order holds (parallel rays along the
+        slices; a perspective eye between the first and the last slice)."""
+        if not self.perspective:
+            return int(np.sign(self.dstep[2]))
+        ez = float(self.p00[2])
+        return 1 if ez < 0 else -1 if ez > self.dims[2] - 1 else 0
+
+    def steps(self) -> np.ndarray:
+        """Each ray's step (index space), shape (height, width, 3), float64."""
+        if not self.perspective:
+            return np.broadcast_to(self.dstep, (self.height, self.width, 3))
+        px = np.arange(self.width, dtype=np.float64)
+        py = np.arange(self.height, dtype=np.float64)
+        d = self.dir00 + px[None, :, None] * self.ddu + py[:, None, None] * self.ddv
+        return d * (self.dt / np.linalg.norm(d * self.spacing, axis=-1))[..., None]
 
     @property
     def max_samples(self) -> int:
         """Upper bound of the samples on any ray (plus one for rounding)."""
+        if self.perspective:                  # a line crosses the box in <= its diagonal
+            diag = float(np.linalg.norm((np.asarray(self.dims) - 1) * self.spacing))
+            return int(math.floor(diag / self.dt)) + 2
         best = math.inf
         for a in range(3):
             d = abs(self.dstep[a])
@@ -186,6 +243,8 @@ class RayGeometry:
 
     def origins(self) -> np.ndarray:
         """Sample-0 positions of all rays, shape (height, width, 3), float64."""
+        if self.perspective:
+            return self.p00 + self.n_eye * self.steps()
         px = np.arange(self.width, dtype=np.float64)
         py = np.arange(self.height, dtype=np.float64)
         return (self.p00 + px[None, :, None] * self.du + py[:, None, None] * self.dv)
@@ -198,7 +257,7 @@ class RayGeometry:
         t = np.asarray(depth_um, np.float64)
         if t.shape != (self.height, self.width):
             raise ValueError(f"depth image must be {self.height}x{self.width}, got {t.shape}")
-        return self.origins()[..., 2] + (t / self.dt) * self.dstep[2]
+        return self.origins()[..., 2] + (t / self.dt) * self.steps()[..., 2]
 
     def as_float4(self) -> dict[str, np.ndarray]:
         """p00, du, dv, dstep as float32 4-vectors for the kernels."""
@@ -256,6 +315,24 @@ def ray_geometry(view: View, shape_zyx: Sequence[int], spacing_zyx: Sequence[flo
         v[np.abs(v) < 1e-12] = 0.0
         return v
 
+    persp = {}
+    if view.perspective is not None:
+        half = math.tan(math.radians(view.perspective) / 2) / view.zoom
+        dist = view.distance
+        if dist is None:
+            dist = 0.5 * float(np.linalg.norm((n - 1) * sp)) / math.sin(math.radians(view.perspective) / 2)
+        pitch_a = 2 * half / max(h - 1, 1)              # screen units per pixel at unit distance
+        eye = (n - 1) / 2 * sp + view.pan[0] * ex + view.pan[1] * ey - dist * ez
+        a0 = ez + (-(w - 1) / 2 * pitch_a) * ex + (-(h - 1) / 2 * pitch_a) * ey
+        half_diag = 0.5 * float(np.linalg.norm((n - 1) * sp))
+        dt_p = view.step / float(np.max(np.abs(ez / sp)))
+        persp = {"perspective": True, "dir00": snap(a0 / sp), "ddu": snap(pitch_a * ex / sp),
+                 "ddv": snap(pitch_a * ey / sp),
+                 "n_eye": float(max(0, math.floor((dist - half_diag) / dt_p) - 1))}
+        p00 = eye / sp
+        du = np.zeros(3)
+        dv = np.zeros(3)
+        pix = dist * pitch_a                              # µm per pixel at the centre
     box = None
     if view.clip_box is not None:
         z0, z1, y0, y1, x0, x1 = view.clip_box
@@ -267,4 +344,4 @@ def ray_geometry(view: View, shape_zyx: Sequence[int], spacing_zyx: Sequence[flo
         planes[i, 3] = d / math.hypot(a, b, c)
     return RayGeometry(p00=p00, du=snap(du), dv=snap(dv), dstep=snap(dstep), dt=dt, pixel=pix,
                        direction=ez, dims=(nx, ny, nz), width=w, height=h, clip_box=box,
-                       planes=planes)
+                       planes=planes, spacing=sp.copy(), **persp)

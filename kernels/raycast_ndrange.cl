@@ -66,7 +66,9 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
     ulong fetched = 0;
     COUNTED(ulong tf_words = 0; ulong fb_words = f.acc != 0 ? 4 * pk.nvalid : 0;)
     mpos3L at = packet_start(&pk);
-    const mstep_t d = march_step(&f);
+    const mstep_t d0 = march_step(&f);
+    (void)d0;
+    const step_t d = PACKET_STEP(&f, pk, d0);
     intL n = (intL)(pk.first);
     for (int i = 0; i < pk.steps; i++) {                /* MARCH */
         int live;

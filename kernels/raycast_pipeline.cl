@@ -163,7 +163,11 @@ STAGE_INLINE void sample_fetch_body(const uint cu, sample_fetch_PARAMS)
     CHAN_OPEN_WRITE(packet_t, meta)
     CHAN_OPEN_WRITE(floatL, samples)
     ulong fetched = 0;
-    const mstep_t d = march_step(&f);
+#if PERSPECTIVE
+    step_t d;                                /* the current packet's (set with it) */
+#else
+    const step_t d = march_step(&f);         /* one for all rays: hoisted */
+#endif
     const int end = ray_begin + ray_count;
     int r = ray_begin + (int)cu;             /* this replica's next packet */
     int left = 0;                            /* samples left of the current packet */
@@ -175,6 +179,9 @@ STAGE_INLINE void sample_fetch_body(const uint cu, sample_fetch_PARAMS)
             CHAN_READ(rays, pk);
             CHAN_WRITE(meta, pk);
             at = packet_start(&pk);
+#if PERSPECTIVE
+            d = PACKET_STEP(&f, pk, d);
+#endif
             left = pk.steps;
             r += NUM_CU;
         }

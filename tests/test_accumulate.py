@@ -171,3 +171,47 @@ def test_fixed_point_march_accumulates_bit_exactly(runtime, variant, mode):
         full = r.render(lscem.Volume(stack[: k + 1], spacing, global_nz=stack.shape[0]),
                         view, mode, **kw)
         np.testing.assert_array_equal(up.partial, full.partial)
+
+
+@pytest.mark.parametrize("mode", ["mip", "nearest", "alpha"])
+@pytest.mark.parametrize("rot", [(0, 0, 0), (25, 15, 0), (180, 0, 0), (160, -20, 10)])
+def test_perspective_accumulation_equals_full_render(renderer, mode, rot):
+    """With the eye above slice 0 (or below the last) every ray crosses the slices in
+    order, so accumulation is exact under perspective too."""
+    stack = smooth_volume((9, 27, 31), np.uint16, seed=11)
+    spacing = (2.0, 0.6, 0.5)
+    view = lscem.View(rotate=rot, size=(30, 26), perspective=50.0)
+    g = lscem.ray_geometry(view, stack.shape, spacing)
+    assert g.z_order == (1 if rot[0] < 90 else -1)
+    kw = _kw(mode, g.z_order < 0)
+    vol = lscem.Volume.growing(stack.shape[1:], stack.shape[0], stack.dtype, spacing)
+    acc = Accumulator(renderer, vol, view, mode, **kw)
+    for k in range(stack.shape[0]):
+        vol.append(stack[k])
+        up = acc.update()
+        if k == 0:
+            continue
+        full = renderer.render(lscem.Volume(stack[: k + 1], spacing, global_nz=stack.shape[0]),
+                               view, mode, **kw)
+        if mode == "alpha":
+            np.testing.assert_allclose(up.partial, full.partial, rtol=0, atol=1e-5)
+        else:
+            np.testing.assert_allclose(up.image, full.image, rtol=1e-5, atol=1e-5 * 4095)
+        if mode == "nearest":
+            np.testing.assert_array_equal(up.partial[..., 2], full.partial[..., 2])
+        assert not up.full_render
+    assert acc.exact
+
+
+def test_perspective_eye_among_the_slices_is_refused(renderer):
+    stack = smooth_volume((9, 27, 31), np.uint16, seed=11)
+    spacing = (2.0, 0.6, 0.5)
+    view = lscem.View(rotate=(90, 0, 0), size=(30, 26), perspective=50.0)
+    assert lscem.ray_geometry(view, stack.shape, spacing).z_order == 0
+    vol = lscem.Volume.growing(stack.shape[1:], stack.shape[0], stack.dtype, spacing)
+    acc = Accumulator(renderer, vol, view, "mip")
+    vol.append(stack[0])
+    with pytest.raises(lscem.RenderError, match="eye above slice 0 or below the last"):
+        acc.update()
+    # a full render of the same view is fine
+    assert renderer.render(lscem.Volume(stack, spacing), view, "mip").samples > 0

@@ -402,3 +402,13 @@ def test_clipped_view_on_the_emulator(emu, runtime, vol, mode):
     full = _reference(runtime, vol, view.replace(clip_box=None, clip_planes=()), mode)
     assert got.samples < full.samples
     _assert_same(got, ref, vol)
+
+
+@pytest.mark.parametrize("mode", ["mip", "nearest"])
+def test_perspective_view_on_the_emulator(emu, runtime, vol, mode):
+    """Perspective: a step per ray, carried with the packet through the rays channel to
+    the fetch stage; the emulator's fixed-point march against PoCL's."""
+    view = lscem.View(rotate=OBLIQUE, size=SIZE, perspective=45.0)
+    got = _emu_renderer(emu).render(vol, view, mode, **_kw(mode))
+    assert got.params["PERSPECTIVE"] == 1 and got.params["MARCH"] == "fixed"
+    _assert_same(got, _reference(runtime, vol, view, mode), vol)

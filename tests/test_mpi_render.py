@@ -46,6 +46,9 @@ sys.path.insert(0, str(SCRIPTS))
 import render_check as rc  # noqa: E402  (the case list: one source of truth)
 
 TOL = 1e-5
+#: perspective rays start each slab at P + first*D (one multiply-add) where the single
+#: render has added D that many times: a few more ulps of position (measured 1.1e-5)
+TOL_PERSPECTIVE = 3e-5
 
 
 def _env(**extra):
@@ -151,13 +154,14 @@ def _compare(key, ref, vrange, got):
     img = got[key + "/img"]
     assert img.shape == ref.image.shape and img.dtype == np.float32, key
     assert int(got[key + "/n"]) == ref.samples > 0, key  # no sample lost or taken twice
+    base = TOL_PERSPECTIVE if ref.geometry.perspective else TOL
     if mode == "alpha":
-        tol = TOL if ert == "2.0" else (1.0 - ERT_DEFAULT) + TOL
+        tol = base if ert == "2.0" else (1.0 - ERT_DEFAULT) + base
         err = float(np.max(np.abs(img - ref.image)))
         assert err <= tol, f"{key}: alpha max abs error {err:.3g} > {tol:.3g}"
         return err
     err = float(np.max(np.abs(img.astype(np.float64) - ref.image))) / vrange
-    assert err <= TOL, f"{key}: max error {err:.3g} of the value range > {TOL}"
+    assert err <= base, f"{key}: max error {err:.3g} of the value range > {base}"
     par = got[key + "/par"]
     if mode == "average":
         np.testing.assert_array_equal(par[..., 1], ref.partial[..., 1], err_msg=key)

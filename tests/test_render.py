@@ -135,7 +135,16 @@ def _check_extremum_depth(f, ref, info, stack, tol):
     k = np.rint(n)
     np.testing.assert_allclose(n, k, rtol=0, atol=1e-3)  # a whole sample index
     assert ((k >= info["n0"][some]) & (k < info["n0"][some] + info["count"][some])).all()
-    pos = g.origins()[some] + k[:, None] * g.dstep[None, :]
+    if f.params["MARCH"] == "fixed":        # the kernel's integer positions exactly
+        from lscem.render import _rays32
+
+        one = 2.0 ** f.params["FIX_BITS"]
+        p32, d32 = _rays32(g)
+        p0 = np.rint(p32.astype(np.float64) * one)[some]
+        d0 = np.rint(np.broadcast_to(d32, p32.shape).astype(np.float64) * one)[some]
+        pos = (p0 + k[:, None] * d0) / one
+    else:
+        pos = g.origins()[some] + k[:, None] * g.steps()[some]
     nz, ny, nx = stack.shape
     coords = np.stack([np.clip(pos[:, 2], 0, nz - 1), np.clip(pos[:, 1], 0, ny - 1),
                        np.clip(pos[:, 0], 0, nx - 1)])
@@ -334,3 +343,93 @@ def test_clip_plane_through_a_ball_leaves_a_disc_of_known_radius(runtime):
     hit = np.isfinite(z)
     assert (z[hit] >= zc - 1e-3).all()                 # nothing taken above the plane
     assert np.sqrt(hit.sum() * 0.25 / np.pi) == pytest.approx(R, abs=0.5)   # the ball's outline
+
+
+PERSPECTIVE_VIEWS = [
+    {"rotate": (0, 0, 0), "perspective": 40.0},
+    {"rotate": (30, 20, 0), "perspective": 60.0, "zoom": 1.3},
+    {"rotate": (180, 0, 0), "perspective": 35.0, "distance": 80.0, "pan": (3.0, -2.0)},
+    {"rotate": (-50, 10, 70), "perspective": 50.0, "clip_planes": ((0.0, 0.3, 1.0, 10.0),)},
+]
+
+
+def test_perspective_geometry_matches_independent_derivation():
+    for kw in PERSPECTIVE_VIEWS:
+        view = lscem.View(size=(40, 30), step=0.8, **kw)
+        g = lscem.ray_geometry(view, (20, 33, 47), SPACING)
+        ref = reference_geometry(view, (20, 33, 47), SPACING)
+        assert g.perspective
+        for a, b in zip((g.p00, g.ddu, g.ddv, g.dir00), ref[:4]):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+        assert g.dt == pytest.approx(ref[4], rel=1e-12) and g.n_eye == ref[5]
+        # each ray's step is dt µm long, and the central ray looks along the view axis
+        steps = g.steps()
+        np.testing.assert_allclose(np.linalg.norm(steps * g.spacing, axis=-1), g.dt, rtol=1e-12)
+
+
+@pytest.mark.parametrize("march", ["float", "fixed"])
+@pytest.mark.parametrize("mode", ["mip", "minip", "average", "nearest", "alpha"])
+@pytest.mark.parametrize("vi", range(len(PERSPECTIVE_VIEWS)))
+def test_perspective_matches_reference(renderers, runtime, vi, mode, march):
+    dtype = np.uint16
+    stack = smooth_volume((20, 33, 47), dtype)
+    vol = lscem.Volume(stack, spacing=SPACING)
+    view = lscem.View(size=(40, 30), step=0.8, **PERSPECTIVE_VIEWS[vi])
+    kw = _kw(mode, dtype)
+    r = renderers[("ndrange", "cubic")] if march == "float" else \
+        Renderer(layout="cubic", runtime=runtime, MARCH="fixed")
+    f = r.render(vol, view, mode, **kw)
+    assert f.params["PERSPECTIVE"] == 1
+    g = f.geometry
+    ref, info = reference_render(stack, SPACING, view, mode, march=march,
+                                 geometry=(g.p00, g.ddu, g.ddv, g.dir00, g.dt, g.n_eye),
+                                 fix_bits=f.params["FIX_BITS"], **kw)
+    assert f.samples == info["samples"] > 0
+    if mode == "alpha":
+        np.testing.assert_allclose(f.partial, ref, rtol=0, atol=1e-5)
+        return
+    tol = 2e-5 * value_range(dtype)
+    np.testing.assert_allclose(f.image, reference_finish(mode, ref), rtol=0, atol=tol)
+    if mode in ("mip", "minip", "average"):
+        np.testing.assert_array_equal(f.partial[..., 1], ref[..., 1])
+    if mode in ("mip", "minip"):
+        _check_extremum_depth(f, ref, info, stack, tol)
+    if mode == "nearest":
+        np.testing.assert_array_equal(f.partial[..., 2], ref[..., 2])
+
+
+@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: "-".join(v))
+@pytest.mark.parametrize("mode", ["mip", "nearest", "alpha"])
+def test_perspective_variants_agree(renderers, variant, mode):
+    stack = smooth_volume((18, 31, 26), np.uint16, seed=3)
+    vol = lscem.Volume(stack, spacing=(1.5, 0.6, 0.6))
+    view = lscem.View(rotate=(35, -25, 10), size=(29, 23), perspective=45.0)
+    kw = _kw(mode, np.uint16)
+    base = renderers[("ndrange", "cubic")].render(vol, view, mode, **kw).partial
+    np.testing.assert_array_equal(renderers[variant].render(vol, view, mode, **kw).partial, base)
+
+
+def test_perspective_cube_has_its_projected_size(runtime):
+    """A cube of side a, centred, seen from the eye at distance D from its centre along
+    z: its silhouette is the near face, a / (D - a/2) wide in units of the distance, so
+    a / (D - a/2) / pitch pixels with pitch = 2 tan(fov/2) / (H - 1)."""
+    shape, spacing, a = (81, 81, 81), (0.5, 0.5, 0.5), 20.0
+    z, y, x = (np.arange(n) * s - (n - 1) / 2 * s for n, s in zip(shape, spacing))
+    cube = ((np.abs(z)[:, None, None] <= a / 2) & (np.abs(y)[None, :, None] <= a / 2)
+            & (np.abs(x)[None, None, :] <= a / 2)).astype(np.float32)
+    fov, dist, size = 30.0, 90.0, 201
+    f = Renderer(runtime=runtime).render(
+        lscem.Volume(cube, spacing),
+        lscem.View(size=(size, size), perspective=fov, distance=dist, step=0.25), "mip")
+    pitch = 2 * np.tan(np.radians(fov) / 2) / (size - 1)
+    # voxel centres within a/2 are 1; trilinear 0.5 lies half a voxel beyond the last
+    a = a + spacing[0]
+    want = a / (dist - a / 2) / pitch
+    row = f.image[size // 2] > 0.5
+    col = f.image[:, size // 2] > 0.5
+    assert row.sum() == pytest.approx(want, abs=1.5) and col.sum() == pytest.approx(want, abs=1.5)
+    # farther away, smaller: parallax the parallel view has not
+    far = Renderer(runtime=runtime).render(
+        lscem.Volume(cube, spacing),
+        lscem.View(size=(size, size), perspective=fov, distance=2 * dist, step=0.25), "mip")
+    assert (far.image[size // 2] > 0.5).sum() == pytest.approx(a / (2 * dist - a / 2) / pitch, abs=1.5)

@@ -75,6 +75,20 @@ def _size(text):
     return parse_size(text)
 
 
+def _fov(text):
+    v = _finite(text)
+    if not 0 < v < 180:
+        raise argparse.ArgumentTypeError(f"must be a field of view in (0, 180) degrees, got {text!r}")
+    return v
+
+
+def _positive_um(text):
+    v = _finite(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive distance in µm, got {text!r}")
+    return v
+
+
 def _clip_box(text):
     return _floats(text, 6, "--clip-box")
 
@@ -114,6 +128,12 @@ def add_view_args(p: argparse.ArgumentParser, *, size_default=(512, 512)) -> Non
                    metavar="NX,NY,NZ,D",
                    help="take only samples p (µm from voxel (0,0,0), x,y,z) with n.p >= D, the "
                         "side the normal points into (repeatable, up to 6)")
+    g.add_argument("--perspective", type=_fov, default=None, metavar="FOV_DEG",
+                   help="perspective projection with this full field of view across the "
+                        "image height (default: parallel)")
+    g.add_argument("--distance", type=_positive_um, default=None, metavar="UM",
+                   help="perspective: the eye's distance from the volume centre in µm "
+                        "(default: the whole volume in view)")
 
 
 def add_render_args(p: argparse.ArgumentParser) -> None:
@@ -189,7 +209,9 @@ def view_from_args(args):
 
     return View(rotate=args.rotate, size=tuple(args.size), zoom=args.zoom, pan=args.pan, step=args.step,
                 clip_box=getattr(args, "clip_box", None),
-                clip_planes=tuple(getattr(args, "clip_plane", ()) or ()))
+                clip_planes=tuple(getattr(args, "clip_plane", ()) or ()),
+                perspective=getattr(args, "perspective", None),
+                distance=getattr(args, "distance", None))
 
 
 def output_path(args) -> Path | None:

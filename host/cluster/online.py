@@ -116,7 +116,10 @@ class _Slab:
         # ranks without a slab sort behind (their images are empty: any place is right)
         last = self.nz_total - 1
         allb = self.bounds + [(last, last)] * (self.size - len(self.bounds))
-        self.order = visibility_order(allb, float(g.dstep[2]))
+        if g.perspective and g.z_order == 0:
+            raise RenderError("online MPI compositing of a perspective view needs the eye "
+                              "above the first slice or below the last")
+        self.order = visibility_order(allb, float(g.z_order))
         w, h = view.size
         self.empty = empty_image((h, w, 4), self.op)
         self._partial = self.empty
@@ -334,7 +337,7 @@ class MPIAccumulator:
     def exact(self) -> bool:
         g = ray_geometry(self.view, (max(self.volume.global_nz, 2),) + self.volume.shape[1:],
                          self.volume.spacing)
-        return g.dstep[2] != 0
+        return g.z_order != 0
 
     def _check(self) -> None:
         if self.slab is not None and self.root._current is not self:

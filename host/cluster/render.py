@@ -590,7 +590,12 @@ class MPIRenderer:
         local = self.renderer.render(dvol.volume, view, mode, **kw)
         render_ms = (time.perf_counter() - t1) * 1e3
         op = OPERATOR_FOR_MODE[mode]
-        order = visibility_order(dvol.bounds, float(local.geometry.dstep[2]))
+        g = local.geometry
+        if g.perspective and g.z_order == 0:
+            raise RenderError("sort-last compositing of a perspective view needs the eye "
+                              "above the first slice or below the last (every ray then "
+                              "crosses the slabs in one order); move it (distance=, rotate=)")
+        order = visibility_order(dvol.bounds, float(g.z_order))
         t2 = time.perf_counter()
         result, cst = composite(self.comm, local.partial, op, order=order, root=self.root,
                                 timeout=self.timeout, abort=self.abort, return_stats=True)

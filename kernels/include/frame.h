@@ -36,6 +36,13 @@
  *   clip_lo, clip_hi   the clip box, index space (x, y, z, 0)
  *   plane0 .. plane5   clip planes (a, b, c, e), index space: samples with
  *                      a x + b y + c z >= e are taken (ray.h, clip_range)
+ *   spacing            µm per index step along x, y, z (perspective rays' lengths)
+ *
+ * PERSPECTIVE=1 reads the geometry differently: every ray comes from the eye, p00, and
+ * pixel (px, py) looks along dstep + px*du + py*dv (index space), scaled per ray to dt
+ * µm per step D (ray.h, ray_step_perspective); its sample 0 is p00 + n_eye*D, n_eye
+ * steps from the eye (a whole number, the same for every ray, short of the volume), so
+ * positions stay small and sample n is (n_eye + n)*dt µm from the eye.
  *
  * -D parameters read: none.
  */
@@ -48,11 +55,12 @@ typedef struct {
     float4 cp;
     int nx, ny, nz, z0;
     int width, height, lo_open, acc;
-    float z_lo, z_hi, dt, pad0;
+    float z_lo, z_hi, dt, n_eye;
     int nbx, nby, sbx, sby;
     int sbz, nplanes, clip_box, pad3;
     float4 clip_lo, clip_hi;
     float4 plane0, plane1, plane2, plane3, plane4, plane5;
+    float4 spacing;
 } frame_t;
 /* FRAME_FIELDS_END */
 

@@ -56,13 +56,28 @@ typedef struct {
 static inline packet_t packet_setup(const frame_t* f, int px0, int py,
                                     __global const float4* restrict prev, partialL* q)
 {
-    pos3L p = ray_origin(f, px0, py);
     intL n0, cnt;
+#if PERSPECTIVE
+    const dir3L dl = ray_step_perspective(f, px0, py);
+    pos3L p;                                    /* sample 0: n_eye steps from the eye */
+    p.x = f->p00.x + f->n_eye * dl.x;
+    p.y = f->p00.y + f->n_eye * dl.y;
+    p.z = f->p00.z + f->n_eye * dl.z;
 #if defined(MARCH_FIXED)
+    const mpos3L d = march_step_fixedL(dl);     /* each lane's step in fixed point */
+    const mpos3L p0 = ray_origin_fixed(p);
+    ray_samples_fixed_perspective(p0, d, f, px0, p, dl, &n0, &cnt);
+#else
+    const dir3L d = dl;
+    ray_samples_perspective(p, d, f, px0, &n0, &cnt);
+#endif
+#elif defined(MARCH_FIXED)
+    pos3L p = ray_origin(f, px0, py);
     const mstep_t d = march_step(f);
     const mpos3L p0 = ray_origin_fixed(p);
     ray_samples_fixed(p0, d, f, px0, p, &n0, &cnt);
 #else
+    pos3L p = ray_origin(f, px0, py);
     ray_samples(p, f, px0, &n0, &cnt);
 #endif
     packet_t pk;
@@ -80,14 +95,19 @@ static inline packet_t packet_setup(const frame_t* f, int px0, int py,
     pk.nend = n0 + cnt;
 #if defined(MARCH_FIXED)
     /* sample n at P0 + n*D exactly (ray.h): the same integers in every slab */
-    pk.x = p0.x + (intL)(pk.first * d.x);
-    pk.y = p0.y + (intL)(pk.first * d.y);
-    pk.z = p0.z + (intL)(pk.first * d.z) - (intL)(f->z0 << FIX_BITS);   /* buffer's frame */
+    pk.x = p0.x + (intL)(pk.first) * d.x;
+    pk.y = p0.y + (intL)(pk.first) * d.y;
+    pk.z = p0.z + (intL)(pk.first) * d.z - (intL)(f->z0 << FIX_BITS);   /* buffer's frame */
+#elif PERSPECTIVE
+    pk.x = p.x + (float)pk.first * d.x;
+    pk.y = p.y + (float)pk.first * d.y;
+    pk.z = p.z + (float)pk.first * d.z - (float)f->z0;   /* into the buffer's frame */
 #else
     pk.x = p.x + (float)pk.first * f->dstep.x;
     pk.y = p.y + (float)pk.first * f->dstep.y;
     pk.z = p.z + (float)pk.first * f->dstep.z - (float)f->z0;   /* into the buffer's frame */
 #endif
+
 #if LANES_TAIL_PAD
     UNROLL
     for (int i = 0; i < LANES_TAIL_PAD; i++)
@@ -125,9 +145,35 @@ static inline floatL march_fetch(VOLUME_ARG, mpos3L q, const frame_t* f,
 #endif
 }
 
+/* The step the march adds: the frame's (parallel, hoisted out of the loops) or the
+ * packet's own (perspective). */
+#if PERSPECTIVE
+/* Recomputed from the packet's pixel with the set-up's own operations (the same bits):
+ * cheaper than widening every channel element by three vectors. */
+typedef mpos3L step_t;
+#define PACKET_STEP(f, pk, d0) packet_step_(f, &(pk))
+static inline step_t packet_step_(const frame_t* f, const packet_t* pk)
+{
+    const int py = pk->pixel / f->width;
+    const dir3L dl = ray_step_perspective(f, pk->pixel - py * f->width, py);
+#if defined(MARCH_FIXED)
+    return march_step_fixedL(dl);
+#else
+    step_t d;
+    d.x = dl.x;
+    d.y = dl.y;
+    d.z = dl.z;
+    return d;
+#endif
+}
+#else
+typedef mstep_t step_t;
+#define PACKET_STEP(f, pk, d0) (d0)
+#endif
+
 /* The only loop-carried value of MARCH: three integer additions (MARCH_FIXED: II 1 on
  * an FPGA) or three float additions (MARCH_FLOAT: the II of a float add's latency). */
-static inline void march_advance(mpos3L* q, mstep_t d)
+static inline void march_advance(mpos3L* q, step_t d)
 {
     q->x += d.x;
     q->y += d.y;

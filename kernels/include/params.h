@@ -30,6 +30,12 @@
 #error "FIX_BITS must be in 8..20"
 #endif
 
+#ifndef PERSPECTIVE
+#error "PERSPECTIVE (0: parallel rays, 1: perspective) is required"
+#elif PERSPECTIVE != 0 && PERSPECTIVE != 1
+#error "PERSPECTIVE must be 0 or 1"
+#endif
+
 /* MODE */
 #if defined(MODE_MIP) + defined(MODE_MINIP) + defined(MODE_AVERAGE) + defined(MODE_NEAREST) + defined(MODE_ALPHA) != 1
 #error "exactly one of -DMODE_MIP, -DMODE_MINIP, -DMODE_AVERAGE, -DMODE_NEAREST, -DMODE_ALPHA is required"

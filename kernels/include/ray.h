@@ -218,4 +218,140 @@ static inline void ray_samples_fixed(mpos3L p, mstep_t d, const frame_t* f, int 
 }
 #endif
 
+#if PERSPECTIVE
+/*
+ * Perspective (PERSPECTIVE=1): every ray starts at the eye, p00, and lane l looks along
+ * its own direction, scaled once, in set-up, to dt µm per step, so that the march is
+ * additions only, as in the parallel case, and n*dt is the distance from the eye.  The
+ * admissible n are decided with the same formulas, lane-wise (the step's sign differs
+ * between lanes): n_range_axisL, and the fixed-point march's n_range_axis_fixedL.
+ */
+typedef struct {
+    floatL x, y, z;
+} dir3L;
+
+static inline dir3L ray_step_perspective(const frame_t* f, int px0, int py)
+{
+    floatL fpx = (float)px0 + LANE_INDEX;
+    float fpy = (float)py;
+    dir3L d;
+    d.x = (f->dstep.x + fpx * f->du.x) + fpy * f->dv.x;
+    d.y = (f->dstep.y + fpx * f->du.y) + fpy * f->dv.y;
+    d.z = (f->dstep.z + fpx * f->du.z) + fpy * f->dv.z;
+    floatL mx = d.x * f->spacing.x, my = d.y * f->spacing.y, mz = d.z * f->spacing.z;
+    floatL k = f->dt / sqrt((mx * mx + my * my) + mz * mz);
+    d.x *= k;
+    d.y *= k;
+    d.z *= k;
+    return d;
+}
+
+/* n_range_axis with a step of each lane's own (all three cases, selected lane-wise). */
+static inline void n_range_axisL(floatL p, floatL d, float lo, float hi, int lo_open,
+                                 floatL* nmin, floatL* nmax)
+{
+    floatL a = (lo - p) / d, b = (hi - p) / d;      /* d = 0: not selected below */
+    floatL up_mn = lo_open ? floor(a) + 1.0f : ceil(a);
+    floatL up_mx = floor(b);
+    floatL dn_mx = lo_open ? ceil(a) - 1.0f : floor(a);
+    floatL dn_mn = ceil(b);
+    floatL inside_lo = lo_open ? select((floatL)(0.0f), (floatL)(1.0f), p > lo)
+                               : select((floatL)(0.0f), (floatL)(1.0f), p >= lo);
+    floatL inside = select((floatL)(0.0f), inside_lo, p <= hi);
+    floatL z_mn = select((floatL)(LSCEM_NBIG), (floatL)(-LSCEM_NBIG), inside > 0.5f);
+    floatL z_mx = select((floatL)(-LSCEM_NBIG), (floatL)(LSCEM_NBIG), inside > 0.5f);
+    floatL mn = select(select(z_mn, dn_mn, d < 0.0f), up_mn, d > 0.0f);
+    floatL mx = select(select(z_mx, dn_mx, d < 0.0f), up_mx, d > 0.0f);
+    *nmin = fmax(*nmin, clamp(mn, -LSCEM_NBIG, LSCEM_NBIG));
+    *nmax = fmin(*nmax, clamp(mx, -LSCEM_NBIG, LSCEM_NBIG));
+}
+
+/* clip_range with each lane's step. */
+static inline void clip_rangeL(pos3L p, dir3L d, const frame_t* f, floatL* nmin, floatL* nmax)
+{
+    if (f->clip_box) {
+        n_range_axisL(p.x, d.x, f->clip_lo.x, f->clip_hi.x, 0, nmin, nmax);
+        n_range_axisL(p.y, d.y, f->clip_lo.y, f->clip_hi.y, 0, nmin, nmax);
+        n_range_axisL(p.z, d.z, f->clip_lo.z, f->clip_hi.z, 0, nmin, nmax);
+    }
+    for (int i = 0; i < CLIP_PLANES; i++) {
+        if (i < f->nplanes) {
+            float4 a = frame_plane(f, i);
+            floatL s = (a.x * p.x + a.y * p.y) + a.z * p.z;
+            floatL ds = (a.x * d.x + a.y * d.y) + a.z * d.z;
+            n_range_axisL(s, ds, a.w, LSCEM_NBIG, 0, nmin, nmax);
+        }
+    }
+}
+
+/* ray_samples for perspective rays (float march). */
+static inline void ray_samples_perspective(pos3L p, dir3L d, const frame_t* f, int px0,
+                                           intL* n0, intL* count)
+{
+    floatL nmin = (floatL)(-LSCEM_NBIG), nmax = (floatL)(LSCEM_NBIG);
+    n_range_axisL(p.x, d.x, 0.0f, (float)(f->nx - 1), 0, &nmin, &nmax);
+    n_range_axisL(p.y, d.y, 0.0f, (float)(f->ny - 1), 0, &nmin, &nmax);
+    n_range_axisL(p.z, d.z, f->z_lo, f->z_hi, f->lo_open, &nmin, &nmax);
+    clip_rangeL(p, d, f, &nmin, &nmax);
+    floatL inside = select((floatL)(0.0f), (floatL)(1.0f),
+                           (nmax >= nmin) && ((float)px0 + LANE_INDEX < (float)f->width));
+    *n0 = cvt_intL(nmin);
+    *count = cvt_intL(select((floatL)(0.0f), nmax - nmin + 1.0f, inside > 0.5f));
+}
+
+#if defined(MARCH_FIXED)
+/* Each lane's step in fixed point (rounded once, to nearest even). */
+static inline mpos3L march_step_fixedL(dir3L d)
+{
+    mpos3L q;
+    q.x = cvt_intL_sat_rte(d.x * FIX_ONE);
+    q.y = cvt_intL_sat_rte(d.y * FIX_ONE);
+    q.z = cvt_intL_sat_rte(d.z * FIX_ONE);
+    return q;
+}
+
+/* floor(a / b) lane-wise, b != 0 in every lane. */
+static inline intL floor_divLL(intL a, intL b)
+{
+    intL q = a / b;
+    intL r = a - q * b;
+    intL low = select(r > 0, r < 0, b > 0);      /* truncation rounded up */
+    return q - select((intL)(0), (intL)(1), low);
+}
+
+/* n_range_axis_fixed with each lane's integer step. */
+static inline void n_range_axis_fixedL(intL p, intL d, int lo, int hi, int lo_open,
+                                       intL* nmin, intL* nmax)
+{
+    intL dd = select(d, (intL)(1), d == 0);      /* no division by zero */
+    intL up_mn = lo_open ? floor_divLL((intL)(lo) - p, dd) + 1 : -floor_divLL(p - (intL)(lo), dd);
+    intL up_mx = floor_divLL((intL)(hi) - p, dd);
+    intL dn_mx = lo_open ? -floor_divLL(p - (intL)(lo), dd) - 1 : floor_divLL((intL)(lo) - p, dd);
+    intL dn_mn = -floor_divLL(p - (intL)(hi), dd);
+    intL inside = (lo_open ? (p > (intL)(lo)) : (p >= (intL)(lo))) && (p <= (intL)(hi));
+    intL z_mn = select((intL)(LSCEM_NBIG_INT), (intL)(-LSCEM_NBIG_INT), inside);
+    intL z_mx = select((intL)(-LSCEM_NBIG_INT), (intL)(LSCEM_NBIG_INT), inside);
+    *nmin = max(*nmin, select(select(z_mn, dn_mn, d < 0), up_mn, d > 0));
+    *nmax = min(*nmax, select(select(z_mx, dn_mx, d < 0), up_mx, d > 0));
+}
+
+/* ray_samples_fixed for perspective rays: lane steps dfix, the clip on the float ones. */
+static inline void ray_samples_fixed_perspective(mpos3L p, mpos3L dfix, const frame_t* f,
+                                                 int px0, pos3L pf, dir3L df,
+                                                 intL* n0, intL* count)
+{
+    floatL cmin = (floatL)(-LSCEM_NBIG), cmax = (floatL)(LSCEM_NBIG);
+    clip_rangeL(pf, df, f, &cmin, &cmax);
+    intL nmin = cvt_intL(cmin), nmax = cvt_intL(cmax);
+    n_range_axis_fixedL(p.x, dfix.x, 0, (f->nx - 1) << FIX_BITS, 0, &nmin, &nmax);
+    n_range_axis_fixedL(p.y, dfix.y, 0, (f->ny - 1) << FIX_BITS, 0, &nmin, &nmax);
+    n_range_axis_fixedL(p.z, dfix.z, convert_int_rte(f->z_lo * FIX_ONE),
+                        convert_int_rte(f->z_hi * FIX_ONE), f->lo_open, &nmin, &nmax);
+    intL inside = (nmax >= nmin) && ((intL)(px0) + cvt_intL(LANE_INDEX) < (intL)(f->width));
+    *n0 = select((intL)(0), nmin, inside);
+    *count = select((intL)(0), nmax - nmin + 1, inside);
+}
+#endif
+#endif /* PERSPECTIVE */
+
 #endif /* LSCEM_RAY_H */

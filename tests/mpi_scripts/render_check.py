@@ -39,6 +39,9 @@ VIEWS = [
     # clipped: a box and two planes cut across the slab boundaries
     {"rotate": (25, 15, 0), "clip_box": (2.0, 40.0, 1.0, 20.0, 0.0, 22.0),
      "clip_planes": ((0.2, 0.1, 1.0, 9.0), (1.0, -1.0, 0.3, -5.0))},
+    # perspective, the eye above slice 0 and below the last: one slab order per view
+    {"rotate": (20, 10, 0), "perspective": 50.0},
+    {"rotate": (170, 15, 0), "perspective": 40.0},
 ]
 MODES = ["mip", "minip", "average", "nearest", "alpha"]
 SIZE = (40, 32)

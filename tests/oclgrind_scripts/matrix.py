@@ -77,17 +77,25 @@ def main(which: str) -> int:
         for mode in ("mip", "alpha", "nearest"):
             for variant in ("ndrange", "pipeline"):
                 cases.append(("render", mode, variant, "cubic", True, (-25.0, 35.0, 10.0)))
+        # perspective rays (a step per lane, carried with the packet) with a clip box and
+        # plane, in both marches
+        for variant in ("ndrange", "pipeline"):
+            for march in ("float", "fixed"):
+                cases.append(("render", "mip", variant, "cubic", False, (25.0, 15.0, 0.0),
+                              {"perspective": 45.0, "clip_box": (1.0, 20.0, 1.0, 14.0, 0.5, 18.0),
+                               "clip_planes": ((0.3, 0.0, 1.0, 5.0),)}, march))
     if which in ("accumulate", "all"):
         for mode, rot in (("mip", (20.0, 30.0, 0.0)), ("alpha", (160.0, 20.0, 0.0)),
                           ("nearest", (20.0, 30.0, 0.0)), ("average", (150.0, 30.0, 10.0))):
             for variant in ("ndrange", "pipeline"):
                 for layout in ("linear", "cubic"):
                     cases.append(("accumulate", mode, variant, layout, False, rot))
-    for kind, mode, variant, layout, skip, rot in cases:
+    for kind, mode, variant, layout, skip, rot, *extra in cases:
+        view_kw, march = (extra + [{}, "float"])[:2] if extra else ({}, "float")
         stack = volume(1, empty_half=skip)
-        view = lscem.View(rotate=rot, size=SIZE)
-        r_og = lscem.Renderer(runtime=og, variant=variant, layout=layout, skip=skip)
-        r_pc = lscem.Renderer(runtime=pocl, variant="ndrange", layout=layout)
+        view = lscem.View(rotate=rot, size=SIZE, **view_kw)
+        r_og = lscem.Renderer(runtime=og, variant=variant, layout=layout, skip=skip, MARCH=march)
+        r_pc = lscem.Renderer(runtime=pocl, variant="ndrange", layout=layout, MARCH=march)
         if kind == "render":
             vol = lscem.Volume(stack, SPACING)
             a = r_og.render(vol, view, mode, **kw(mode)).image
