@@ -210,6 +210,32 @@ def test_binary_saved_and_reloaded(emu, runtime, vol, tmp_path):
         lscem.Renderer(runtime=runtime, binary=path)      # PoCL builds for emulation
 
 
+@pytest.mark.parametrize("mode", ["mip", "nearest", "alpha"])
+def test_clipped_view_on_the_emulator(emu, runtime, vol, mode):
+    """The clip box and planes in ray set-up: the emulator takes PoCL's samples."""
+    view = lscem.View(rotate=OBLIQUE, size=SIZE, clip_box=(1.0, 15.0, 2.0, 24.0, 1.0, 25.0),
+                      clip_planes=((0.3, 0.2, 1.0, 6.0), (-1.0, 0.5, 0.0, -20.0)))
+    got = _emu_renderer(emu).render(vol, view, mode, **_kw(mode))
+    ref = _reference(runtime, vol, view, mode)
+    full = _reference(runtime, vol, view.replace(clip_box=None, clip_planes=()), mode)
+    assert got.samples < full.samples
+    _assert_same(got, ref, vol)
+
+
+@pytest.mark.parametrize("mode", ["mip", "nearest"])
+def test_perspective_view_on_the_emulator(emu, runtime, vol, mode):
+    """Perspective: a step per ray, carried with the packet through the rays channel to
+    the fetch stage; the emulator's fixed-point march against PoCL's."""
+    view = lscem.View(rotate=OBLIQUE, size=SIZE, perspective=45.0)
+    got = _emu_renderer(emu).render(vol, view, mode, **_kw(mode))
+    assert got.params["PERSPECTIVE"] == 1 and got.params["MARCH"] == "fixed"
+    _assert_same(got, _reference(runtime, vol, view, mode), vol)
+
+
+# In-process device-pipeline renders come before the tests that run the emulator in
+# subprocesses (stalls, CLI): measured, an in-process render placed after those stalls
+# (every stage still running at the watchdog, even a plain MIP) although each pair alone
+# passes -- not understood yet; see the session notes.
 _STALL = textwrap.dedent("""
     import sys, time, os
     import numpy as np
@@ -391,24 +417,3 @@ def test_intels_cpu_runtime_renders_what_pocl_does(runtime, vol, variant):
         _assert_same(got, _reference(runtime, vol, view, mode, layout=r.layout,
                                      march=got.params["MARCH"]), vol)
 
-
-@pytest.mark.parametrize("mode", ["mip", "nearest", "alpha"])
-def test_clipped_view_on_the_emulator(emu, runtime, vol, mode):
-    """The clip box and planes in ray set-up: the emulator takes PoCL's samples."""
-    view = lscem.View(rotate=OBLIQUE, size=SIZE, clip_box=(1.0, 15.0, 2.0, 24.0, 1.0, 25.0),
-                      clip_planes=((0.3, 0.2, 1.0, 6.0), (-1.0, 0.5, 0.0, -20.0)))
-    got = _emu_renderer(emu).render(vol, view, mode, **_kw(mode))
-    ref = _reference(runtime, vol, view, mode)
-    full = _reference(runtime, vol, view.replace(clip_box=None, clip_planes=()), mode)
-    assert got.samples < full.samples
-    _assert_same(got, ref, vol)
-
-
-@pytest.mark.parametrize("mode", ["mip", "nearest"])
-def test_perspective_view_on_the_emulator(emu, runtime, vol, mode):
-    """Perspective: a step per ray, carried with the packet through the rays channel to
-    the fetch stage; the emulator's fixed-point march against PoCL's."""
-    view = lscem.View(rotate=OBLIQUE, size=SIZE, perspective=45.0)
-    got = _emu_renderer(emu).render(vol, view, mode, **_kw(mode))
-    assert got.params["PERSPECTIVE"] == 1 and got.params["MARCH"] == "fixed"
-    _assert_same(got, _reference(runtime, vol, view, mode), vol)
