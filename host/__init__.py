@@ -23,6 +23,7 @@ from .params import PARAMS, PRESETS, MODES  # noqa: E402
 from .view import View, ray_geometry, rotation_matrix  # noqa: E402
 from .volume import Volume, VolumeError  # noqa: E402
 from .transfer import TransferFunction  # noqa: E402
+from .shading import Shading  # noqa: E402
 from .render import Renderer, Frame, RenderError  # noqa: E402
 
 # Bound after the submodule import, so `lscem.phantom` stays the function even once
@@ -32,4 +33,4 @@ from .phantom import phantom  # noqa: E402
 
 __all__ = ["__version__", "View", "Volume", "VolumeError", "TransferFunction", "Renderer", "Frame",
            "RenderError", "PARAMS", "PRESETS", "MODES", "phantom", "ray_geometry",
-           "rotation_matrix"]
+           "rotation_matrix", "Shading"]

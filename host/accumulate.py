@@ -75,14 +75,21 @@ class Accumulator:
         Mode parameters, fixed for the whole accumulation.  When left out they are
         computed from the slices present at the first update (Otsu's threshold, the
         default transfer function) and then kept, so that every update uses the same.
+    shading : lscem.Shading, optional
+        Gradient shading (alpha, nearest).  A sample's gradient needs the slice after
+        it, so the newest cell cannot be shaded yet: after k slices the image holds the
+        samples up to slice k - 2 (a lag of one slice), and once the volume's last
+        slice (its capacity) has arrived, all of them -- the full render's image.
     """
 
     def __init__(self, renderer: Renderer, volume: Volume, view: View, mode: str = "mip", *,
-                 threshold: float | None = None, tf=None, ert: float = ERT_DEFAULT):
+                 threshold: float | None = None, tf=None, ert: float = ERT_DEFAULT,
+                 shading=None):
         if not isinstance(renderer, Renderer):
             raise RenderError("Accumulator needs a lscem.Renderer")
         self.renderer, self.volume, self.mode = renderer, volume, mode
-        self._kw = dict(threshold=threshold, tf=tf, ert=ert)
+        self._kw = dict(threshold=threshold, tf=tf, ert=ert, shading=shading)
+        self._cov = 0                          # slices up to which the image is composited
         self._job = None
         self.view = view
         rt = renderer.rt
@@ -152,6 +159,18 @@ class Accumulator:
         """A slab that starts above slice 0 renders nothing until it holds a cell."""
         return nz >= (2 if self.volume.z_offset > 0 else 1)
 
+    def _cover(self, nz: int) -> int:
+        """Slices the image composites once ``nz`` are in the volume: all, or, shaded,
+        all but the newest until the last has arrived (class docstring)."""
+        if self._kw.get("shading") is None:
+            return nz
+        last = self.volume.z_offset + nz >= self.volume.global_shape[0]
+        return nz if last else nz - 1
+
+    @property
+    def shaded(self) -> bool:
+        return self._kw.get("shading") is not None
+
     def update(self) -> AccumUpdate:
         """Composite every slice appended since the last update (one launch)."""
         with self._lock:
@@ -162,11 +181,15 @@ class Accumulator:
             first, self.nz_done = self.nz_done, nz
             z0 = self.volume.z_offset
             slices = [z0 + k for k in range(first, nz)]
-            if not self.exact or first == 0:
-                ms = self._launch(*self._span(0, nz), acc=0)
+            prev, cov = self._cov, self._cover(nz)
+            if cov == prev or not self._renderable(cov):   # shaded: waits for the next slice
+                return self._result(slices, 0.0, False)
+            self._cov = cov
+            if not self.exact or prev == 0:
+                ms = self._launch(*self._span(0, cov), acc=0)
                 return self._result(slices, ms, not self.exact)
             behind = self._job.geometry.z_order > 0
-            ms = self._launch(*self._span(first, nz), acc=1 if behind else 2)
+            ms = self._launch(*self._span(prev, cov), acc=1 if behind else 2)
             return self._result(slices, ms, False)
 
     def set_view(self, view: View) -> AccumUpdate:
@@ -179,11 +202,14 @@ class Accumulator:
             self._job = None
             nz = self.volume.nz
             if not self._renderable(nz):
-                self.nz_done = 0
+                self.nz_done = self._cov = 0
                 return self._result([], 0.0, True)
             self.nz_done = nz
             self._prepare()
-            ms = self._launch(*self._span(0, nz), acc=0)
+            self._cov = self._cover(nz)
+            if not self._renderable(self._cov):
+                return self._result([], 0.0, True)
+            ms = self._launch(*self._span(0, self._cov), acc=0)
             z0 = self.volume.z_offset
             return self._result([z0 + k for k in range(nz)], ms, True)
 
@@ -201,12 +227,12 @@ class Accumulator:
     def _result(self, slices, ms, full) -> AccumUpdate:
         h, w = self.view.size[1], self.view.size[0]
         partial = np.empty((h, w, 4), np.float32)
-        if self.nz_done:
+        if self._cov:
             cl.enqueue_copy(self.renderer.rt.queue, partial, self._fb[self._cur]).wait()
             self._start_readback()
         else:
             partial[:] = 0
-        image, depth = finish(self.mode, partial)
+        image, depth = finish(self.mode, partial, shaded=self.shaded)
         return AccumUpdate(slices=slices, kernel_ms=ms, image=image, partial=partial,
                            nz=self.nz_done, full_render=full, depth=depth)
 
@@ -224,7 +250,7 @@ class Accumulator:
     def _poll(self) -> None:
         p = self._pending
         if p is not None and p[0].command_execution_status == cl.command_execution_status.COMPLETE:
-            image, _ = finish(self.mode, self._host[p[1]])
+            image, _ = finish(self.mode, self._host[p[1]], shaded=self.shaded)
             self._display = (image, p[2])
             self._pending = None
 

@@ -203,7 +203,7 @@ class EmulatedPipeline(Strategy):
     def _channel_sizes(self, values) -> dict[str, int]:
         """Element bytes of each channel (sizeof of packet_t, floatL, pixels_t), asked of
         the device."""
-        key = ("sizes", values["LANES"])
+        key = ("sizes", values["LANES"], values.get("SHADE", 0))
         if key not in self._channels:
             out = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, size=12)
             self.rt.kernel(self.kernel_file, values, "channel_sizes")(

@@ -129,6 +129,13 @@ PARAMS: dict[str, Param] = {
             lambda v: v in (0, 1), "0 or 1",
         ),
         Param(
+            "SHADE", 0,
+            "Gradient shading (1: six more samples per sample give a central-difference "
+            "gradient; Blinn-Phong with a head light for alpha and nearest) or none (0). "
+            "Chosen per render from its shading.",
+            lambda v: v in (0, 1), "0 or 1",
+        ),
+        Param(
             "MODE", "mip",
             "Compositing mode compiled into the pipeline.",
             lambda v: v in MODES, "one of " + ", ".join(MODES),

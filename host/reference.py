@@ -146,7 +146,7 @@ def _ranges_exact(p, d, bounds):
 
 def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert=None,
                      tf_size=256, z_offset=0, global_nz=None, geometry=None, march="float",
-                     fix_bits=16):
+                     fix_bits=16, shading=None):
     """Render ``stack`` (z, y, x) in float64; returns (partial (H, W, 4), info dict).
 
     ``stack`` may be one part of a larger volume: its first slice has global index
@@ -157,6 +157,13 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
     a test can hand both sides bit-identical float32 ray parameters (after checking
     separately that the two geometries agree).  ``march``/``fix_bits``: the kernel's
     MARCH and FIX_BITS (see the module docstring).
+
+    ``shading`` (an object with ambient, diffuse, specular, shininess, gradient_opacity:
+    lscem.Shading) shades alpha and nearest: the gradient by central differences of the
+    trilinear field one voxel either side along each axis (neighbour positions clamped
+    to the stack's box, as the kernels clamp every position), in value units per µm;
+    Blinn-Phong with the light at the eye, two-sided; gradient-modulated opacity
+    ``min(1, |g| / gradient_opacity)``; nearest keeps the hit's shade factor in w.
     """
     if march not in ("float", "fixed"):
         raise ValueError(f"march must be 'float' or 'fixed', got {march!r}")
@@ -224,6 +231,33 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
         src = np.linspace(0, 1, tf.table.shape[0])
         table = np.stack([np.interp(u_rows, src, tf.table[:, c]) for c in range(4)], axis=1)
         table[:, 3] = 1 - (1 - table[:, 3]) ** (dt / tf.unit)
+    sp64 = np.array(spacing[::-1], dtype=np.float64)
+    if shading is not None:
+        if persp:      # towards the eye along each ray
+            light = -(np.broadcast_to(dstep, (h, w, 3)) * sp64)
+        else:
+            rot = Rotation.from_euler("xyz", view.rotate, degrees=True).as_matrix()
+            light = np.broadcast_to(-rot.T[:, 2], (h, w, 3))
+        light = light / np.linalg.norm(light, axis=-1, keepdims=True)
+
+    def fetch(pos):
+        coords = np.stack([pos[:, 2] - z_offset, pos[:, 1], pos[:, 0]])
+        coords[0] = np.clip(coords[0], 0, nzl - 1)
+        coords[1] = np.clip(coords[1], 0, ny - 1)
+        coords[2] = np.clip(coords[2], 0, nx - 1)
+        return ndimage.map_coordinates(vol, coords, order=1, mode="nearest")
+
+    def shade_terms(pos, lt):
+        g = np.empty_like(pos)
+        for a in range(3):
+            e = np.zeros(3)
+            e[a] = 1.0
+            g[:, a] = (fetch(pos + e) - fetch(pos - e)) / (2 * sp64[a])
+        gm = np.linalg.norm(g, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ndl = np.where(gm > 0, np.abs(np.sum(g * lt, axis=1)) / gm, 0.0)
+        return np.minimum(ndl, 1.0), gm
+
     done = np.zeros((h, w), bool)
     for i in range(int(cnt.max(initial=0))):
         act = (cnt > i) & ~done
@@ -235,11 +269,11 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
             pos = (p_fix[act] + n[:, None] * df) / one
         else:
             pos = p[act] + n[:, None] * np.broadcast_to(dstep, p.shape)[act]
-        coords = np.stack([pos[:, 2] - z_offset, pos[:, 1], pos[:, 0]])
-        coords[0] = np.clip(coords[0], 0, nzl - 1)
-        coords[1] = np.clip(coords[1], 0, ny - 1)
-        coords[2] = np.clip(coords[2], 0, nx - 1)
-        v = ndimage.map_coordinates(vol, coords, order=1, mode="nearest")
+        v = fetch(pos)
+        if shading is not None:
+            ndl, gm = shade_terms(pos, light[act])
+            lit = shading.ambient + shading.diffuse * ndl
+            spec = shading.specular * ndl ** shading.shininess
         o = out[act]
         if mode in ("mip", "minip"):
             win = v > o[:, 0] if mode == "mip" else v < o[:, 0]   # the first extremum
@@ -254,6 +288,8 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
             o[hit, 0] = v[hit]
             o[hit, 1] = n[hit] * dt
             o[hit, 2] = 1
+            if shading is not None:
+                o[hit, 3] = (lit + spec)[hit]
             d = done[act]
             d[hit] = True
             done[act] = d
@@ -262,6 +298,10 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
             k = np.minimum(u.astype(np.int64), size - 2)
             f = (u - k)[:, None]
             c = table[k] + f * (table[k + 1] - table[k])
+            if shading is not None:
+                if shading.gradient_opacity is not None:
+                    c[:, 3] *= np.minimum(gm / shading.gradient_opacity, 1.0)
+                c[:, :3] = c[:, :3] * lit[:, None] + spec[:, None]
             wgt = (1 - o[:, 3]) * c[:, 3]
             o[:, :3] += wgt[:, None] * c[:, :3]
             o[:, 3] += wgt
@@ -274,13 +314,14 @@ def reference_render(stack, spacing, view, mode, *, threshold=None, tf=None, ert
                  "n0": n0, "count": cnt}
 
 
-def reference_finish(mode, partial):
-    """Display image from a reference partial image (as :func:`lscem.render.finish`)."""
+def reference_finish(mode, partial, shaded=False):
+    """Display image from a reference partial image (as :func:`lscem.render.finish`;
+    shaded nearest: value times shade)."""
     p = partial
     if mode in ("mip", "minip"):
         return np.where(p[..., 1] > 0, p[..., 0], 0.0)
     if mode == "average":
         return np.where(p[..., 1] > 0, p[..., 0] / np.maximum(p[..., 1], 1), 0.0)
     if mode == "nearest":
-        return np.where(p[..., 2] > 0, p[..., 0], 0.0)
+        return np.where(p[..., 2] > 0, p[..., 0] * (p[..., 3] if shaded else 1.0), 0.0)
     return p

@@ -70,15 +70,17 @@ class Frame:
     strategy: str = ""           #: launch strategy (lscem.launch)
     threshold: float | None = None  #: nearest: the threshold used (given or Otsu's)
     tf: TransferFunction | None = None  #: alpha: the transfer function used
+    shading: Any = None          #: lscem.Shading where the render was shaded
 
     @property
     def msamples_per_s(self) -> float:
         return self.samples / (self.kernel_ms * 1e3) if self.kernel_ms > 0 else math.inf
 
 
-def finish(mode: str, partial: np.ndarray):
+def finish(mode: str, partial: np.ndarray, shaded: bool = False):
     """The display image and the depth map (µm along the ray; NaN where no sample; None
-    for average and alpha) from a partial image."""
+    for average and alpha) from a partial image; shaded nearest: the hit's value times
+    its shade factor (the partial's w)."""
     p = partial
     if mode in ("mip", "minip"):
         some = p[..., 1] > 0
@@ -90,7 +92,8 @@ def finish(mode: str, partial: np.ndarray):
         return img.astype(np.float32), None
     if mode == "nearest":
         hit = p[..., 2] > 0
-        return (np.where(hit, p[..., 0], 0.0).astype(np.float32),
+        val = p[..., 0] * p[..., 3] if shaded else p[..., 0]
+        return (np.where(hit, val, 0.0).astype(np.float32),
                 np.where(hit, p[..., 1], np.nan).astype(np.float32))
     return p.copy(), None
 
@@ -201,6 +204,7 @@ class _Job:
     threshold: float | None
     transfer: TransferFunction | None
     tf_table: np.ndarray
+    shading: Any = None
 
 
 def default_preset(rt: Runtime) -> str:
@@ -261,7 +265,7 @@ class Renderer:
             raise RenderError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
         if layout not in _params.LAYOUTS + ("auto",):
             raise RenderError(f"unknown layout {layout!r}; choose from auto, {', '.join(_params.LAYOUTS)}")
-        for k in ("MODE", "VOXEL_TYPE", "LAYOUT", "PERSPECTIVE"):
+        for k in ("MODE", "VOXEL_TYPE", "LAYOUT", "PERSPECTIVE", "SHADE"):
             if k in build:
                 raise RenderError(f"{k} is chosen per render (mode=, the volume's dtype, "
                                   f"layout=, the view)")
@@ -280,7 +284,7 @@ class Renderer:
         self.variant, self.layout = variant, layout
         if bin_ is not None:
             self.base_params = {k: v for k, v in bin_.params.items()
-                                if k not in ("MODE", "VOXEL_TYPE", "PERSPECTIVE")}
+                                if k not in ("MODE", "VOXEL_TYPE", "PERSPECTIVE", "SHADE")}
         else:
             if skip:
                 build["SKIP"] = 1
@@ -328,10 +332,11 @@ class Renderer:
         return self.rt.info
 
     # ------------------------------------------------------------------ helpers
-    def params_for(self, mode: str, dtype, perspective: bool = False) -> dict:
+    def params_for(self, mode: str, dtype, perspective: bool = False, shade: bool = False) -> dict:
         dt = np.dtype(dtype).name
         values = _params.resolve(None, **{**self.base_params, "MODE": mode, "VOXEL_TYPE": dt,
-                                          "PERSPECTIVE": int(bool(perspective))})
+                                          "PERSPECTIVE": int(bool(perspective)),
+                                          "SHADE": int(bool(shade))})
         if self.binary is not None:
             try:
                 self.binary.check_values(values)
@@ -364,7 +369,8 @@ class Renderer:
 
     # ------------------------------------------------------------------ render
     def render(self, vol: Volume, view: View, mode: str = "mip", *, threshold: float | None = None,
-               tf: TransferFunction | None = None, ert: float = ERT_DEFAULT) -> Frame:
+               tf: TransferFunction | None = None, ert: float = ERT_DEFAULT,
+               shading=None) -> Frame:
         """Render ``vol`` with ``view`` in ``mode``; see :class:`Frame`.
 
         Parameters
@@ -375,8 +381,10 @@ class Renderer:
             Alpha mode's transfer function; default :meth:`default_tf`.
         ert : float
             Alpha mode's early-termination opacity (> 1 disables it).
+        shading : lscem.Shading, optional
+            Gradient shading (alpha and nearest; lscem.shading).
         """
-        job = self.prepare(vol, view, mode, threshold=threshold, tf=tf, ert=ert)
+        job = self.prepare(vol, view, mode, threshold=threshold, tf=tf, ert=ert, shading=shading)
         if vol.nz < 2:
             raise RenderError(f"volume holds {vol.nz} slice(s); rendering needs 2 or more")
         w, h = view.size
@@ -386,17 +394,17 @@ class Renderer:
         ms = self.launch(job, z_lo, z_hi, lo_open, out)
         partial = np.empty((h, w, 4), np.float32)
         cl.enqueue_copy(self.rt.queue, partial, out).wait()
-        image, depth = finish(mode, partial)
+        image, depth = finish(mode, partial, shaded=job.shading is not None)
         samples = int(sample_ranges(job.geometry, z_lo, z_hi, lo_open, _fix_bits(job.values))[1].sum())
         return Frame(mode=mode, partial=partial, image=image, depth=depth, kernel_ms=ms,
                      samples=samples, geometry=job.geometry, view=view, variant=self.variant,
                      layout=self.layout, params=job.values, access=self.last_access,
                      strategy=self.strategy.name,
                      threshold=float(job.threshold) if job.threshold is not None else None,
-                     tf=job.transfer if mode == "alpha" else None)
+                     tf=job.transfer if mode == "alpha" else None, shading=job.shading)
 
     def prepare(self, vol: Volume, view: View, mode: str, *, threshold=None, tf=None,
-                ert: float = ERT_DEFAULT) -> "_Job":
+                ert: float = ERT_DEFAULT, shading=None) -> "_Job":
         """Validate a request and fix everything a launch needs (geometry, mode values)."""
         if not isinstance(vol, Volume):
             raise RenderError(f"render takes a lscem.Volume, got {type(vol).__name__}")
@@ -418,7 +426,15 @@ class Renderer:
                 f"{view.size[0]}x{view.size[1]} rays of up to {per_ray} samples make up to "
                 f"{total} samples, more than the limit of {MAX_FRAME_SAMPLES} per frame "
                 f"(lscem.render.MAX_FRAME_SAMPLES): use a smaller image or a larger step")
-        values = self.params_for(mode, vol.dtype, perspective=geom.perspective)
+        if shading is not None:
+            from .shading import SHADED_MODES, Shading
+
+            if not isinstance(shading, Shading):
+                raise RenderError(f"shading must be a lscem.Shading, got {type(shading).__name__}")
+            if mode not in SHADED_MODES:
+                raise RenderError(f"shading applies to {' and '.join(SHADED_MODES)}, not {mode}")
+        values = self.params_for(mode, vol.dtype, perspective=geom.perspective,
+                                 shade=shading is not None)
         if values["MARCH"] == "fixed":
             limit = 1 << (30 - values["FIX_BITS"])
             if max(gshape) >= limit:
@@ -443,7 +459,8 @@ class Renderer:
         tf_buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
                            hostbuf=tf_table)
         return _Job(vol=vol, view=view, mode=mode, geometry=geom, values=values, cp=cp,
-                    tf=tf_buf, threshold=threshold, transfer=tf, tf_table=tf_table)
+                    tf=tf_buf, threshold=threshold, transfer=tf, tf_table=tf_table,
+                    shading=shading)
 
     def launch(self, job: "_Job", z_lo: float, z_hi: float, lo_open: int, out,
                prev=None, acc: int = 0, wait_for=None) -> float:
@@ -464,6 +481,9 @@ class Renderer:
         frame = _frame.pack(
             p00=g.p00, du=g.ddu if g.perspective else g.du, dv=g.ddv if g.perspective else g.dv,
             dstep=g.dir00 if g.perspective else g.dstep, spacing=g.spacing, n_eye=g.n_eye,
+            light=np.append(-np.asarray(g.direction, np.float64),
+                            job.shading.opacity_scale if job.shading is not None else 0.0),
+            phong=job.shading.phong if job.shading is not None else np.zeros(4),
             cp=job.cp,
             nx=nx, ny=ny, nz=max(dv.nz, 2), z0=vol.z_offset,
             width=w, height=h, lo_open=lo_open, acc=acc,

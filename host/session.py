@@ -171,7 +171,7 @@ class SessionConfig:
         for m in (self.mode, self.overview_mode or self.mode):
             if m not in _params.MODES:
                 raise ValueError(f"unknown mode {m!r}; choose from {', '.join(_params.MODES)}")
-        unknown = set(self.mode_kw) - {"threshold", "tf", "ert"}
+        unknown = set(self.mode_kw) - {"threshold", "tf", "ert", "shading"}
         if unknown:
             raise ValueError(f"unknown mode parameters {sorted(unknown)}")
         if not isinstance(self.view, View) or not (
@@ -211,6 +211,8 @@ def _jsonable_kw(kw: dict) -> dict:
             out[k] = v
         elif k == "tf" and hasattr(v, "to_json"):
             out[k] = v.to_json()              # the whole transfer function (--tf FILE.json)
+        elif k == "shading" and hasattr(v, "as_dict"):
+            out[k] = v.as_dict()
         else:
             out[k] = repr(v)
     return out
@@ -701,6 +703,8 @@ class Session:
         if mode != "alpha":
             kw.pop("tf", None)
             kw.pop("ert", None)
+        if mode not in ("alpha", "nearest"):
+            kw.pop("shading", None)
         return kw
 
     def _warm_up(self, dtype) -> None:

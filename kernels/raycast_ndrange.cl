@@ -25,6 +25,7 @@
  * whose lanes all skip makes no fetch at all.  The image is unchanged.
  *
  * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, LANES, WG_X, WG_Y,
+ * PERSPECTIVE, SHADE,
  * COUNT_ACCESS, SKIP, SKIP_BLOCK (and, checked but unused here, NUM_CU, CHANNEL_DEPTH).
  *
  * Arguments:
@@ -43,6 +44,7 @@
 #include "frame.h"
 #include "ray.h"
 #include "sample.h"
+#include "shade.h"
 #include "composite.h"
 #include "skip.h"
 #include "march.h"
@@ -69,14 +71,15 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
     const mstep_t d0 = march_step(&f);
     (void)d0;
     const step_t d = PACKET_STEP(&f, pk, d0);
+    const light3L L = packet_light(&f, d);
     intL n = (intL)(pk.first);
     for (int i = 0; i < pk.steps; i++) {                /* MARCH */
         int live;
         intL upd = march_takes(&pk, n, &s, &f, &live);
         if (!live)
             break;
-        floatL v = march_fetch(vol, at, &f, keys, &s, upd, &fetched);
-        comp_step(&s, v, upd, n, f.dt, f.cp, tfp);
+        sampleL v = march_fetch(vol, at, &f, keys, &s, upd, &fetched, L);
+        comp_step(&s, v, upd, n, f.dt, f.cp, tfp, &f);
         COUNTED(tf_words += COMP_TF_WORDS;)
         march_advance(&at, d);
         n += 1;

@@ -64,6 +64,7 @@
  * stage and replica has slots of its own (the stages run concurrently on FPGAs).
  *
  * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, MARCH_*, FIX_BITS, TF_SIZE,
+ * PERSPECTIVE, SHADE (the samples channel then carries sampleL: value, N.L, |g|),
  * LANES, NUM_CU, CHANNEL_DEPTH, SKIP, SKIP_BLOCK, COUNT_ACCESS (and, checked but unused
  * here, WG_X, WG_Y).  Arguments as in raycast_ndrange.cl, plus ray_begin, ray_count: the
  * packets (row-major, LANES pixels each) of this launch.
@@ -74,6 +75,7 @@
 #include "frame.h"
 #include "ray.h"
 #include "sample.h"
+#include "shade.h"
 #include "composite.h"
 #include "skip.h"
 #include "march.h"
@@ -87,7 +89,7 @@ typedef struct {
 
 CHANNEL(packet_t, rays)
 CHANNEL(packet_t, meta)
-CHANNEL(floatL, samples)
+CHANNEL(sampleL, samples)
 CHANNEL(pixels_t, pixels)
 
 #if defined(LSCEM_EMULATION)
@@ -96,7 +98,7 @@ CHANNEL(pixels_t, pixels)
 __kernel void channel_sizes(__global uint* restrict out)
 {
     out[0] = sizeof(packet_t);
-    out[1] = sizeof(floatL);
+    out[1] = sizeof(sampleL);
     out[2] = sizeof(pixels_t);
 }
 #endif
@@ -152,7 +154,7 @@ STAGE_KERNELS(ray_setup)
 /* --------------------------------------------------------------- sample_fetch */
 #define sample_fetch_PARAMS VOLUME_ARG, FRAME_ARG, __global const float* restrict keys, \
     const int ray_begin, const int ray_count, __global ulong* restrict counts \
-    CHAN_IN(packet_t, rays) CHAN_OUT(packet_t, meta) CHAN_OUT(floatL, samples)
+    CHAN_IN(packet_t, rays) CHAN_OUT(packet_t, meta) CHAN_OUT(sampleL, samples)
 #define sample_fetch_ARGS vol, frame, keys, ray_begin, ray_count, counts \
     CHAN_PASS(rays) CHAN_PASS(meta) CHAN_PASS(samples)
 
@@ -161,12 +163,14 @@ STAGE_INLINE void sample_fetch_body(const uint cu, sample_fetch_PARAMS)
     const frame_t f = *frame;
     CHAN_OPEN_READ(packet_t, rays)
     CHAN_OPEN_WRITE(packet_t, meta)
-    CHAN_OPEN_WRITE(floatL, samples)
+    CHAN_OPEN_WRITE(sampleL, samples)
     ulong fetched = 0;
 #if PERSPECTIVE
     step_t d;                                /* the current packet's (set with it) */
+    light3L L;
 #else
     const step_t d = march_step(&f);         /* one for all rays: hoisted */
+    const light3L L = packet_light(&f, d);
 #endif
     const int end = ray_begin + ray_count;
     int r = ray_begin + (int)cu;             /* this replica's next packet */
@@ -181,12 +185,13 @@ STAGE_INLINE void sample_fetch_body(const uint cu, sample_fetch_PARAMS)
             at = packet_start(&pk);
 #if PERSPECTIVE
             d = PACKET_STEP(&f, pk, d);
+            L = packet_light(&f, d);
 #endif
             left = pk.steps;
             r += NUM_CU;
         }
         if (left > 0) {
-            floatL v = march_fetch(vol, at, &f, keys, NO_STATE, ALL_LANES, &fetched);
+            sampleL v = march_fetch(vol, at, &f, keys, NO_STATE, ALL_LANES, &fetched, L);
             CHAN_WRITE(samples, v);
             march_advance(&at, d);
             left--;
@@ -207,7 +212,7 @@ STAGE_KERNELS(sample_fetch)
 #define composite_PARAMS FRAME_ARG, __constant const float4* restrict tf, \
     __global const float4* restrict prev, const int ray_begin, const int ray_count, \
     __global ulong* restrict counts \
-    CHAN_IN(packet_t, meta) CHAN_IN(floatL, samples) CHAN_OUT(pixels_t, pixels)
+    CHAN_IN(packet_t, meta) CHAN_IN(sampleL, samples) CHAN_OUT(pixels_t, pixels)
 #define composite_ARGS frame, tf, prev, ray_begin, ray_count, counts \
     CHAN_PASS(meta) CHAN_PASS(samples) CHAN_PASS(pixels)
 
@@ -215,7 +220,7 @@ STAGE_INLINE void composite_body(const uint cu, composite_PARAMS)
 {
     const frame_t f = *frame;
     CHAN_OPEN_READ(packet_t, meta)
-    CHAN_OPEN_READ(floatL, samples)
+    CHAN_OPEN_READ(sampleL, samples)
     CHAN_OPEN_WRITE(pixels_t, pixels)
     COUNTED(ulong tf_words = 0, fb_words = 0;)
     TF_STAGE(tf)
@@ -240,11 +245,11 @@ STAGE_INLINE void composite_body(const uint cu, composite_PARAMS)
             r += NUM_CU;
         }
         if (left > 0) {
-            floatL v;
+            sampleL v;
             CHAN_READ(samples, v);
             int live;
             intL upd = march_takes(&pk, n, &s, &f, &live);
-            comp_step(&s, v, upd, n, f.dt, f.cp, tfp);
+            comp_step(&s, v, upd, n, f.dt, f.cp, tfp, &f);
             COUNTED(tf_words += COMP_TF_WORDS;)
             n += 1;
             left--;

@@ -232,6 +232,19 @@ def test_perspective_view_on_the_emulator(emu, runtime, vol, mode):
     _assert_same(got, _reference(runtime, vol, view, mode), vol)
 
 
+@pytest.mark.parametrize("mode", ["nearest", "alpha"])
+def test_shaded_view_on_the_emulator(emu, runtime, vol, mode):
+    """Gradient shading: the fetch stage sends (value, N.L, |g|) per lane down the samples
+    channel; the emulator's image equals PoCL's."""
+    view = lscem.View(rotate=OBLIQUE, size=SIZE)
+    sh = lscem.Shading(gradient_opacity=60.0) if mode == "alpha" else lscem.Shading()
+    got = _emu_renderer(emu).render(vol, view, mode, shading=sh, **_kw(mode))
+    assert got.params["SHADE"] == 1
+    ref = lscem.Renderer(runtime=runtime, variant="ndrange", layout="cubic", MARCH="fixed").render(
+        vol, view, mode, shading=sh, **_kw(mode))
+    _assert_same(got, ref, vol)
+
+
 # In-process device-pipeline renders come before the tests that run the emulator in
 # subprocesses (stalls, CLI): measured, an in-process render placed after those stalls
 # (every stage still running at the watchdog, even a plain MIP) although each pair alone

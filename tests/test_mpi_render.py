@@ -302,6 +302,10 @@ def test_cli_tiff_read_by_rank0_and_errors(tmp_path):
                         tmp_path / "a.png")
     assert code == 2 and se.count("lscem: error:") == 1, se
     assert "--attenuation is not supported with render --mpi" in se
+    code, so, se = _cli(2, "--phantom-shape", "4x20x20", "--mode", "alpha", "--shade", "-o",
+                        tmp_path / "s.png")
+    assert code == 2 and se.count("lscem: error:") == 1, se
+    assert "gradient shading over MPI needs one ghost slice" in se
 
 
 # ----------------------------------------------------------------------- failures

@@ -64,7 +64,7 @@ def _reports(stderr: str) -> list[str]:
     return [b for b in blocks if b.strip() and b.strip() != PROBE]
 
 
-@pytest.mark.parametrize("part,uninitialized,cases", [("render", True, 30),
+@pytest.mark.parametrize("part,uninitialized,cases", [("render", True, 34),
                                                       ("accumulate", False, 16)])
 def test_oclgrind_reports_nothing(oclgrind, part, uninitialized, cases):
     env = dict(os.environ, **CHECKS)

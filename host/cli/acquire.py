@@ -318,6 +318,9 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
         mode_kw["threshold"] = float(args.threshold)
     if args.tf is not None:
         mode_kw["tf"] = _cli.parse_tf(args.tf, min(spacing))
+    shading = _cli.shading_from_args(args)
+    if shading is not None:
+        mode_kw["shading"] = shading
     window = None if args.mode == "alpha" else (
         tuple(args.window) if args.window is not None else (0.0, float((1 << bits) - 1)))
     cfg = SessionConfig(

@@ -89,6 +89,34 @@ def _positive_um(text):
     return v
 
 
+def _phong(text):
+    v = _floats(text, 4, "--phong")
+    if min(v[:3]) < 0 or v[3] <= 0:
+        raise argparse.ArgumentTypeError(f"--phong {text!r}: weights must be >= 0 and the "
+                                         f"shininess > 0")
+    return v
+
+
+def shading_from_args(args):
+    """The lscem.Shading of --shade, --phong and --gradient-opacity (None without --shade),
+    checked against --mode."""
+    shade = getattr(args, "shade", False)
+    phong, gop = getattr(args, "phong", None), getattr(args, "gradient_opacity", None)
+    if not shade:
+        if phong is not None or gop is not None:
+            raise CliError("--phong and --gradient-opacity set the shading; add --shade")
+        return None
+    from ..shading import SHADED_MODES, Shading
+
+    if args.mode not in SHADED_MODES:
+        raise CliError(f"--shade applies to --mode {' and '.join(SHADED_MODES)}, not {args.mode}")
+    if gop is not None and args.mode != "alpha":
+        raise CliError("--gradient-opacity modulates alpha's opacity; it does not apply to "
+                       f"--mode {args.mode}")
+    kw = dict(zip(("ambient", "diffuse", "specular", "shininess"), phong)) if phong else {}
+    return Shading(**kw, gradient_opacity=gop)
+
+
 def _clip_box(text):
     return _floats(text, 6, "--clip-box")
 
@@ -170,6 +198,16 @@ def add_render_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--device", default=None,
                    help="OpenCL device: 'P:D' indices or a name substring, e.g. 'FPGA Emulation' "
                         "(default: PYOPENCL_CTX, else PoCL CPU)")
+    s = p.add_argument_group("shading (alpha, nearest)")
+    s.add_argument("--shade", action="store_true",
+                   help="gradient shading: Blinn-Phong with a head light (six more samples per "
+                        "sample; online, the shaded live image lags one slice)")
+    s.add_argument("--phong", type=_phong, default=None, metavar="KA,KD,KS,N",
+                   help="--shade: ambient, diffuse, specular weights and shininess "
+                        "(default 0.25,0.7,0.25,24)")
+    s.add_argument("--gradient-opacity", type=_positive_um, default=None, metavar="G",
+                   help="--shade, alpha: full opacity at gradients of G data units per µm and "
+                        "above, less in flat regions (default: off)")
 
 
 def add_input_args(p: argparse.ArgumentParser) -> None:
@@ -257,7 +295,8 @@ def mode_options(args, vol, *, default_window: bool = True) -> dict:
         from ..outputs import default_window as _default
 
         window = _default(vol.data)
-    return {"threshold": threshold, "tf": tf, "window": tuple(window) if window else None}
+    return {"threshold": threshold, "tf": tf, "window": tuple(window) if window else None,
+            "shading": shading_from_args(args)}
 
 
 def parse_tf(spec: str, unit: float):

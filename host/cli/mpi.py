@@ -143,7 +143,8 @@ def _run(comm, args, state) -> int:
     frames = []
     t0 = time.perf_counter()
     for _ in range(args.repeat):
-        frames.append(mr.render(dv, view, args.mode, threshold=opts["threshold"], tf=opts["tf"]))
+        frames.append(mr.render(dv, view, args.mode, threshold=opts["threshold"], tf=opts["tf"],
+                                shading=opts["shading"]))
     window = opts["window"]
     if window is None and args.mode != "alpha":
         window = tuple(mr.parameters(dv)["window"])       # collective

@@ -57,7 +57,8 @@ def cmd_render(args) -> int:
     frames = []
     t0 = time.perf_counter()
     for _ in range(args.repeat):
-        frames.append(r.render(vol, view, args.mode, threshold=opts["threshold"], tf=opts["tf"]))
+        frames.append(r.render(vol, view, args.mode, threshold=opts["threshold"], tf=opts["tf"],
+                               shading=opts["shading"]))
     wall = time.perf_counter() - t0
     f = frames[-1]
     window = opts["window"]

@@ -559,7 +559,7 @@ class MPIRenderer:
     # ------------------------------------------------------------------ render
     def render(self, dvol: DistributedVolume, view, mode: str = "mip", *,
                threshold: float | None = None, tf=None, ert: float | None = None,
-               stats: bool = True) -> MPIFrame:
+               stats: bool = True, shading=None) -> MPIFrame:
         """Render `dvol` with `view` in `mode`; the image lands on the root.
 
         Parameters are those of :meth:`lscem.Renderer.render`; defaults of `threshold`
@@ -569,6 +569,11 @@ class MPIRenderer:
         composite_ms, composite_wait_ms, composite_compute_ms, bytes_sent,
         bytes_received, gather_bytes_sent, gather_bytes_received, role, vrank).
         """
+        if shading is not None:
+            from ..render import RenderError
+
+            raise _collective(RenderError("gradient shading over MPI needs one ghost slice either side of every slab (the "
+                              "gradient reads the neighbours); not supported yet: shade in one process"))
         from ..render import ERT_DEFAULT, RenderError, finish
 
         if mode not in OPERATOR_FOR_MODE:

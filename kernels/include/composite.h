@@ -3,10 +3,12 @@
  * lane-wise over a ray packet (lanes.h).
  *
  *   comp_init(&s)                     empty rays
- *   comp_step(&s, v, upd, n, dt, cp, tf)
+ *   comp_step(&s, v, upd, n, dt, cp, tf, fr)
  *                                     add sample v to the lanes in mask upd (n: global
  *                                     sample index per lane); a NaN sample (skipped,
- *                                     skip.h) is counted but not composited
+ *                                     skip.h) is counted but not composited; SHADE=1: v
+ *                                     carries its gradient's terms (shade.h) and the
+ *                                     frame fr its Blinn-Phong parameters
  *   comp_final(&s, cp)                lanes that nothing later can change (nearest: first
  *                                     hit found; alpha: opacity >= ert); they take no
  *                                     more samples (early ray termination)
@@ -17,7 +19,7 @@
  *   mip      max (-inf: no sample)  count   depth n*dt of the max (um; +inf)  0
  *   minip    min (+inf: no sample)  count   depth n*dt of the min (um; +inf)  0
  *   average  sum                    count   0                                 0
- *   nearest  value at hit           depth n*dt (um; +inf: no hit)   1 if hit  0
+ *   nearest  value at hit           depth n*dt (um; +inf: no hit)   1 if hit  shade (SHADE=1; else 0)
  *   alpha    R                      G       B                                 A (premultiplied)
  *
  * MIP/minIP keep where along the ray the extremum lies: the first sample that reaches
@@ -105,9 +107,11 @@ static inline intL comp_final(const comp_t* s, float4 cp)
 #define TF_STAGE(tf) TF_PTR tfp = (tf);
 #endif
 
-static inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, float4 cp,
-                             TF_PTR tf)
+static inline void comp_step(comp_t* s, sampleL smp, intL upd, intL n, float dt, float4 cp,
+                             TF_PTR tf, const frame_t* fr)
 {
+    floatL v = SAMPLE_VALUE(smp);
+    (void)fr;
     s->count += select((intL)(0), (intL)(1), upd);
     upd = upd && (v == v);          /* a NaN sample was skipped (skip.h): count only */
 #if defined(MODE_MIP) || defined(MODE_MINIP)
@@ -125,6 +129,9 @@ static inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, fl
     s->a0 = select(s->a0, v, hit);
     s->a1 = select(s->a1, cvt_floatL(n) * dt, hit);
     s->a2 = select(s->a2, (floatL)(1.0f), hit);
+#if SHADE
+    s->a3 = select(s->a3, shade_lit(smp.ndl, fr->phong) + shade_spec(smp.ndl, fr->phong), hit);
+#endif
 #else /* MODE_ALPHA */
     v = select(v, (floatL)(cp.x), v != v);
     floatL u = clamp((v - cp.x) * cp.y, 0.0f, 1.0f) * (float)(TF_SIZE - 1);
@@ -137,6 +144,14 @@ static inline void comp_step(comp_t* s, floatL v, intL upd, intL n, float dt, fl
         float4 c = ta + LF(f, l) * (tb - ta);
         LF(r, l) = c.x; LF(g, l) = c.y; LF(b, l) = c.z; LF(a, l) = c.w;
     }
+#if SHADE
+    if (fr->light.w > 0.0f)                      /* gradient-modulated opacity */
+        a *= clamp(smp.gm * fr->light.w, 0.0f, 1.0f);
+    floatL lit = shade_lit(smp.ndl, fr->phong), spec = shade_spec(smp.ndl, fr->phong);
+    r = r * lit + spec;
+    g = g * lit + spec;
+    b = b * lit + spec;
+#endif
     floatL w = (1.0f - s->a3) * a;
     s->a0 = select(s->a0, s->a0 + w * r, upd);
     s->a1 = select(s->a1, s->a1 + w * g, upd);

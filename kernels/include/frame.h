@@ -36,7 +36,12 @@
  *   clip_lo, clip_hi   the clip box, index space (x, y, z, 0)
  *   plane0 .. plane5   clip planes (a, b, c, e), index space: samples with
  *                      a x + b y + c z >= e are taken (ray.h, clip_range)
- *   spacing            µm per index step along x, y, z (perspective rays' lengths)
+ *   spacing            µm per index step along x, y, z (perspective rays' lengths, the
+ *                      gradient's differences)
+ *   light              SHADE=1: unit vector towards the eye, µm space (x, y, z; parallel
+ *                      rays: perspective rays take theirs from their step); w: the
+ *                      gradient-opacity scale (0: off)
+ *   phong              SHADE=1: (ambient, diffuse, specular, shininess) (shade.h)
  *
  * PERSPECTIVE=1 reads the geometry differently: every ray comes from the eye, p00, and
  * pixel (px, py) looks along dstep + px*du + py*dv (index space), scaled per ray to dt
@@ -61,6 +66,7 @@ typedef struct {
     float4 clip_lo, clip_hi;
     float4 plane0, plane1, plane2, plane3, plane4, plane5;
     float4 spacing;
+    float4 light, phong;
 } frame_t;
 /* FRAME_FIELDS_END */
 

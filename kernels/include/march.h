@@ -33,7 +33,8 @@
  *                          the lanes' partial pixels; accumulation in front (acc = 2)
  *                          composites them over the image so far
  *
- * -D parameters read: MODE_*, MARCH_*, FIX_BITS, SKIP, COUNT_ACCESS, LANES (and those of
+ * -D parameters read: MODE_*, MARCH_*, FIX_BITS, SKIP, COUNT_ACCESS, LANES, PERSPECTIVE,
+ * SHADE (and those of
  * the headers it uses).
  */
 #ifndef LSCEM_MARCH_H
@@ -125,25 +126,42 @@ static inline mpos3L packet_start(const packet_t* pk)
     return q;
 }
 
-static inline floatL march_fetch(VOLUME_ARG, mpos3L q, const frame_t* f,
-                                 __global const float* restrict keys, const comp_t* s,
-                                 intL need, ulong* fetched)
+/* Samples a fetch takes per sample: the value, and with SHADE its six neighbours. */
+#if SHADE
+#define FETCHES_PER_SAMPLE 7
+#else
+#define FETCHES_PER_SAMPLE 1
+#endif
+
+static inline sampleL march_fetch(VOLUME_ARG, mpos3L q, const frame_t* f,
+                                  __global const float* restrict keys, const comp_t* s,
+                                  intL need, ulong* fetched, light3L L)
 {
+    floatL v;
+    int did = 1;
 #if SKIP
     cellL c = locate(q, f);
     floatL key = skip_key(keys, c.i, c.j, c.k, f);
     intL skipped = s != NO_STATE ? skip_dynamic(key, s, f->cp) : skip_static(key, f->cp);
-    floatL v;
-    int did = fetch_unless_skipped(vol, c, skipped, need, f, &v);
-    COUNTED(*fetched += did ? LANES : 0;)
-    (void)did;
-    return v;
+    did = fetch_unless_skipped(vol, c, skipped, need, f, &v);
 #else
     (void)keys; (void)s; (void)need;
-    COUNTED(*fetched += LANES;)
-    return fetch_sample(vol, q, f);
+    v = fetch_sample(vol, q, f);
+#endif
+    COUNTED(*fetched += did ? FETCHES_PER_SAMPLE * LANES : 0;)
+#if SHADE
+    if (did)
+        return shaded_sample(vol, q, f, L, v);
+    sampleL z;
+    z.v = v;
+    z.ndl = z.gm = (floatL)(0.0f);
+    return z;
+#else
+    (void)did; (void)L;
+    return v;
 #endif
 }
+
 
 /* The step the march adds: the frame's (parallel, hoisted out of the loops) or the
  * packet's own (perspective). */
@@ -170,6 +188,32 @@ static inline step_t packet_step_(const frame_t* f, const packet_t* pk)
 typedef mstep_t step_t;
 #define PACKET_STEP(f, pk, d0) (d0)
 #endif
+
+/* The head light of a packet's rays: the frame's (parallel), or each ray's own, from
+ * its step (perspective: -D in µm, which is dt long). */
+static inline light3L packet_light(const frame_t* f, step_t d)
+{
+    light3L L;
+#if PERSPECTIVE
+#if defined(MARCH_FIXED)
+    const float k = -1.0f / (FIX_ONE * f->dt);
+    L.x = cvt_floatL(d.x) * (k * f->spacing.x);
+    L.y = cvt_floatL(d.y) * (k * f->spacing.y);
+    L.z = cvt_floatL(d.z) * (k * f->spacing.z);
+#else
+    const float k = -1.0f / f->dt;
+    L.x = d.x * (k * f->spacing.x);
+    L.y = d.y * (k * f->spacing.y);
+    L.z = d.z * (k * f->spacing.z);
+#endif
+#else
+    (void)d;
+    L.x = (floatL)(f->light.x);
+    L.y = (floatL)(f->light.y);
+    L.z = (floatL)(f->light.z);
+#endif
+    return L;
+}
 
 /* The only loop-carried value of MARCH: three integer additions (MARCH_FIXED: II 1 on
  * an FPGA) or three float additions (MARCH_FLOAT: the II of a float add's latency). */

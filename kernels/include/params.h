@@ -36,6 +36,12 @@
 #error "PERSPECTIVE must be 0 or 1"
 #endif
 
+#ifndef SHADE
+#error "SHADE (0: unshaded, 1: gradient shading) is required"
+#elif SHADE != 0 && SHADE != 1
+#error "SHADE must be 0 or 1"
+#endif
+
 /* MODE */
 #if defined(MODE_MIP) + defined(MODE_MINIP) + defined(MODE_AVERAGE) + defined(MODE_NEAREST) + defined(MODE_ALPHA) != 1
 #error "exactly one of -DMODE_MIP, -DMODE_MINIP, -DMODE_AVERAGE, -DMODE_NEAREST, -DMODE_ALPHA is required"

@@ -84,6 +84,12 @@ def main(which: str) -> int:
                 cases.append(("render", "mip", variant, "cubic", False, (25.0, 15.0, 0.0),
                               {"perspective": 45.0, "clip_box": (1.0, 20.0, 1.0, 14.0, 0.5, 18.0),
                                "clip_planes": ((0.3, 0.0, 1.0, 5.0),)}, march))
+        # gradient shading: six neighbour fetches per sample, clamped at the box
+        for mode in ("alpha", "nearest"):
+            for variant in ("ndrange", "pipeline"):
+                cases.append(("render", mode, variant, "cubic", False, (30.0, 20.0, 0.0),
+                              {}, "float", lscem.Shading(gradient_opacity=500.0)
+                              if mode == "alpha" else lscem.Shading()))
     if which in ("accumulate", "all"):
         for mode, rot in (("mip", (20.0, 30.0, 0.0)), ("alpha", (160.0, 20.0, 0.0)),
                           ("nearest", (20.0, 30.0, 0.0)), ("average", (150.0, 30.0, 10.0))):
@@ -91,15 +97,16 @@ def main(which: str) -> int:
                 for layout in ("linear", "cubic"):
                     cases.append(("accumulate", mode, variant, layout, False, rot))
     for kind, mode, variant, layout, skip, rot, *extra in cases:
-        view_kw, march = (extra + [{}, "float"])[:2] if extra else ({}, "float")
+        defaults = [{}, "float", None]
+        view_kw, march, shading = list(extra) + defaults[len(extra):]
         stack = volume(1, empty_half=skip)
         view = lscem.View(rotate=rot, size=SIZE, **view_kw)
         r_og = lscem.Renderer(runtime=og, variant=variant, layout=layout, skip=skip, MARCH=march)
         r_pc = lscem.Renderer(runtime=pocl, variant="ndrange", layout=layout, MARCH=march)
         if kind == "render":
             vol = lscem.Volume(stack, SPACING)
-            a = r_og.render(vol, view, mode, **kw(mode)).image
-            b = r_pc.render(vol, view, mode, **kw(mode)).image
+            a = r_og.render(vol, view, mode, shading=shading, **kw(mode)).image
+            b = r_pc.render(vol, view, mode, shading=shading, **kw(mode)).image
         else:
             live = lscem.Volume.growing(stack.shape[1:], len(stack), stack.dtype, SPACING)
             acc = Accumulator(r_og, live, view, mode, **kw(mode))
