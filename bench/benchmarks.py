@@ -149,8 +149,8 @@ class Context:
             p = self._prepared[ds.key] = self.native().prepare(ds.stack)
         return p
 
-    def reference(self, ds: Dataset, view, mode, geometry, stride, *, ert):
-        kw: dict = {}
+    def reference(self, ds: Dataset, view, mode, geometry, stride, *, ert, shading=None):
+        kw: dict = {} if shading is None else {"shading": shading}
         if mode == "nearest":
             kw["threshold"] = ds.threshold
         if mode == "alpha":
@@ -273,9 +273,12 @@ class RenderBench(Benchmark):
     def __init__(self, ctx: Context, *, variant="ndrange", layout="cubic", mode="mip",
                  dtype="uint16", shape=(32, 256, 256), size=(256, 256), rotate=(30, 20, 0),
                  preset="pocl", skip=False, overrides=None, ert=None, group="matrix",
-                 series=None, x=None, x_label=None, name=None, volume=None, depth=None):
+                 series=None, x=None, x_label=None, name=None, volume=None, depth=None,
+                 view_kw=None, shade=False):
         from lscem.render import ERT_DEFAULT
 
+        self.view_kw = dict(view_kw or {})      # e.g. {"perspective": 40.0}
+        self.shade = bool(shade)                # gradient shading (lscem.Shading defaults)
         self.ctx = ctx
         self.variant, self.layout, self.mode = variant, layout, mode
         self.dtype = np.dtype(dtype).name
@@ -289,7 +292,9 @@ class RenderBench(Benchmark):
         suffix = "".join([f"/{preset}" if preset != "pocl" else "",
                           "".join(f"/{k}={v}" for k, v in sorted(self.overrides.items())),
                           "/skip" if skip else "", f"/ert={self.ert:g}" if ert is not None else "",
-                          f"/depth={depth}" if depth else ""])
+                          f"/depth={depth}" if depth else "",
+                          "".join(f"/{k}={v:g}" for k, v in sorted(self.view_kw.items())),
+                          "/shade" if self.shade else ""])
         self.name = name or (f"{variant}/{layout}/{mode}/{self.dtype}/{shape_name(self.shape)}/"
                              f"{shape_name(self.size)}/{view_name(self.rotate)}{suffix}")
 
@@ -298,7 +303,7 @@ class RenderBench(Benchmark):
                 "dtype": self.dtype, "shape": list(self.shape), "size": list(self.size),
                 "rotate": list(self.rotate), "preset": self.preset, "skip": self.skip,
                 "overrides": self.overrides, "ert": self.ert, "depth": self.depth,
-                "volume": "phantom"}
+                "view": self.view_kw, "shade": self.shade, "volume": "phantom"}
 
     def generate(self):
         lscem = self.ctx.lscem
@@ -308,7 +313,8 @@ class RenderBench(Benchmark):
         if self.depth:
             self.stack = self.ds.stack[: self.depth]
             self.vol = lscem.Volume(self.stack, self.ds.spacing)
-        self.view = lscem.View(rotate=self.rotate, size=self.size)
+        self.view = lscem.View(rotate=self.rotate, size=self.size, **self.view_kw)
+        self.shading = lscem.Shading() if self.shade else None
         self.r = self.ctx.renderer(self.variant, self.layout, self.preset, self.skip,
                                    **self.overrides)
 
@@ -318,6 +324,8 @@ class RenderBench(Benchmark):
             kw["threshold"] = self.ds.threshold
         if self.mode == "alpha":
             kw["tf"] = self.ds.tf
+        if self.shading is not None:
+            kw["shading"] = self.shading
         t = time.perf_counter()
         f = self.r.render(self.vol, self.view, self.mode, **kw)
         wall = (time.perf_counter() - t) * 1e3
@@ -333,7 +341,7 @@ class RenderBench(Benchmark):
         else:
             key_ds = self.ds
         ref, info = self.ctx.reference(key_ds, self.view, self.mode, f.geometry, stride,
-                                       ert=self.ert)
+                                       ert=self.ert, shading=self.shading)
         v = compare_partials(self.mode, f.partial[::stride], ref, self.dtype,
                              strict_counts=not self.skip)
         v.details.update(row_stride=stride, rows_validated=int(ref.shape[0]),

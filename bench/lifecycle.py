@@ -292,7 +292,10 @@ class ReferenceCache:
         w, h = view.size
         rows = -(-h // stride)
         sub_view = view.replace(size=(w, rows))
-        geom = (g.p00, g.du, g.dv * stride, g.dstep, g.dt)
+        if getattr(g, "perspective", False):     # direction increments scale like rows
+            geom = (g.p00, g.ddu, g.ddv * stride, g.dir00, g.dt, g.n_eye)
+        else:
+            geom = (g.p00, g.du, g.dv * stride, g.dstep, g.dt)
         t = time.perf_counter()
         ref, info = reference_render(stack, spacing, sub_view, mode, geometry=geom, **kw)
         self.seconds += time.perf_counter() - t

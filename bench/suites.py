@@ -226,6 +226,15 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
                     items.append(Item(b.name, skip=reason))
                 else:
                     items.append(Item(b.name, make=lambda b=b: b))
+    # -- issue-14 features (full suite): perspective and gradient-shaded alpha, each beside
+    #    its parallel / unshaded twin in the same run (tiny: the tests run them)
+    if cfg.name in ("full", "tiny"):
+        for mode, view_kw, shade in (("mip", {}, False), ("mip", {"perspective": 40.0}, False),
+                                     ("alpha", {}, False), ("alpha", {}, True),
+                                     ("alpha", {"perspective": 40.0}, True)):
+            for variant in ("ndrange", "pipeline"):
+                add(RenderBench, variant=variant, layout="cubic", mode=mode, shape=S, size=W,
+                    view_kw=view_kw, shade=shade, group="features")
     # -- scaling: image size
     for n in cfg.image_sizes:
         add(RenderBench, variant="ndrange", layout="cubic", mode="mip", shape=S, size=(n, n),

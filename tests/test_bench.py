@@ -260,3 +260,20 @@ def test_cli_table_compare_model(tiny_record, tmp_path, capsys):
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
     assert main(["bench", "--table", str(bad)]) == 2
+
+
+def test_feature_rows_perspective_and_shading_validate(ctx):
+    """The issue-14 rows (perspective MIP, shaded alpha, beside their twins) run and
+    validate against the float64 reference, row-subsampled as every render row is."""
+    from lscem.bench.suites import run_suite
+
+    rec = run_suite("tiny", ctx=ctx, only=["perspective", "shade"])
+    rows = [e for e in rec["results"] if e.get("group") == "features" or
+            "perspective" in e["name"] or "shade" in e["name"]]
+    names = {e["name"] for e in rows}
+    assert any("perspective=40" in n and "/mip/" in n for n in names), names
+    assert any(n.endswith("/shade") and "/alpha/" in n for n in names), names
+    for e in rows:
+        assert e["status"] in ("ok", "unstable"), (e["name"], e.get("error"))
+        assert e["validation"]["ok"], (e["name"], e["validation"])
+        assert e["params"]["shade"] == e["name"].endswith("/shade")
