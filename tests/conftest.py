@@ -12,6 +12,35 @@ from scipy import ndimage
 from lscem.runtime import Runtime
 
 
+_SHM = Path("/dev/shm")
+
+
+def _mpich_segments() -> set:
+    """MPICH's shared-memory segments of this user (a rank that is killed or calls
+    MPI_Abort leaves its segment behind: ~3 MiB of RAM each)."""
+    try:
+        return {p.name for p in _SHM.glob("mpich_shm_*") if p.stat().st_uid == os.getuid()}
+    except OSError:
+        return set()
+
+
+def pytest_sessionstart(session):
+    session.config._lscem_shm_before = _mpich_segments()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Remove the segments the MPI tests' aborted jobs left (only those that appeared
+    during this session; a live job keeps its mapping even once the name is gone)."""
+    before = getattr(session.config, "_lscem_shm_before", None)
+    if before is None:
+        return
+    for name in _mpich_segments() - before:
+        try:
+            (_SHM / name).unlink()
+        except OSError:
+            pass
+
+
 @pytest.fixture(scope="session")
 def runtime():
     """The default device (PoCL CPU unless PYOPENCL_CTX says otherwise)."""

@@ -91,10 +91,12 @@ def test_frame_layout_from_the_header():
     assert names[:5] == ["p00", "du", "dv", "dstep", "cp"] and len(names) == len(set(names))
     dt = frame.frame_dtype()
     # OpenCL C rules by hand: five float4 (80 bytes), 4-byte scalars in groups of four
-    # (so no padding), then the clip box and planes and the voxel spacing, float4 each
+    # (so no padding), then the clip box and planes, the voxel spacing and the shading
+    # parameters, float4 each
     assert dt.fields["cp"][1] == 64 and dt.fields["nx"][1] == 80
     vec = [n for c, n in fields if c == "float4"]
-    assert vec[5:] == ["clip_lo", "clip_hi"] + [f"plane{i}" for i in range(6)] + ["spacing"]
+    assert vec[5:] == (["clip_lo", "clip_hi"] + [f"plane{i}" for i in range(6)]
+                       + ["spacing", "light", "phong"])
     nscalar = len(names) - len(vec)
     assert nscalar % 4 == 0 and dt.fields["clip_lo"][1] == 80 + 4 * nscalar
     assert dt.itemsize == 16 * len(vec) + 4 * nscalar
