@@ -370,7 +370,7 @@ class Renderer:
     # ------------------------------------------------------------------ render
     def render(self, vol: Volume, view: View, mode: str = "mip", *, threshold: float | None = None,
                tf: TransferFunction | None = None, ert: float = ERT_DEFAULT,
-               shading=None) -> Frame:
+               shading=None, z_range: tuple | None = None) -> Frame:
         """Render ``vol`` with ``view`` in ``mode``; see :class:`Frame`.
 
         Parameters
@@ -383,6 +383,10 @@ class Renderer:
             Alpha mode's early-termination opacity (> 1 disables it).
         shading : lscem.Shading, optional
             Gradient shading (alpha and nearest; lscem.shading).
+        z_range : (z_lo, z_hi, lo_open), optional
+            Take only the samples with z_lo (<) <= z <= z_hi (global slices; the lower
+            bound open if lo_open): an MPI slab rendered from its block with ghost
+            slices.  Default: the volume's own slices.
         """
         job = self.prepare(vol, view, mode, threshold=threshold, tf=tf, ert=ert, shading=shading)
         if vol.nz < 2:
@@ -391,6 +395,12 @@ class Renderer:
         out = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=w * h * 16)
         z_lo, z_hi = float(vol.z_offset), float(vol.z_offset + vol.nz - 1)
         lo_open = 1 if vol.z_offset > 0 else 0
+        if z_range is not None:
+            lo, hi, lo_open = float(z_range[0]), float(z_range[1]), int(z_range[2])
+            if not (z_lo <= lo <= hi <= z_hi):
+                raise RenderError(f"z_range {lo:g}..{hi:g} lies outside the volume's slices "
+                                  f"{z_lo:g}..{z_hi:g}")
+            z_lo, z_hi = lo, hi
         ms = self.launch(job, z_lo, z_hi, lo_open, out)
         partial = np.empty((h, w, 4), np.float32)
         cl.enqueue_copy(self.rt.queue, partial, out).wait()

@@ -201,6 +201,23 @@ def test_mpi_render_equals_single_process(p, data_dir, references, tmp_path):
         err = _compare(key, ref, vrange, got)
         m = key.split("/")[1] + ("" if key.endswith("None") or "alpha" not in key else "-noert")
         worst[m] = max(worst.get(m, 0.0), err)
+    # gradient shading: each slab reads a ghost slice either side, so its gradients are
+    # the single render's (tolerances of tests/test_shading.py)
+    r = Renderer()
+    vols = {"npy": np.load(data_dir / "u16.npy"), "scatter": np.load(data_dir / "f32.npy"),
+            "array": np.load(data_dir / "u8.npy")}
+    for name, data in vols.items():
+        vol = lscem.Volume(data, rc.SPACING[name])
+        vrange = float(data.max()) - float(data.min())
+        thr, tf = defaults[name]
+        for vi, mode in rc.SHADED:
+            kw = {"ert": 2.0, "tf": tf} if mode == "alpha" else {"threshold": thr}
+            ref = r.render(vol, rc.view(vi), mode, shading=rc.SHADING, **kw)
+            key = f"shaded:{name}/{mode}/{vi}"
+            assert int(got[key + "/n"]) == ref.samples > 0, key
+            err = float(np.max(np.abs(got[key + "/img"].astype(np.float64) - ref.image)))
+            tol = 5e-5 if mode == "alpha" else 1e-4 * vrange
+            assert err <= tol, f"{key}: {err:.3g} > {tol:.3g}"
     # views from below reverse the visibility order; parallel to the slabs: ascending
     assert meta["order"]["npy/alpha/3/2.0"] == list(range(p))[::-1]
     assert meta["order"]["npy/alpha/4/2.0"] == list(range(p))
@@ -302,10 +319,10 @@ def test_cli_tiff_read_by_rank0_and_errors(tmp_path):
                         tmp_path / "a.png")
     assert code == 2 and se.count("lscem: error:") == 1, se
     assert "--attenuation is not supported with render --mpi" in se
-    code, so, se = _cli(2, "--phantom-shape", "4x20x20", "--mode", "alpha", "--shade", "-o",
-                        tmp_path / "s.png")
-    assert code == 2 and se.count("lscem: error:") == 1, se
-    assert "gradient shading over MPI needs one ghost slice" in se
+    code, so, se = _cli(2, "--phantom-shape", "6x20x20", "--mode", "alpha", "--shade", "-o",
+                        tmp_path / "s.png", "--json")
+    assert code == 0, se                      # shaded over MPI: slabs with ghost slices
+    assert (tmp_path / "s.png").is_file()
 
 
 # ----------------------------------------------------------------------- failures

@@ -320,8 +320,9 @@ class MPIAccumulator:
     def __init__(self, root: OnlineRoot, renderer, volume: Volume, view: View, mode: str, *,
                  threshold=None, tf=None, ert: float = ERT_DEFAULT, shading=None):
         if shading is not None:
-            raise RenderError("gradient shading over MPI needs one ghost slice either side of every slab (the "
-                              "gradient reads the neighbours); not supported yet: shade in one process")
+            raise RenderError("a shaded live image over MPI needs the ranks to pass ghost "
+                              "slices as slices arrive; not supported yet: acquire --shade "
+                              "without --mpi, or render the recording with --mpi --shade")
         if mode not in OPERATOR_FOR_MODE:
             raise RenderError(f"unknown mode {mode!r}; choose from {', '.join(OPERATOR_FOR_MODE)}")
         self.root, self.renderer, self.volume = root, renderer, volume

@@ -358,6 +358,9 @@ class DistributedVolume:
     spacing: tuple
     description: dict
     read_ms: float = 0.0         #: time this rank spent getting its slab
+    #: the slab with one ghost slice either side where the stack has one (z_offset =
+    #: max(z0 - 1, 0)): what a shaded render reads, its gradients needing the neighbours
+    ghosted: Any = None
     _params: dict | None = dataclasses.field(default=None, repr=False)
 
     @property
@@ -497,7 +500,8 @@ class MPIRenderer:
             desc = {**data.description, **(description or {})}
             bounds = self._bounds(shape[0])
             z0, z1 = bounds[self.rank]
-            part = data.read(z0, z1)
+            g0, g1 = max(z0 - 1, 0), min(z1 + 1, shape[0] - 1)
+            ghost = data.read(g0, g1)
         else:
             header = None
             if self.rank == self.root:
@@ -513,23 +517,28 @@ class MPIRenderer:
             desc = dict(description or {})
             bounds = self._bounds(shape[0])
             z0, z1 = bounds[self.rank]
+            g0, g1 = max(z0 - 1, 0), min(z1 + 1, shape[0] - 1)
             if self.rank == self.root:
                 a = np.ascontiguousarray(a)
-                sends = [(self.comm.Isend(a[b0:b1 + 1], dest=r, tag=_TAG_SLAB), "send", r)
+                sends = [(self.comm.Isend(a[max(b0 - 1, 0):min(b1 + 1, shape[0] - 1) + 1],
+                                          dest=r, tag=_TAG_SLAB), "send", r)
                          for r, (b0, b1) in enumerate(bounds) if r != self.root]
-                part = a[z0:z1 + 1]
+                ghost = a[g0:g1 + 1]
                 self.msg.wait(sends, "the slab scatter")
             else:
-                part = np.empty((z1 - z0 + 1,) + shape[1:], dtype)
-                req = self.comm.Irecv(part, source=self.root, tag=_TAG_SLAB)
+                ghost = np.empty((g1 - g0 + 1,) + shape[1:], dtype)
+                req = self.comm.Irecv(ghost, source=self.root, tag=_TAG_SLAB)
                 self.msg.wait([(req, "recv", self.root)], "the slab scatter")
+        # the slab is a view of its ghosted block: one more slice either side travels
+        part = ghost[z0 - g0:z1 - g0 + 1]
         vol = Volume(part, spacing, z_offset=z0, global_nz=shape[0])
+        ghosted = Volume(ghost, spacing, z_offset=g0, global_nz=shape[0])
         desc.setdefault("shape", list(shape))
         desc.setdefault("dtype", str(np.dtype(dtype)))
         desc.setdefault("spacing", list(spacing))
         return DistributedVolume(volume=vol, bounds=bounds, global_shape=tuple(shape),
                                  dtype=np.dtype(dtype), spacing=spacing, description=desc,
-                                 read_ms=(time.perf_counter() - t0) * 1e3)
+                                 read_ms=(time.perf_counter() - t0) * 1e3, ghosted=ghosted)
 
     def parameters(self, dvol: DistributedVolume) -> dict:
         """Whole-volume defaults (threshold, transfer-function window), the same on every
@@ -569,11 +578,6 @@ class MPIRenderer:
         composite_ms, composite_wait_ms, composite_compute_ms, bytes_sent,
         bytes_received, gather_bytes_sent, gather_bytes_received, role, vrank).
         """
-        if shading is not None:
-            from ..render import RenderError
-
-            raise _collective(RenderError("gradient shading over MPI needs one ghost slice either side of every slab (the "
-                              "gradient reads the neighbours); not supported yet: shade in one process"))
         from ..render import ERT_DEFAULT, RenderError, finish
 
         if mode not in OPERATOR_FOR_MODE:
@@ -592,7 +596,14 @@ class MPIRenderer:
             kw["tf"] = tf
             used.update(tf_lo=tf.lo, tf_hi=tf.hi, ert=kw["ert"])
         t1 = time.perf_counter()
-        local = self.renderer.render(dvol.volume, view, mode, **kw)
+        if shading is None:
+            local = self.renderer.render(dvol.volume, view, mode, **kw)
+        else:
+            # the slab's samples, (z0, z1], from the ghosted block: the gradients at its
+            # faces read the neighbour slabs' slices, as one process reads them
+            z0, z1 = dvol.z_range
+            local = self.renderer.render(dvol.ghosted, view, mode, shading=shading,
+                                         z_range=(float(z0), float(z1), int(z0 > 0)), **kw)
         render_ms = (time.perf_counter() - t1) * 1e3
         op = OPERATOR_FOR_MODE[mode]
         g = local.geometry
@@ -617,7 +628,7 @@ class MPIRenderer:
         image = depth = None
         samples = local.samples
         if self.rank == self.root:
-            image, depth = finish(mode, result)
+            image, depth = finish(mode, result, shaded=shading is not None)
             if ranks is not None:
                 samples = sum(r["samples"] for r in ranks)
         return MPIFrame(mode=mode, image=image, depth=depth, partial=result, local=local,

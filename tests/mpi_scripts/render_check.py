@@ -45,6 +45,9 @@ VIEWS = [
 ]
 MODES = ["mip", "minip", "average", "nearest", "alpha"]
 SIZE = (40, 32)
+#: gradient-shaded renders (views by index): the slabs read one ghost slice either side
+SHADED = [(1, "nearest"), (1, "alpha"), (3, "alpha"), (9, "nearest")]
+SHADING = lscem.Shading(gradient_opacity=40.0)
 
 
 def view(i):
@@ -85,6 +88,13 @@ def main():
                         meta["order"][key] = f.order
                     else:
                         assert f.image is None and f.partial is None
+        for vi, mode in SHADED:
+            kw = {"ert": 2.0} if mode == "alpha" else {}
+            f = mr.render(dv, view(vi), mode, shading=SHADING, **kw)
+            if rank == 0:
+                key = f"shaded:{name}/{mode}/{vi}"
+                out[key + "/img"] = f.image
+                out[key + "/n"] = np.int64(f.samples)
     # error cases, raised alike on every rank
     if p >= 2:
         try:
