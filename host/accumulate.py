@@ -80,16 +80,21 @@ class Accumulator:
         it, so the newest cell cannot be shaded yet: after k slices the image holds the
         samples up to slice k - 2 (a lag of one slice), and once the volume's last
         slice (its capacity) has arrived, all of them -- the full render's image.
+    z_limits : (z0, z1), optional
+        Composite only the samples with global z in ``(z0, z1]`` (``[0, z1]`` for
+        z0 = 0) although the volume holds more: an MPI rank's slab with a ghost slice
+        either side (lscem.cluster.online, shaded).
     """
 
     def __init__(self, renderer: Renderer, volume: Volume, view: View, mode: str = "mip", *,
                  threshold: float | None = None, tf=None, ert: float = ERT_DEFAULT,
-                 shading=None):
+                 shading=None, z_limits: tuple | None = None):
         if not isinstance(renderer, Renderer):
             raise RenderError("Accumulator needs a lscem.Renderer")
         self.renderer, self.volume, self.mode = renderer, volume, mode
         self._kw = dict(threshold=threshold, tf=tf, ert=ert, shading=shading)
-        self._cov = 0                          # slices up to which the image is composited
+        self._zhi = None                       # global z up to which the image holds samples
+        self._limits = None if z_limits is None else (int(z_limits[0]), int(z_limits[1]))
         self._job = None
         self.view = view
         rt = renderer.rt
@@ -146,30 +151,35 @@ class Accumulator:
             self._kw["tf"] = self._job.transfer
 
     # ------------------------------------------------------------------ updates
-    def _span(self, first: int, nz: int) -> tuple[float, float, int]:
-        """(z_lo, z_hi, lo_open) in global z of the slices ``first .. nz-1`` of the volume:
-        the whole volume so far for first = 0 (its lower bound open when it is a slab of
-        a larger volume, z_offset > 0, as MPI slabs are), else the slab (first-1, nz-1]."""
-        z0 = self.volume.z_offset
-        if first == 0:
-            return float(z0), float(z0 + nz - 1), int(z0 > 0)
-        return float(z0 + first - 1), float(z0 + nz - 1), 1
+    def _bounds(self, nz: int):
+        """(lo, lo_open, hi), the global z range the image composites once ``nz`` slices
+        are in the volume, or None while it holds no sample: from the volume's first
+        slice (open above slice 0, as an MPI slab's; or z_limits' z0) to its last (shaded:
+        the one before, until the stack's last slice has arrived; at most z_limits' z1)."""
+        z_off = self.volume.z_offset
+        lo = z_off if self._limits is None else self._limits[0]
+        lo_open = int(lo > 0)
+        hi = z_off + nz - 1
+        if self.shaded and z_off + nz < self.volume.global_shape[0]:
+            hi -= 1
+        if self._limits is not None:
+            hi = min(hi, self._limits[1])
+        if hi < lo or (lo_open and hi <= lo):
+            return None
+        return float(lo), lo_open, float(hi)
 
     def _renderable(self, nz: int) -> bool:
         """A slab that starts above slice 0 renders nothing until it holds a cell."""
         return nz >= (2 if self.volume.z_offset > 0 else 1)
 
-    def _cover(self, nz: int) -> int:
-        """Slices the image composites once ``nz`` are in the volume: all, or, shaded,
-        all but the newest until the last has arrived (class docstring)."""
-        if self._kw.get("shading") is None:
-            return nz
-        last = self.volume.z_offset + nz >= self.volume.global_shape[0]
-        return nz if last else nz - 1
-
     @property
     def shaded(self) -> bool:
         return self._kw.get("shading") is not None
+
+    @property
+    def has_image(self) -> bool:
+        """Whether the image holds any sample yet (else it is the operator's empty)."""
+        return self._zhi is not None
 
     def update(self) -> AccumUpdate:
         """Composite every slice appended since the last update (one launch)."""
@@ -181,15 +191,17 @@ class Accumulator:
             first, self.nz_done = self.nz_done, nz
             z0 = self.volume.z_offset
             slices = [z0 + k for k in range(first, nz)]
-            prev, cov = self._cov, self._cover(nz)
-            if cov == prev or not self._renderable(cov):   # shaded: waits for the next slice
-                return self._result(slices, 0.0, False)
-            self._cov = cov
-            if not self.exact or prev == 0:
-                ms = self._launch(*self._span(0, cov), acc=0)
+            b = self._bounds(nz)
+            prev = self._zhi
+            if b is None or (prev is not None and b[2] <= prev):
+                return self._result(slices, 0.0, False)      # shaded: waits for the next
+            lo, lo_open, hi = b
+            self._zhi = hi
+            if not self.exact or prev is None:
+                ms = self._launch(lo, hi, lo_open, acc=0)
                 return self._result(slices, ms, not self.exact)
             behind = self._job.geometry.z_order > 0
-            ms = self._launch(*self._span(prev, cov), acc=1 if behind else 2)
+            ms = self._launch(prev, hi, 1, acc=1 if behind else 2)
             return self._result(slices, ms, False)
 
     def set_view(self, view: View) -> AccumUpdate:
@@ -202,14 +214,15 @@ class Accumulator:
             self._job = None
             nz = self.volume.nz
             if not self._renderable(nz):
-                self.nz_done = self._cov = 0
+                self.nz_done, self._zhi = 0, None
                 return self._result([], 0.0, True)
             self.nz_done = nz
             self._prepare()
-            self._cov = self._cover(nz)
-            if not self._renderable(self._cov):
+            b = self._bounds(nz)
+            self._zhi = None if b is None else b[2]
+            if b is None:
                 return self._result([], 0.0, True)
-            ms = self._launch(*self._span(0, self._cov), acc=0)
+            ms = self._launch(b[0], b[2], b[1], acc=0)
             z0 = self.volume.z_offset
             return self._result([z0 + k for k in range(nz)], ms, True)
 
@@ -227,7 +240,7 @@ class Accumulator:
     def _result(self, slices, ms, full) -> AccumUpdate:
         h, w = self.view.size[1], self.view.size[0]
         partial = np.empty((h, w, 4), np.float32)
-        if self._cov:
+        if self._zhi is not None:
             cl.enqueue_copy(self.renderer.rt.queue, partial, self._fb[self._cur]).wait()
             self._start_readback()
         else:

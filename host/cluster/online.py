@@ -22,7 +22,9 @@ accumulates its slab as :class:`lscem.Accumulator` accumulates the whole volume 
 newest cell only, continuing the previous partial image), so the composited image after
 slices ``0..k`` equals the single-process accumulative image after the same slices up
 to float rounding. A rank whose slab holds no cell yet contributes the operator's empty
-image. Data-dependent defaults (nearest's threshold, alpha's transfer function) are
+image. Shaded (``shading=``): each rank also holds one ghost slice either side of its
+slab (sent to it like its own) and composites only ``(z0, z1]``, lagging one slice as
+the single process does (lscem.accumulate, ``z_limits``). Data-dependent defaults (nearest's threshold, alpha's transfer function) are
 resolved on rank 0 from the slices present at the first update, as the single process
 does, and sent to every rank.
 
@@ -70,6 +72,10 @@ _TAG_CMD, _TAG_STATS, _TAG_AGREE = 7500, 7501, 7502
 DEFAULT_IDLE_TIMEOUT = 600.0
 
 
+def shading_of(acc) -> bool:
+    return acc._kw.get("shading") is not None
+
+
 def online_bounds(nz_total: int, size: int) -> list[tuple[int, int]]:
     """Slabs of an acquisition of `nz_total` slices over `size` ranks:
     ``slab_bounds(nz_total, size)``, or, with fewer cells than ranks, one cell each for
@@ -102,11 +108,16 @@ class _Slab:
         self.spacing = tuple(spec["spacing"])
         self.z_range = self.bounds[rank] if rank < len(self.bounds) else None
         self.volume = self.acc = None
+        # shaded: each slab also holds one ghost slice either side (its gradients read
+        # them) and composites only its own samples, (z0, z1]
+        self.shaded = spec["kw"].get("shading") is not None
         if self.z_range is not None:
             z0, z1 = self.z_range
-            self.volume = Volume.growing(self.shape_yx, z1 - z0 + 1, np.dtype(spec["dtype"]),
-                                         self.spacing, z_offset=z0, global_nz=self.nz_total)
+            g0, g1 = self._held(rank)
+            self.volume = Volume.growing(self.shape_yx, g1 - g0 + 1, np.dtype(spec["dtype"]),
+                                         self.spacing, z_offset=g0, global_nz=self.nz_total)
             self.acc = SlabAccumulator(renderer, self.volume, spec["view"], self.mode,
+                                       z_limits=(z0, z1) if self.shaded else None,
                                        **spec["kw"])
         self._set_view_only(spec["view"])
 
@@ -128,8 +139,15 @@ class _Slab:
     def partial(self) -> np.ndarray:
         return self._partial
 
+    def _held(self, rank: int) -> tuple[int, int]:
+        """Slices `rank` holds: its slab, and shaded one ghost slice either side."""
+        z0, z1 = self.bounds[rank]
+        if not self.shaded:
+            return z0, z1
+        return max(z0 - 1, 0), min(z1 + 1, self.nz_total - 1)
+
     def _keep(self, up: AccumUpdate) -> None:
-        self._partial = up.partial if self.acc.nz_done else self.empty
+        self._partial = up.partial if self.acc.has_image else self.empty
 
     def absorb(self, first: int | None, data) -> float:
         """Append this rank's slices ``first ..`` (``data``, or None) and update;
@@ -157,7 +175,7 @@ class _Slab:
         """(first, last) of slices k0..k1-1 inside `rank`'s slab, or None."""
         if rank >= len(self.bounds):
             return None
-        z0, z1 = self.bounds[rank]
+        z0, z1 = self._held(rank)
         lo, hi = max(k0, z0), min(k1 - 1, z1)
         return (lo, hi) if lo <= hi else None
 
@@ -231,12 +249,12 @@ class OnlineRoot:
 
     def accumulator(self, renderer, volume: Volume, view: View, mode: str = "mip", *,
                     threshold: float | None = None, tf=None,
-                    ert: float = ERT_DEFAULT) -> "MPIAccumulator":
+                    ert: float = ERT_DEFAULT, shading=None) -> "MPIAccumulator":
         """An accumulator over `volume` (rank 0's growing volume of the whole
         acquisition) whose compositing runs on every rank. A new one replaces the
         previous one on every rank at its first update."""
         acc = MPIAccumulator(self, renderer, volume, view, mode, threshold=threshold, tf=tf,
-                             ert=ert)
+                             ert=ert, shading=shading)
         return acc
 
     # messages ----------------------------------------------------------------
@@ -319,15 +337,11 @@ class MPIAccumulator:
 
     def __init__(self, root: OnlineRoot, renderer, volume: Volume, view: View, mode: str, *,
                  threshold=None, tf=None, ert: float = ERT_DEFAULT, shading=None):
-        if shading is not None:
-            raise RenderError("a shaded live image over MPI needs the ranks to pass ghost "
-                              "slices as slices arrive; not supported yet: acquire --shade "
-                              "without --mpi, or render the recording with --mpi --shade")
         if mode not in OPERATOR_FOR_MODE:
             raise RenderError(f"unknown mode {mode!r}; choose from {', '.join(OPERATOR_FOR_MODE)}")
         self.root, self.renderer, self.volume = root, renderer, volume
         self.view, self.mode = view, mode
-        self._kw = {"threshold": threshold, "tf": tf, "ert": ert}
+        self._kw = {"threshold": threshold, "tf": tf, "ert": ert, "shading": shading}
         self.slab: _Slab | None = None
         self.nz_done = 0
         self.updates = 0
@@ -421,7 +435,7 @@ class MPIAccumulator:
     def _unchanged(self, full: bool = False) -> AccumUpdate:
         return AccumUpdate(slices=[], kernel_ms=0.0, image=self._display[0],
                            partial=self._partial, nz=self.nz_done, full_render=full,
-                           depth=finish(self.mode, self._partial)[1])
+                           depth=finish(self.mode, self._partial, shaded=shading_of(self))[1])
 
     def _exchange(self, kind, slices, nz, command, local) -> AccumUpdate:
         root = self.root
@@ -458,7 +472,7 @@ class MPIAccumulator:
             exc = RenderError("; ".join(errors))
             root._fail(exc, cluster=False)
             raise exc
-        image, depth = finish(self.mode, composited)
+        image, depth = finish(self.mode, composited, shaded=shading_of(self))
         self._partial = composited
         self.nz_done = nz
         self.updates += 1

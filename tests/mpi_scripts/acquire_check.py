@@ -45,6 +45,11 @@ def cases(nz):
     out.append(("mip/2/batch", "mip", 2, {}, [2, 3, 1, 3][: nz], {}))
     out.append(("alpha/0/batch", "alpha", 0, {"ert": 2.0}, [3, 1, 4, 1], {}))
     out.append(("average/0/view", "average", 0, {}, [1] * nz, {4: 1}))
+    # gradient shading: each slab holds a ghost slice either side; the live image lags
+    # one slice, as one process's does
+    out.append(("nearest/0/shaded", "nearest", 0, {"shading": lscem.Shading()}, [1] * nz, {}))
+    out.append(("alpha/1/shaded", "alpha", 1, {"ert": 2.0, "shading": lscem.Shading()},
+                [2, 1, 3, 1][: nz], {}))
     return out
 
 
