@@ -391,7 +391,7 @@ class NativeBench(Benchmark):
 
     def __init__(self, ctx: Context, *, mode="mip", dtype="uint16", shape=(32, 256, 256),
                  size=(256, 256), rotate=(30, 20, 0), vectorised=True, threads=0, ert=None,
-                 group="native", series=None, x=None, x_label=None):
+                 group="native", series=None, x=None, x_label=None, narrow=False):
         from lscem.render import ERT_DEFAULT
 
         self.ctx = ctx
@@ -399,9 +399,10 @@ class NativeBench(Benchmark):
         self.shape, self.size = tuple(shape), tuple(size)
         self.rotate = tuple(float(a) for a in rotate)
         self.vectorised, self.threads = bool(vectorised), int(threads)
+        self.narrow = bool(narrow) and self.vectorised      # the 8-lane path on AVX-512
         self.ert = ERT_DEFAULT if ert is None else float(ert)
         self.group, self.series, self.x, self.x_label = group, series, x, x_label
-        sched = "vector" if vectorised else "scalar"
+        sched = ("vector8" if self.narrow else "vector") if vectorised else "scalar"
         self.name = (f"native-{sched}/linear/{mode}/{self.dtype}/{shape_name(self.shape)}/"
                      f"{shape_name(self.size)}/{view_name(self.rotate)}"
                      + (f"/threads={threads}" if threads else "")
@@ -411,8 +412,8 @@ class NativeBench(Benchmark):
         return {"variant": "native-vector" if self.vectorised else "native-scalar",
                 "layout": "linear", "mode": self.mode, "dtype": self.dtype,
                 "shape": list(self.shape), "size": list(self.size), "rotate": list(self.rotate),
-                "vectorised": self.vectorised, "threads": self.threads, "ert": self.ert,
-                "volume": "phantom"}
+                "vectorised": self.vectorised, "narrow": self.narrow, "threads": self.threads,
+                "ert": self.ert, "volume": "phantom"}
 
     def generate(self):
         from lscem.params import PARAMS
@@ -436,7 +437,7 @@ class NativeBench(Benchmark):
         t = time.perf_counter()
         out, ms = self.nat.render(self.buf, self.geom, self.mode, cp=self.cp,
                                   tf_table=self.tf_table, threads=self.threads,
-                                  vectorised=self.vectorised)
+                                  vectorised=self.vectorised, narrow=self.narrow)
         wall = (time.perf_counter() - t) * 1e3
         return Outcome(out, {"kernel_ms": ms, "wall_ms": wall})
 

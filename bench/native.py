@@ -6,10 +6,12 @@
 raises :class:`NativeUnavailable` with the reason (no compiler, compile failure).
 
 The baseline does the kernels' ray geometry (same float32 operations, see the C file's
-header) on the linear layout; modes ``mip`` and ``alpha``.  Two schedules:
-``vectorised=True`` (8 adjacent rays in lockstep with AVX2 gathers where the CPU has
-AVX2 and FMA, else a generic lockstep loop) and ``vectorised=False`` (one ray at a time).
-Both use OpenMP over image rows.
+header) on the linear layout; modes ``mip`` and ``alpha``.  Schedules:
+``vectorised=True`` (adjacent rays in lockstep: 16 with AVX-512 gathers where the CPU has
+AVX-512F, 8 with AVX2 gathers where it has AVX2 and FMA, else a generic lockstep loop;
+:attr:`Native.isa` names the widest), ``vectorised=True, narrow=True`` (the 8-lane path
+even on an AVX-512 CPU, for comparison) and ``vectorised=False`` (one ray at a time).
+All use OpenMP over image rows.
 """
 
 from __future__ import annotations
@@ -104,7 +106,8 @@ class Native:
         return view
 
     def render(self, prepared: np.ndarray, geometry, mode: str, *, cp=None, tf_table=None,
-               threads: int = 0, vectorised: bool = True) -> tuple[np.ndarray, float]:
+               threads: int = 0, vectorised: bool = True,
+               narrow: bool = False) -> tuple[np.ndarray, float]:
         """Render; returns (partial (H, W, 4) float32, ms of the parallel region).
 
         ``prepared``: from :meth:`prepare`.  ``geometry``: a :class:`lscem.view.RayGeometry`
@@ -127,7 +130,7 @@ class Native:
             prepared.ctypes.data_as(ptr), _VTYPES[prepared.dtype], n.ctypes.data_as(ptr),
             g.ctypes.data_as(ptr), int(w), int(h), _MODES[mode], cpa.ctypes.data_as(ptr),
             tf.ctypes.data_as(ptr), int(tf.shape[0]), out.ctypes.data_as(ptr), int(threads),
-            1 if vectorised else 0)
+            (2 if narrow else 1) if vectorised else 0)
         if ms < 0:
             raise ValueError("native baseline rejected its arguments")
         return out, float(ms)

@@ -185,6 +185,10 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
     for dtype in ("uint8", "float32"):
         add_native(mode="mip", dtype=dtype, shape=S, size=W)
         add_native(mode="alpha", dtype=dtype, shape=S, size=W)
+    # the 8-lane (AVX2) path beside the widest (AVX-512 where the CPU has it): the ISA's
+    # share of the baseline, in the same run
+    add_native(mode="mip", shape=S, size=W, narrow=True)
+    add_native(mode="alpha", shape=S, size=W, narrow=True)
     # -- goals: PoCL against native C, timed alternately (robust to other load)
     def pair(name, a, b):
         if features.get("native"):

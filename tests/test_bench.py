@@ -14,6 +14,7 @@ from lscem import params as lscem_params
 from lscem.bench import lifecycle, model, records
 from lscem.bench.benchmarks import Context, NativeBench, RenderBench
 from lscem.bench.lifecycle import Outcome, PairedBench, run_benchmark
+from lscem.bench.native import cpu_flags
 
 TINY = dict(shape=(6, 24, 20), size=(16, 12))
 
@@ -101,14 +102,33 @@ def test_row_subsampled_validation_matches_full(ctx):
 
 @pytest.mark.parametrize("dtype", ["uint8", "uint16", "float32"])
 @pytest.mark.parametrize("mode,ert", [("mip", None), ("alpha", None), ("alpha", 2.0)])
-@pytest.mark.parametrize("vectorised", [True, False])
-def test_native_matches_reference(ctx, native, dtype, mode, ert, vectorised):
+@pytest.mark.parametrize("vectorised,narrow", [(True, False), (True, True), (False, False)])
+def test_native_matches_reference(ctx, native, dtype, mode, ert, vectorised, narrow):
     b = NativeBench(ctx, mode=mode, dtype=dtype, vectorised=vectorised, ert=ert,
-                    shape=(7, 21, 19), size=(13, 11), rotate=(-35, 25, 10))
+                    shape=(7, 21, 19), size=(13, 11), rotate=(-35, 25, 10), narrow=narrow)
     e = run_benchmark(b, reps=1, warmup=0)
     assert e["status"] == "ok", e
     assert e["validation"]["ok"]
-    assert e["native"]["isa"] in ("avx2-gather-8", "generic-8")
+    # the widest path the CPU has: AVX-512 where it has AVX-512F
+    flags = cpu_flags()
+    want = ("avx512-gather-16" if {"avx512f", "avx2", "fma"} <= flags
+            else "avx2-gather-8" if {"avx2", "fma"} <= flags else "generic-8")
+    assert e["native"]["isa"] == want
+
+
+def test_native_paths_agree_bit_for_bit(ctx, native):
+    """16-lane AVX-512, 8-lane AVX2 (or generic) and scalar: the same operations in the
+    same order, so the same bits."""
+    import lscem
+
+    vol = lscem.phantom((9, 40, 37))
+    g = lscem.ray_geometry(lscem.View(rotate=(25, -30, 15), size=(45, 31)), vol.shape,
+                           (3.0, 0.5, 0.5))
+    buf = native.prepare(vol)
+    outs = [native.render(buf, g, "mip", vectorised=v, narrow=nw)[0]
+            for v, nw in ((True, False), (True, True), (False, False))]
+    for o in outs[1:]:
+        np.testing.assert_array_equal(o, outs[0])
 
 
 def test_native_equals_ndrange_linear(ctx, native):

@@ -22,8 +22,12 @@
  *               -march=native on a CPU that has it): 8 rays per group, corners fetched by
  *               AVX2 gathers (uint8/uint16: one 32-bit gather yields the x and x+1
  *               corners, so four gathers per sample), masked updates, the group ends when
- *               every lane has finished (count reached or opaque).  Without AVX2: the
- *               same lockstep over arrays of LANES, left to the compiler's vectoriser.
+ *               every lane has finished (count reached or opaque).  With AVX-512F (the
+ *               same -march=native on a CPU that has it): 16 rays per group, the same
+ *               gathers on 512-bit vectors, lanes masked with mask registers; the AVX2
+ *               path stays compiled beside it (lscem_native_isa names the one used).
+ *               Without AVX2: the same lockstep over arrays of LANES, left to the
+ *               compiler's vectoriser.
  *
  * The volume buffer must have at least 4 readable bytes after its last voxel (the
  * 32-bit gathers read past the x+1 corner); the Python side pads it.
@@ -35,6 +39,9 @@
 #if defined(__AVX2__) && defined(__FMA__)
 #include <immintrin.h>
 #define LSCEM_AVX2 1
+#if defined(__AVX512F__)
+#define LSCEM_AVX512 1
+#endif
 #endif
 
 #define NBIG 1.0e9f
@@ -47,7 +54,9 @@ typedef struct {
 
 const char* lscem_native_isa(void)
 {
-#if defined(LSCEM_AVX2)
+#if defined(LSCEM_AVX512)
+    return "avx512-gather-16";
+#elif defined(LSCEM_AVX2)
     return "avx2-gather-8";
 #else
     return "generic-8";
@@ -299,6 +308,133 @@ DEFINE_VECTOR(vector_u8, uint8_t, PAIR_U8)
 DEFINE_VECTOR(vector_u16, uint16_t, PAIR_U16)
 DEFINE_VECTOR(vector_f32, float, PAIR_F32)
 
+#if defined(LSCEM_AVX512)
+/* ------------------------------------------------------------- vector, AVX-512 */
+static inline __m512 w_clamp(__m512 x, __m512 lo, __m512 hi)
+{
+    x = _mm512_mask_blend_ps(_mm512_cmp_ps_mask(x, lo, _CMP_LT_OQ), x, lo);
+    return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(x, hi, _CMP_GT_OQ), x, hi);
+}
+
+static inline __m512 w_lerp(__m512 a, __m512 b, __m512 t, __m512 one)
+{
+    return _mm512_add_ps(_mm512_mul_ps(a, _mm512_sub_ps(one, t)), _mm512_mul_ps(b, t));
+}
+
+#define WPAIR_U8(vol, idx, lo, hi) do {                                                     \
+        __m512i q_ = _mm512_i32gather_epi32((idx), (const int*)(vol), 1);                   \
+        lo = _mm512_cvtepi32_ps(_mm512_and_si512(q_, m8));                                  \
+        hi = _mm512_cvtepi32_ps(_mm512_and_si512(_mm512_srli_epi32(q_, 8), m8));            \
+    } while (0)
+#define WPAIR_U16(vol, idx, lo, hi) do {                                                    \
+        __m512i q_ = _mm512_i32gather_epi32((idx), (const int*)(vol), 2);                   \
+        lo = _mm512_cvtepi32_ps(_mm512_and_si512(q_, m16));                                 \
+        hi = _mm512_cvtepi32_ps(_mm512_srli_epi32(q_, 16));                                 \
+    } while (0)
+#define WPAIR_F32(vol, idx, lo, hi) do {                                                    \
+        lo = _mm512_i32gather_ps((idx), (const float*)(vol), 4);                            \
+        hi = _mm512_i32gather_ps((idx), (const float*)(vol) + 1, 4);                        \
+    } while (0)
+
+#define DEFINE_VECTOR512(NAME, T, PAIR)                                                     \
+static void NAME(const T* vol, const int* n, const geom_t* g, int w, int h, int mode,       \
+                 const float* cp, const float* tf, int tfn, float* out, int nth)          \
+{                                                                                          \
+    const int sy = n[0], sz = n[0] * n[1];                                                 \
+    const __m512 one = _mm512_set1_ps(1.0f), zero = _mm512_setzero_ps();                   \
+    const __m512 hx = _mm512_set1_ps((float)(n[0] - 1)), hy = _mm512_set1_ps((float)(n[1] - 1)); \
+    const __m512 hz = _mm512_set1_ps((float)(n[2] - 1));                                   \
+    const __m512i ix = _mm512_set1_epi32(n[0] - 2), iy = _mm512_set1_epi32(n[1] - 2);      \
+    const __m512i iz = _mm512_set1_epi32(n[2] - 2);                                        \
+    const __m512i vsy = _mm512_set1_epi32(sy), vsz = _mm512_set1_epi32(sz);                \
+    const __m512i m8 = _mm512_set1_epi32(0xff), m16 = _mm512_set1_epi32(0xffff);           \
+    const __m512 dx = _mm512_set1_ps(g->ds[0]), dy = _mm512_set1_ps(g->ds[1]);             \
+    const __m512 dz = _mm512_set1_ps(g->ds[2]);                                            \
+    const __m512 tlo = _mm512_set1_ps(cp[0]), tsc = _mm512_set1_ps(cp[1]);                 \
+    const __m512 ert = _mm512_set1_ps(cp[3]), tfm = _mm512_set1_ps((float)(tfn - 1));      \
+    const __m512i tfi = _mm512_set1_epi32(tfn - 2);                                        \
+    (void)m8; (void)m16;                                                                   \
+    _Pragma("omp parallel for schedule(dynamic, 1) num_threads(nth)")                      \
+    for (int py = 0; py < h; py++) {                                                       \
+        for (int px0 = 0; px0 < w; px0 += 16) {                                            \
+            float sx[16], sy_[16], sz_[16];                                                \
+            int cnt[16], maxc = 0;                                                         \
+            for (int l = 0; l < 16; l++) {                                                 \
+                float pos[3];                                                              \
+                int px = px0 + l < w ? px0 + l : w - 1;                                    \
+                int c = ray_setup(g, px, py, n, pos);                                      \
+                cnt[l] = px0 + l < w ? c : 0;                                              \
+                sx[l] = pos[0]; sy_[l] = pos[1]; sz_[l] = pos[2];                          \
+                maxc = cnt[l] > maxc ? cnt[l] : maxc;                                      \
+            }                                                                              \
+            __m512 x0 = _mm512_loadu_ps(sx), y0 = _mm512_loadu_ps(sy_), z0 = _mm512_loadu_ps(sz_); \
+            __m512i vc = _mm512_loadu_si512((const void*)cnt);                             \
+            __m512 a0 = mode == M_MIP ? _mm512_set1_ps(-INFINITY) : zero;                  \
+            __m512 a1 = zero, a2 = zero, a3 = zero;                                        \
+            __mmask16 live = _mm512_cmpgt_epi32_mask(vc, _mm512_setzero_si512());          \
+            for (int s = 0; s < maxc; s++) {                                               \
+                __mmask16 act = live & _mm512_cmpgt_epi32_mask(vc, _mm512_set1_epi32(s));  \
+                if (act == 0) break;                                                       \
+                __m512 x = w_clamp(x0, zero, hx), y = w_clamp(y0, zero, hy);               \
+                __m512 z = w_clamp(z0, zero, hz);                                          \
+                __m512i i = _mm512_min_epi32(_mm512_cvttps_epi32(x), ix);                  \
+                __m512i j = _mm512_min_epi32(_mm512_cvttps_epi32(y), iy);                  \
+                __m512i k = _mm512_min_epi32(_mm512_cvttps_epi32(z), iz);                  \
+                __m512 fx = _mm512_sub_ps(x, _mm512_cvtepi32_ps(i));                       \
+                __m512 fy = _mm512_sub_ps(y, _mm512_cvtepi32_ps(j));                       \
+                __m512 fz = _mm512_sub_ps(z, _mm512_cvtepi32_ps(k));                       \
+                __m512i b = _mm512_add_epi32(_mm512_add_epi32(_mm512_mullo_epi32(k, vsz),  \
+                                             _mm512_mullo_epi32(j, vsy)), i);              \
+                __m512 c0, c1, c2, c3, c4, c5, c6, c7;                                     \
+                PAIR(vol, b, c0, c1);                                                      \
+                PAIR(vol, _mm512_add_epi32(b, vsy), c2, c3);                               \
+                PAIR(vol, _mm512_add_epi32(b, vsz), c4, c5);                               \
+                PAIR(vol, _mm512_add_epi32(_mm512_add_epi32(b, vsz), vsy), c6, c7);        \
+                __m512 c00 = w_lerp(c0, c1, fx, one), c01 = w_lerp(c2, c3, fx, one);       \
+                __m512 c10 = w_lerp(c4, c5, fx, one), c11 = w_lerp(c6, c7, fx, one);       \
+                __m512 v = w_lerp(w_lerp(c00, c01, fy, one), w_lerp(c10, c11, fy, one), fz, one); \
+                if (mode == M_MIP) {                                                       \
+                    __mmask16 up = act & _mm512_cmp_ps_mask(v, a0, _CMP_GT_OQ);            \
+                    a0 = _mm512_mask_blend_ps(up, a0, v);                                  \
+                } else {                                                                   \
+                    __m512 u = _mm512_mul_ps(w_clamp(_mm512_mul_ps(_mm512_sub_ps(v, tlo), tsc), \
+                                                     zero, one), tfm);                     \
+                    __m512i ti = _mm512_min_epi32(_mm512_cvttps_epi32(u), tfi);            \
+                    __m512 f = _mm512_sub_ps(u, _mm512_cvtepi32_ps(ti));                   \
+                    __m512i t4 = _mm512_slli_epi32(ti, 2);                                 \
+                    __m512 col[4];                                                         \
+                    for (int q = 0; q < 4; q++) {                                          \
+                        __m512 lo_ = _mm512_i32gather_ps(t4, tf + q, 4);                   \
+                        __m512 hi_ = _mm512_i32gather_ps(t4, tf + 4 + q, 4);               \
+                        col[q] = _mm512_add_ps(lo_, _mm512_mul_ps(f, _mm512_sub_ps(hi_, lo_))); \
+                    }                                                                      \
+                    __m512 wgt = _mm512_maskz_mov_ps(act, _mm512_mul_ps(_mm512_sub_ps(one, a3), col[3])); \
+                    a0 = _mm512_add_ps(a0, _mm512_mul_ps(wgt, col[0]));                    \
+                    a1 = _mm512_add_ps(a1, _mm512_mul_ps(wgt, col[1]));                    \
+                    a2 = _mm512_add_ps(a2, _mm512_mul_ps(wgt, col[2]));                    \
+                    a3 = _mm512_add_ps(a3, wgt);                                           \
+                    live &= (__mmask16)~(act & _mm512_cmp_ps_mask(a3, ert, _CMP_GE_OQ));   \
+                }                                                                          \
+                x0 = _mm512_add_ps(x0, dx); y0 = _mm512_add_ps(y0, dy);                    \
+                z0 = _mm512_add_ps(z0, dz);                                                \
+            }                                                                              \
+            float r0[16], r1[16], r2[16], r3[16];                                          \
+            _mm512_storeu_ps(r0, a0); _mm512_storeu_ps(r1, a1);                            \
+            _mm512_storeu_ps(r2, a2); _mm512_storeu_ps(r3, a3);                            \
+            for (int l = 0; l < 16 && px0 + l < w; l++) {                                  \
+                float* o = out + 4 * ((long)py * w + px0 + l);                             \
+                if (mode == M_MIP) { o[0] = r0[l]; o[1] = (float)cnt[l]; o[2] = 0.0f; o[3] = 0.0f; } \
+                else { o[0] = r0[l]; o[1] = r1[l]; o[2] = r2[l]; o[3] = r3[l]; }           \
+            }                                                                              \
+        }                                                                                  \
+    }                                                                                      \
+}
+
+DEFINE_VECTOR512(vector512_u8, uint8_t, WPAIR_U8)
+DEFINE_VECTOR512(vector512_u16, uint16_t, WPAIR_U16)
+DEFINE_VECTOR512(vector512_f32, float, WPAIR_F32)
+#endif
+
 #else /* generic lockstep over LANES rays, for the compiler's vectoriser */
 
 #define LANES 8
@@ -373,6 +509,8 @@ DEFINE_VECTOR(vector_f32, float)
  * Render one frame; returns the wall time of the parallel region in ms (negative on a
  * bad argument).  n = (nx, ny, nz); geom = p00, du, dv, dstep (3 floats each, x y z);
  * cp = (lo, scale, unused, ert) as in composite.h; tf = tfn float4 rows (alpha only).
+ * vectorised: 0 scalar, 1 the widest vector path compiled (lscem_native_isa), 2 the
+ * 8-lane path (AVX2 or generic) even where AVX-512 is there.
  */
 double lscem_native_render(const void* vol, int vtype, const int* n, const float* geom,
                            int w, int h, int mode, const float* cp, const float* tf, int tfn,
@@ -386,7 +524,16 @@ double lscem_native_render(const void* vol, int vtype, const int* n, const float
         return -1.0;
     int nth = nthreads > 0 ? nthreads : omp_get_max_threads();
     double t0 = omp_get_wtime();
-    if (vectorised) {
+#if defined(LSCEM_AVX512)
+    if (vectorised == 1) {            /* the best the CPU has: 16 lanes */
+        if (vtype == VT_U8) vector512_u8((const uint8_t*)vol, n, &g, w, h, mode, cp, tf, tfn, out, nth);
+        else if (vtype == VT_U16) vector512_u16((const uint16_t*)vol, n, &g, w, h, mode, cp, tf, tfn, out, nth);
+        else if (vtype == VT_F32) vector512_f32((const float*)vol, n, &g, w, h, mode, cp, tf, tfn, out, nth);
+        else return -1.0;
+        return (omp_get_wtime() - t0) * 1e3;
+    }
+#endif
+    if (vectorised) {                 /* 1 without AVX-512, 2: the 8-lane path */
         if (vtype == VT_U8) vector_u8((const uint8_t*)vol, n, &g, w, h, mode, cp, tf, tfn, out, nth);
         else if (vtype == VT_U16) vector_u16((const uint16_t*)vol, n, &g, w, h, mode, cp, tf, tfn, out, nth);
         else if (vtype == VT_F32) vector_f32((const float*)vol, n, &g, w, h, mode, cp, tf, tfn, out, nth);
