@@ -597,7 +597,7 @@ def sample_ranges(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int,
 
 def _steps32(geom: RayGeometry) -> np.ndarray:
     """Each ray's step as the kernels compute it in float32 (ray.h): the frame's dstep,
-    or, perspective, ray_step_perspective's (dir00 + px*ddu) + py*ddv scaled to dt."""
+    or, perspective, ray.h's ray_dir: (dir00 + px*ddu) + py*ddv scaled to dt."""
     f32 = np.float32
     if not geom.perspective:
         return np.broadcast_to(np.asarray(geom.dstep, np.float64).astype(f32),

@@ -45,7 +45,7 @@
  *
  * PERSPECTIVE=1 reads the geometry differently: every ray comes from the eye, p00, and
  * pixel (px, py) looks along dstep + px*du + py*dv (index space), scaled per ray to dt
- * µm per step D (ray.h, ray_step_perspective); its sample 0 is p00 + n_eye*D, n_eye
+ * µm per step D (ray.h, ray_dir); its sample 0 is p00 + n_eye*D, n_eye
  * steps from the eye (a whole number, the same for every ray, short of the volume), so
  * positions stay small and sample n is (n_eye + n)*dt µm from the eye.
  *

@@ -58,28 +58,22 @@ static inline packet_t packet_setup(const frame_t* f, int px0, int py,
                                     __global const float4* restrict prev, partialL* q)
 {
     intL n0, cnt;
+    const dir3L dl = ray_dir(f, px0, py);      /* each lane's step (ray.h) */
 #if PERSPECTIVE
-    const dir3L dl = ray_step_perspective(f, px0, py);
     pos3L p;                                    /* sample 0: n_eye steps from the eye */
     p.x = f->p00.x + f->n_eye * dl.x;
     p.y = f->p00.y + f->n_eye * dl.y;
     p.z = f->p00.z + f->n_eye * dl.z;
+#else
+    const pos3L p = ray_origin(f, px0, py);
+#endif
 #if defined(MARCH_FIXED)
     const mpos3L d = march_step_fixedL(dl);     /* each lane's step in fixed point */
     const mpos3L p0 = ray_origin_fixed(p);
-    ray_samples_fixed_perspective(p0, d, f, px0, p, dl, &n0, &cnt);
+    ray_samples_fixed(p0, d, f, px0, p, dl, &n0, &cnt);
 #else
     const dir3L d = dl;
-    ray_samples_perspective(p, d, f, px0, &n0, &cnt);
-#endif
-#elif defined(MARCH_FIXED)
-    pos3L p = ray_origin(f, px0, py);
-    const mstep_t d = march_step(f);
-    const mpos3L p0 = ray_origin_fixed(p);
-    ray_samples_fixed(p0, d, f, px0, p, &n0, &cnt);
-#else
-    pos3L p = ray_origin(f, px0, py);
-    ray_samples(p, f, px0, &n0, &cnt);
+    ray_samples(p, d, f, px0, &n0, &cnt);
 #endif
     packet_t pk;
     pk.pixel = py * f->width + px0;
@@ -99,14 +93,10 @@ static inline packet_t packet_setup(const frame_t* f, int px0, int py,
     pk.x = p0.x + (intL)(pk.first) * d.x;
     pk.y = p0.y + (intL)(pk.first) * d.y;
     pk.z = p0.z + (intL)(pk.first) * d.z - (intL)(f->z0 << FIX_BITS);   /* buffer's frame */
-#elif PERSPECTIVE
+#else
     pk.x = p.x + (float)pk.first * d.x;
     pk.y = p.y + (float)pk.first * d.y;
     pk.z = p.z + (float)pk.first * d.z - (float)f->z0;   /* into the buffer's frame */
-#else
-    pk.x = p.x + (float)pk.first * f->dstep.x;
-    pk.y = p.y + (float)pk.first * f->dstep.y;
-    pk.z = p.z + (float)pk.first * f->dstep.z - (float)f->z0;   /* into the buffer's frame */
 #endif
 
 #if LANES_TAIL_PAD
@@ -173,7 +163,7 @@ typedef mpos3L step_t;
 static inline step_t packet_step_(const frame_t* f, const packet_t* pk)
 {
     const int py = pk->pixel / f->width;
-    const dir3L dl = ray_step_perspective(f, pk->pixel - py * f->width, py);
+    const dir3L dl = ray_dir(f, pk->pixel - py * f->width, py);
 #if defined(MARCH_FIXED)
     return march_step_fixedL(dl);
 #else

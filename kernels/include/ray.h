@@ -26,7 +26,8 @@
  * so slabs and accumulation still take each sample exactly once.
  *
  * A packet (lanes.h) is LANES consecutive pixels of a row; everything here is
- * lane-wise, with the per-axis step dstep shared by all lanes.
+ * lane-wise.  The step is lane-wise too (dir3L): the frame's dstep in every lane for
+ * parallel rays, each ray's own under perspective, so one range rule serves both.
  */
 #ifndef LSCEM_RAY_H
 #define LSCEM_RAY_H
@@ -37,27 +38,30 @@ typedef struct {
     floatL x, y, z;     /* sample 0 of each lane's ray */
 } pos3L;
 
-/* Admissible sample indices n along one axis: lo (<) <= p + n d <= hi.  Returns the
- * bounds through nmin/nmax (floatL, clamped to +-LSCEM_NBIG). */
-static inline void n_range_axis(floatL p, float d, float lo, float hi, int lo_open,
-                         floatL* nmin, floatL* nmax)
+/* Each lane's step, index space: the frame's dstep (parallel) or the ray's own. */
+typedef struct {
+    floatL x, y, z;
+} dir3L;
+
+/* Admissible sample indices n along one axis: lo (<) <= p + n d <= hi, with a step d
+ * per lane (its sign may differ between lanes: all three cases are computed and
+ * selected).  Narrows nmin/nmax (floatL, clamped to +-LSCEM_NBIG). */
+static inline void n_range_axis(floatL p, floatL d, float lo, float hi, int lo_open,
+                                floatL* nmin, floatL* nmax)
 {
-    floatL a = (lo - p) / d, b = (hi - p) / d;
-    floatL mn, mx;
-    if (d > 0.0f) {
-        mn = lo_open ? floor(a) + 1.0f : ceil(a);
-        mx = floor(b);
-    } else if (d < 0.0f) {
-        mx = lo_open ? ceil(a) - 1.0f : floor(a);
-        mn = ceil(b);
-    } else {
-        /* comparisons: -1/0 on vectors, 1/0 on scalars; select() reads both right */
-        floatL inside_lo = lo_open ? select((floatL)(0.0f), (floatL)(1.0f), p > lo)
-                                   : select((floatL)(0.0f), (floatL)(1.0f), p >= lo);
-        floatL inside = select((floatL)(0.0f), inside_lo, p <= hi);
-        mn = select((floatL)(LSCEM_NBIG), (floatL)(-LSCEM_NBIG), inside > 0.5f);
-        mx = select((floatL)(-LSCEM_NBIG), (floatL)(LSCEM_NBIG), inside > 0.5f);
-    }
+    floatL a = (lo - p) / d, b = (hi - p) / d;      /* d = 0: not selected below */
+    floatL up_mn = lo_open ? floor(a) + 1.0f : ceil(a);
+    floatL up_mx = floor(b);
+    floatL dn_mx = lo_open ? ceil(a) - 1.0f : floor(a);
+    floatL dn_mn = ceil(b);
+    /* comparisons: -1/0 on vectors, 1/0 on scalars; select() reads both right */
+    floatL inside_lo = lo_open ? select((floatL)(0.0f), (floatL)(1.0f), p > lo)
+                               : select((floatL)(0.0f), (floatL)(1.0f), p >= lo);
+    floatL inside = select((floatL)(0.0f), inside_lo, p <= hi);
+    floatL z_mn = select((floatL)(LSCEM_NBIG), (floatL)(-LSCEM_NBIG), inside > 0.5f);
+    floatL z_mx = select((floatL)(-LSCEM_NBIG), (floatL)(LSCEM_NBIG), inside > 0.5f);
+    floatL mn = select(select(z_mn, dn_mn, d < 0.0f), up_mn, d > 0.0f);
+    floatL mx = select(select(z_mx, dn_mx, d < 0.0f), up_mx, d > 0.0f);
     *nmin = fmax(*nmin, clamp(mn, -LSCEM_NBIG, LSCEM_NBIG));
     *nmax = fmin(*nmax, clamp(mx, -LSCEM_NBIG, LSCEM_NBIG));
 }
@@ -123,19 +127,53 @@ static inline pos3L ray_origin(const frame_t* f, int px0, int py)
     return p;
 }
 
+#if PERSPECTIVE
+/*
+ * Perspective (PERSPECTIVE=1): every ray starts at the eye, p00, and lane l looks along
+ * its own direction, scaled once, in set-up, to dt µm per step, so that the march is
+ * additions only, as in the parallel case, and n*dt is the distance from the eye.
+ */
+static inline dir3L ray_dir(const frame_t* f, int px0, int py)
+{
+    floatL fpx = (float)px0 + LANE_INDEX;
+    float fpy = (float)py;
+    dir3L d;
+    d.x = (f->dstep.x + fpx * f->du.x) + fpy * f->dv.x;
+    d.y = (f->dstep.y + fpx * f->du.y) + fpy * f->dv.y;
+    d.z = (f->dstep.z + fpx * f->du.z) + fpy * f->dv.z;
+    floatL mx = d.x * f->spacing.x, my = d.y * f->spacing.y, mz = d.z * f->spacing.z;
+    floatL k = f->dt / sqrt((mx * mx + my * my) + mz * mz);
+    d.x *= k;
+    d.y *= k;
+    d.z *= k;
+    return d;
+}
+#else
+/* Parallel rays: the frame's dstep in every lane. */
+static inline dir3L ray_dir(const frame_t* f, int px0, int py)
+{
+    (void)px0; (void)py;
+    dir3L d;
+    d.x = (floatL)(f->dstep.x);
+    d.y = (floatL)(f->dstep.y);
+    d.z = (floatL)(f->dstep.z);
+    return d;
+}
+#endif
+
 /* The clip box and planes of the frame narrow each lane's admissible [nmin, nmax]. */
-static inline void clip_range(pos3L p, const frame_t* f, floatL* nmin, floatL* nmax)
+static inline void clip_range(pos3L p, dir3L d, const frame_t* f, floatL* nmin, floatL* nmax)
 {
     if (f->clip_box) {
-        n_range_axis(p.x, f->dstep.x, f->clip_lo.x, f->clip_hi.x, 0, nmin, nmax);
-        n_range_axis(p.y, f->dstep.y, f->clip_lo.y, f->clip_hi.y, 0, nmin, nmax);
-        n_range_axis(p.z, f->dstep.z, f->clip_lo.z, f->clip_hi.z, 0, nmin, nmax);
+        n_range_axis(p.x, d.x, f->clip_lo.x, f->clip_hi.x, 0, nmin, nmax);
+        n_range_axis(p.y, d.y, f->clip_lo.y, f->clip_hi.y, 0, nmin, nmax);
+        n_range_axis(p.z, d.z, f->clip_lo.z, f->clip_hi.z, 0, nmin, nmax);
     }
     for (int i = 0; i < CLIP_PLANES; i++) {     /* bounded: set-up, not the march */
         if (i < f->nplanes) {
             float4 a = frame_plane(f, i);
             floatL s = (a.x * p.x + a.y * p.y) + a.z * p.z;
-            float ds = (a.x * f->dstep.x + a.y * f->dstep.y) + a.z * f->dstep.z;
+            floatL ds = (a.x * d.x + a.y * d.y) + a.z * d.z;
             n_range_axis(s, ds, a.w, LSCEM_NBIG, 0, nmin, nmax);
         }
     }
@@ -143,14 +181,15 @@ static inline void clip_range(pos3L p, const frame_t* f, floatL* nmin, floatL* n
 
 /* First sample index and sample count of each lane's ray (count 0: the ray misses)
  * inside x in [0, nx-1], y in [0, ny-1], z in [z_lo, z_hi] (lower bound open if
- * lo_open).  Lanes at or beyond the image's right edge get count 0. */
-static inline void ray_samples(pos3L p, const frame_t* f, int px0, intL* n0, intL* count)
+ * lo_open) and the clip.  Lanes at or beyond the image's right edge get count 0. */
+static inline void ray_samples(pos3L p, dir3L d, const frame_t* f, int px0, intL* n0,
+                               intL* count)
 {
     floatL nmin = (floatL)(-LSCEM_NBIG), nmax = (floatL)(LSCEM_NBIG);
-    n_range_axis(p.x, f->dstep.x, 0.0f, (float)(f->nx - 1), 0, &nmin, &nmax);
-    n_range_axis(p.y, f->dstep.y, 0.0f, (float)(f->ny - 1), 0, &nmin, &nmax);
-    n_range_axis(p.z, f->dstep.z, f->z_lo, f->z_hi, f->lo_open, &nmin, &nmax);
-    clip_range(p, f, &nmin, &nmax);
+    n_range_axis(p.x, d.x, 0.0f, (float)(f->nx - 1), 0, &nmin, &nmax);
+    n_range_axis(p.y, d.y, 0.0f, (float)(f->ny - 1), 0, &nmin, &nmax);
+    n_range_axis(p.z, d.z, f->z_lo, f->z_hi, f->lo_open, &nmin, &nmax);
+    clip_range(p, d, f, &nmin, &nmax);
     floatL inside = select((floatL)(0.0f), (floatL)(1.0f),
                            (nmax >= nmin) && ((float)px0 + LANE_INDEX < (float)f->width));
     *n0 = cvt_intL(nmin);
@@ -168,139 +207,7 @@ static inline mpos3L ray_origin_fixed(pos3L p)
     return q;
 }
 
-/* floor(a / b) for b != 0 (OpenCL's / truncates towards zero). */
-static inline intL floor_divL(intL a, int b)
-{
-    intL q = a / b;
-    intL r = a - q * b;
-    intL low = b > 0 ? (r < 0) : (r > 0);       /* truncation rounded up */
-    return q - select((intL)(0), (intL)(1), low);
-}
-
-/* Admissible n along one axis, exactly: lo (<) <= p + n d <= hi, all in fixed point
- * (|p|, |lo|, |hi| <= 2^30, so every difference fits an int). */
-static inline void n_range_axis_fixed(intL p, int d, int lo, int hi, int lo_open,
-                                      intL* nmin, intL* nmax)
-{
-    intL mn, mx;
-    if (d > 0) {
-        mn = lo_open ? floor_divL((intL)(lo) - p, d) + 1 : -floor_divL(p - (intL)(lo), d);
-        mx = floor_divL((intL)(hi) - p, d);
-    } else if (d < 0) {
-        mx = lo_open ? -floor_divL(p - (intL)(lo), d) - 1 : floor_divL((intL)(lo) - p, d);
-        mn = -floor_divL(p - (intL)(hi), d);
-    } else {
-        intL inside = (lo_open ? (p > (intL)(lo)) : (p >= (intL)(lo))) && (p <= (intL)(hi));
-        mn = select((intL)(LSCEM_NBIG_INT), (intL)(-LSCEM_NBIG_INT), inside);
-        mx = select((intL)(-LSCEM_NBIG_INT), (intL)(LSCEM_NBIG_INT), inside);
-    }
-    *nmin = max(*nmin, mn);
-    *nmax = min(*nmax, mx);
-}
-
-/* ray_samples for the fixed-point march: decided on the integer positions (the clip on
- * the float ones, pf, as ray_samples does). */
-static inline void ray_samples_fixed(mpos3L p, mstep_t d, const frame_t* f, int px0,
-                                     pos3L pf, intL* n0, intL* count)
-{
-    intL nmin = (intL)(-LSCEM_NBIG_INT), nmax = (intL)(LSCEM_NBIG_INT);
-    floatL cmin = (floatL)(-LSCEM_NBIG), cmax = (floatL)(LSCEM_NBIG);
-    clip_range(pf, f, &cmin, &cmax);
-    nmin = cvt_intL(cmin);
-    nmax = cvt_intL(cmax);
-    n_range_axis_fixed(p.x, d.x, 0, (f->nx - 1) << FIX_BITS, 0, &nmin, &nmax);
-    n_range_axis_fixed(p.y, d.y, 0, (f->ny - 1) << FIX_BITS, 0, &nmin, &nmax);
-    n_range_axis_fixed(p.z, d.z, convert_int_rte(f->z_lo * FIX_ONE),
-                       convert_int_rte(f->z_hi * FIX_ONE), f->lo_open, &nmin, &nmax);
-    intL inside = (nmax >= nmin) && ((intL)(px0) + cvt_intL(LANE_INDEX) < (intL)(f->width));
-    *n0 = select((intL)(0), nmin, inside);
-    *count = select((intL)(0), nmax - nmin + 1, inside);
-}
-#endif
-
-#if PERSPECTIVE
-/*
- * Perspective (PERSPECTIVE=1): every ray starts at the eye, p00, and lane l looks along
- * its own direction, scaled once, in set-up, to dt µm per step, so that the march is
- * additions only, as in the parallel case, and n*dt is the distance from the eye.  The
- * admissible n are decided with the same formulas, lane-wise (the step's sign differs
- * between lanes): n_range_axisL, and the fixed-point march's n_range_axis_fixedL.
- */
-typedef struct {
-    floatL x, y, z;
-} dir3L;
-
-static inline dir3L ray_step_perspective(const frame_t* f, int px0, int py)
-{
-    floatL fpx = (float)px0 + LANE_INDEX;
-    float fpy = (float)py;
-    dir3L d;
-    d.x = (f->dstep.x + fpx * f->du.x) + fpy * f->dv.x;
-    d.y = (f->dstep.y + fpx * f->du.y) + fpy * f->dv.y;
-    d.z = (f->dstep.z + fpx * f->du.z) + fpy * f->dv.z;
-    floatL mx = d.x * f->spacing.x, my = d.y * f->spacing.y, mz = d.z * f->spacing.z;
-    floatL k = f->dt / sqrt((mx * mx + my * my) + mz * mz);
-    d.x *= k;
-    d.y *= k;
-    d.z *= k;
-    return d;
-}
-
-/* n_range_axis with a step of each lane's own (all three cases, selected lane-wise). */
-static inline void n_range_axisL(floatL p, floatL d, float lo, float hi, int lo_open,
-                                 floatL* nmin, floatL* nmax)
-{
-    floatL a = (lo - p) / d, b = (hi - p) / d;      /* d = 0: not selected below */
-    floatL up_mn = lo_open ? floor(a) + 1.0f : ceil(a);
-    floatL up_mx = floor(b);
-    floatL dn_mx = lo_open ? ceil(a) - 1.0f : floor(a);
-    floatL dn_mn = ceil(b);
-    floatL inside_lo = lo_open ? select((floatL)(0.0f), (floatL)(1.0f), p > lo)
-                               : select((floatL)(0.0f), (floatL)(1.0f), p >= lo);
-    floatL inside = select((floatL)(0.0f), inside_lo, p <= hi);
-    floatL z_mn = select((floatL)(LSCEM_NBIG), (floatL)(-LSCEM_NBIG), inside > 0.5f);
-    floatL z_mx = select((floatL)(-LSCEM_NBIG), (floatL)(LSCEM_NBIG), inside > 0.5f);
-    floatL mn = select(select(z_mn, dn_mn, d < 0.0f), up_mn, d > 0.0f);
-    floatL mx = select(select(z_mx, dn_mx, d < 0.0f), up_mx, d > 0.0f);
-    *nmin = fmax(*nmin, clamp(mn, -LSCEM_NBIG, LSCEM_NBIG));
-    *nmax = fmin(*nmax, clamp(mx, -LSCEM_NBIG, LSCEM_NBIG));
-}
-
-/* clip_range with each lane's step. */
-static inline void clip_rangeL(pos3L p, dir3L d, const frame_t* f, floatL* nmin, floatL* nmax)
-{
-    if (f->clip_box) {
-        n_range_axisL(p.x, d.x, f->clip_lo.x, f->clip_hi.x, 0, nmin, nmax);
-        n_range_axisL(p.y, d.y, f->clip_lo.y, f->clip_hi.y, 0, nmin, nmax);
-        n_range_axisL(p.z, d.z, f->clip_lo.z, f->clip_hi.z, 0, nmin, nmax);
-    }
-    for (int i = 0; i < CLIP_PLANES; i++) {
-        if (i < f->nplanes) {
-            float4 a = frame_plane(f, i);
-            floatL s = (a.x * p.x + a.y * p.y) + a.z * p.z;
-            floatL ds = (a.x * d.x + a.y * d.y) + a.z * d.z;
-            n_range_axisL(s, ds, a.w, LSCEM_NBIG, 0, nmin, nmax);
-        }
-    }
-}
-
-/* ray_samples for perspective rays (float march). */
-static inline void ray_samples_perspective(pos3L p, dir3L d, const frame_t* f, int px0,
-                                           intL* n0, intL* count)
-{
-    floatL nmin = (floatL)(-LSCEM_NBIG), nmax = (floatL)(LSCEM_NBIG);
-    n_range_axisL(p.x, d.x, 0.0f, (float)(f->nx - 1), 0, &nmin, &nmax);
-    n_range_axisL(p.y, d.y, 0.0f, (float)(f->ny - 1), 0, &nmin, &nmax);
-    n_range_axisL(p.z, d.z, f->z_lo, f->z_hi, f->lo_open, &nmin, &nmax);
-    clip_rangeL(p, d, f, &nmin, &nmax);
-    floatL inside = select((floatL)(0.0f), (floatL)(1.0f),
-                           (nmax >= nmin) && ((float)px0 + LANE_INDEX < (float)f->width));
-    *n0 = cvt_intL(nmin);
-    *count = cvt_intL(select((floatL)(0.0f), nmax - nmin + 1.0f, inside > 0.5f));
-}
-
-#if defined(MARCH_FIXED)
-/* Each lane's step in fixed point (rounded once, to nearest even). */
+/* Each lane's step in fixed point (rounded once, to nearest even, as march_step's). */
 static inline mpos3L march_step_fixedL(dir3L d)
 {
     mpos3L q;
@@ -310,8 +217,8 @@ static inline mpos3L march_step_fixedL(dir3L d)
     return q;
 }
 
-/* floor(a / b) lane-wise, b != 0 in every lane. */
-static inline intL floor_divLL(intL a, intL b)
+/* floor(a / b) lane-wise, b != 0 in every lane (OpenCL's / truncates towards zero). */
+static inline intL floor_divL(intL a, intL b)
 {
     intL q = a / b;
     intL r = a - q * b;
@@ -319,15 +226,16 @@ static inline intL floor_divLL(intL a, intL b)
     return q - select((intL)(0), (intL)(1), low);
 }
 
-/* n_range_axis_fixed with each lane's integer step. */
-static inline void n_range_axis_fixedL(intL p, intL d, int lo, int hi, int lo_open,
-                                       intL* nmin, intL* nmax)
+/* Admissible n along one axis, exactly: lo (<) <= p + n d <= hi, all in fixed point
+ * (|p|, |lo|, |hi| <= 2^30, so every difference fits an int), d per lane. */
+static inline void n_range_axis_fixed(intL p, intL d, int lo, int hi, int lo_open,
+                                      intL* nmin, intL* nmax)
 {
     intL dd = select(d, (intL)(1), d == 0);      /* no division by zero */
-    intL up_mn = lo_open ? floor_divLL((intL)(lo) - p, dd) + 1 : -floor_divLL(p - (intL)(lo), dd);
-    intL up_mx = floor_divLL((intL)(hi) - p, dd);
-    intL dn_mx = lo_open ? -floor_divLL(p - (intL)(lo), dd) - 1 : floor_divLL((intL)(lo) - p, dd);
-    intL dn_mn = -floor_divLL(p - (intL)(hi), dd);
+    intL up_mn = lo_open ? floor_divL((intL)(lo) - p, dd) + 1 : -floor_divL(p - (intL)(lo), dd);
+    intL up_mx = floor_divL((intL)(hi) - p, dd);
+    intL dn_mx = lo_open ? -floor_divL(p - (intL)(lo), dd) - 1 : floor_divL((intL)(lo) - p, dd);
+    intL dn_mn = -floor_divL(p - (intL)(hi), dd);
     intL inside = (lo_open ? (p > (intL)(lo)) : (p >= (intL)(lo))) && (p <= (intL)(hi));
     intL z_mn = select((intL)(LSCEM_NBIG_INT), (intL)(-LSCEM_NBIG_INT), inside);
     intL z_mx = select((intL)(-LSCEM_NBIG_INT), (intL)(LSCEM_NBIG_INT), inside);
@@ -335,23 +243,22 @@ static inline void n_range_axis_fixedL(intL p, intL d, int lo, int hi, int lo_op
     *nmax = min(*nmax, select(select(z_mx, dn_mx, d < 0), up_mx, d > 0));
 }
 
-/* ray_samples_fixed for perspective rays: lane steps dfix, the clip on the float ones. */
-static inline void ray_samples_fixed_perspective(mpos3L p, mpos3L dfix, const frame_t* f,
-                                                 int px0, pos3L pf, dir3L df,
-                                                 intL* n0, intL* count)
+/* ray_samples for the fixed-point march: decided on the integer positions p and steps
+ * dfix, the clip on the float ones (pf, df) as ray_samples does. */
+static inline void ray_samples_fixed(mpos3L p, mpos3L dfix, const frame_t* f, int px0,
+                                     pos3L pf, dir3L df, intL* n0, intL* count)
 {
     floatL cmin = (floatL)(-LSCEM_NBIG), cmax = (floatL)(LSCEM_NBIG);
-    clip_rangeL(pf, df, f, &cmin, &cmax);
+    clip_range(pf, df, f, &cmin, &cmax);
     intL nmin = cvt_intL(cmin), nmax = cvt_intL(cmax);
-    n_range_axis_fixedL(p.x, dfix.x, 0, (f->nx - 1) << FIX_BITS, 0, &nmin, &nmax);
-    n_range_axis_fixedL(p.y, dfix.y, 0, (f->ny - 1) << FIX_BITS, 0, &nmin, &nmax);
-    n_range_axis_fixedL(p.z, dfix.z, convert_int_rte(f->z_lo * FIX_ONE),
-                        convert_int_rte(f->z_hi * FIX_ONE), f->lo_open, &nmin, &nmax);
+    n_range_axis_fixed(p.x, dfix.x, 0, (f->nx - 1) << FIX_BITS, 0, &nmin, &nmax);
+    n_range_axis_fixed(p.y, dfix.y, 0, (f->ny - 1) << FIX_BITS, 0, &nmin, &nmax);
+    n_range_axis_fixed(p.z, dfix.z, convert_int_rte(f->z_lo * FIX_ONE),
+                       convert_int_rte(f->z_hi * FIX_ONE), f->lo_open, &nmin, &nmax);
     intL inside = (nmax >= nmin) && ((intL)(px0) + cvt_intL(LANE_INDEX) < (intL)(f->width));
     *n0 = select((intL)(0), nmin, inside);
     *count = select((intL)(0), nmax - nmin + 1, inside);
 }
 #endif
-#endif /* PERSPECTIVE */
 
 #endif /* LSCEM_RAY_H */
