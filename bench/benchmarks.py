@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from . import model as _model
-from .lifecycle import (TOL_REL, Benchmark, Outcome, ReferenceCache, Validation, compare_partials,
+from .lifecycle import (TOL_REL, TOL_REL_PERSPECTIVE, Benchmark, Outcome, ReferenceCache, Validation, compare_partials,
                         row_stride)
 
 __all__ = ["Context", "Dataset", "RenderBench", "NativeBench", "TransferBench", "BuildBench",
@@ -343,7 +343,8 @@ class RenderBench(Benchmark):
         ref, info = self.ctx.reference(key_ds, self.view, self.mode, f.geometry, stride,
                                        ert=self.ert, shading=self.shading)
         v = compare_partials(self.mode, f.partial[::stride], ref, self.dtype,
-                             strict_counts=not self.skip)
+                             strict_counts=not self.skip,
+                             tol_rel=TOL_REL_PERSPECTIVE if f.geometry.perspective else TOL_REL)
         v.details.update(row_stride=stride, rows_validated=int(ref.shape[0]),
                          reference_samples=int(info["samples"]),
                          ambiguous_rays=int(info["ambiguous"]))

@@ -38,13 +38,18 @@ from typing import Any, Callable
 import numpy as np
 
 __all__ = ["Outcome", "Validation", "Benchmark", "run_benchmark", "compare_partials",
-           "ReferenceCache", "PairedBench", "row_stride", "summarise", "TOL_REL", "TOL_ALPHA", "TOL_FLIP"]
+           "ReferenceCache", "PairedBench", "row_stride", "summarise", "TOL_REL", "TOL_REL_PERSPECTIVE",
+           "TOL_ALPHA", "TOL_FLIP"]
 
 #: Value tolerance, relative to the data range.  The kernels march by float32 addition
 #: (the FPGA design's additions-only loop); on the shot-noise phantom, rays of ~1000 steps
 #: through 1024x1024x40 drift far enough for 6e-4 of the range (2.4 of 4095 grey levels),
 #: while the tests' smooth volumes stay under 2e-5.
 TOL_REL = 1e-3
+#: Perspective views: each ray's step is its own float32 vector, rounded in set-up, and
+#: the drift over a ray grows with it (measured 1.16e-3 of the range, 64x512x512 phantom,
+#: 512^2, 40 degrees).
+TOL_REL_PERSPECTIVE = 2e-3
 TOL_ALPHA = 3e-3
 TOL_FLIP = 2e-3
 
@@ -224,11 +229,12 @@ def _finish(mode: str, p: np.ndarray) -> np.ndarray:
 
 
 def compare_partials(mode: str, got: np.ndarray, ref: np.ndarray, dtype, *,
-                     strict_counts: bool = True) -> Validation:
+                     strict_counts: bool = True, tol_rel: float = TOL_REL) -> Validation:
     """Validate a partial image (H, W, 4) against the reference's (same rays).
 
     ``strict_counts``: mip/minip/average sample counts must match exactly (else only
-    whether a ray has samples at all: empty-space skipping may composite fewer)."""
+    whether a ray has samples at all: empty-space skipping may composite fewer).
+    ``tol_rel``: the scalar modes' value tolerance (:data:`TOL_REL`)."""
     got = np.asarray(got, np.float64)
     ref = np.asarray(ref, np.float64)
     if got.shape != ref.shape:
@@ -250,18 +256,18 @@ def compare_partials(mode: str, got: np.ndarray, ref: np.ndarray, dtype, *,
         err = float(np.max(np.abs(a[both] - r[both]), initial=0.0)) / vr
         frac = flips / max(hit_g.size, 1)
         details.update(flips=flips, flip_fraction=frac)
-        ok = err <= TOL_REL and frac <= TOL_FLIP
-        reason = "" if ok else f"error {err:.3g} of range (tol {TOL_REL}), hit flips {frac:.3g} (tol {TOL_FLIP})"
-        return Validation(bool(ok), err, "fraction of value range", TOL_REL, details, reason)
+        ok = err <= tol_rel and frac <= TOL_FLIP
+        reason = "" if ok else f"error {err:.3g} of range (tol {tol_rel}), hit flips {frac:.3g} (tol {TOL_FLIP})"
+        return Validation(bool(ok), err, "fraction of value range", tol_rel, details, reason)
     err = float(np.max(np.abs(a - r), initial=0.0)) / vr
     if strict_counts or mode == "average":
         cnt = int(np.count_nonzero(got[..., 1] != ref[..., 1]))
     else:
         cnt = int(np.count_nonzero((got[..., 1] > 0) != (ref[..., 1] > 0)))
     details["count_mismatches"] = cnt
-    ok = err <= TOL_REL and cnt == 0 and np.isfinite(a).all()
-    reason = "" if ok else f"error {err:.3g} of range (tol {TOL_REL}), {cnt} rays with other sample counts"
-    return Validation(bool(ok), err, "fraction of value range", TOL_REL, details, reason)
+    ok = err <= tol_rel and cnt == 0 and np.isfinite(a).all()
+    reason = "" if ok else f"error {err:.3g} of range (tol {tol_rel}), {cnt} rays with other sample counts"
+    return Validation(bool(ok), err, "fraction of value range", tol_rel, details, reason)
 
 
 def row_stride(samples: int, height: int, budget: int | None) -> int:
