@@ -74,16 +74,6 @@ def _nonneg(text: str) -> float:
     return v
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = -1.0
-    if not (v > 0 and np.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
-    return v
-
-
 def _depth(text: str) -> int:
     try:
         v = int(text)
@@ -126,7 +116,7 @@ def add_acquire_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--interval", type=_nonneg, default=1.4, metavar="S",
                    help="slice period in s (default 1.4, the real device's cadence; 0: as "
                         "fast as possible, emulated)")
-    g.add_argument("--z-step", type=_positive, default=None, metavar="UM",
+    g.add_argument("--z-step", type=_cli.positive, default=None, metavar="UM",
                    help="relay increment (depth step) in µm (default: the source's z spacing; "
                         "3 for the phantom and usb)")
     g.add_argument("--pacing", choices=("host", "stream"), default="host",

@@ -82,10 +82,14 @@ def _fov(text):
     return v
 
 
-def _positive_um(text):
-    v = _finite(text)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive distance in µm, got {text!r}")
+def positive(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
     return v
 
 
@@ -159,7 +163,7 @@ def add_view_args(p: argparse.ArgumentParser, *, size_default=(512, 512)) -> Non
     g.add_argument("--perspective", type=_fov, default=None, metavar="FOV_DEG",
                    help="perspective projection with this full field of view across the "
                         "image height (default: parallel)")
-    g.add_argument("--distance", type=_positive_um, default=None, metavar="UM",
+    g.add_argument("--distance", type=positive, default=None, metavar="UM",
                    help="perspective: the eye's distance from the volume centre in µm "
                         "(default: the whole volume in view)")
 
@@ -205,7 +209,7 @@ def add_render_args(p: argparse.ArgumentParser) -> None:
     s.add_argument("--phong", type=_phong, default=None, metavar="KA,KD,KS,N",
                    help="--shade: ambient, diffuse, specular weights and shininess "
                         "(default 0.25,0.7,0.25,24)")
-    s.add_argument("--gradient-opacity", type=_positive_um, default=None, metavar="G",
+    s.add_argument("--gradient-opacity", type=positive, default=None, metavar="G",
                    help="--shade, alpha: full opacity at gradients of G data units per µm and "
                         "above, less in flat regions (default: off)")
 
