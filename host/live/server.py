@@ -463,6 +463,7 @@ class LiveServer:
         self._dirty_rows: list[dict] = []
         self._rows_overflow = False
         self._wake_scheduled = False
+        self._merged = 0
         # lifecycle
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -697,12 +698,13 @@ class LiveServer:
         self.stop()
 
     def stats(self) -> dict:
-        """Counters: clients now, connections, messages sent and coalesced, view
+        """Counters: clients now, connections, messages sent, updates coalesced (superseded
+        before they were sent: on the way to the loop, or in a client's mailbox), view
         requests, renders (and how many requests a newer one replaced), errors."""
         v = self._viewer
         out = dict(self.counters)
         out["clients"] = len(self._clients)
-        out["coalesced"] += sum(c.coalesced for c in list(self._clients))
+        out["coalesced"] += self._merged + sum(c.coalesced for c in list(self._clients))
         out["sent"] += sum(c.sent for c in list(self._clients))
         out.update({"renders": v.renders if v else 0, "render_requests": v.requests if v else 0,
                     "render_replaced": v.replaced if v else 0,
@@ -718,6 +720,8 @@ class LiveServer:
                     self._dirty_rows.append(payload)
                 else:
                     self._rows_overflow = True
+            elif kind in self._dirty:
+                self._merged += 1            # an update superseded before it was sent
             else:
                 self._dirty.add(kind)
             if self._wake_scheduled:
@@ -955,7 +959,7 @@ class LiveServer:
     def _on_text(self, c: _Client, data: str) -> None:
         try:
             msg = json.loads(data)
-        except ValueError:
+        except (ValueError, RecursionError):
             self.counters["bad_messages"] += 1
             c.error("not JSON")
             return
