@@ -388,6 +388,13 @@ def test_a_given_token_is_required_everywhere(hub):
         got = _statuses(srv, {"token": "s3cret-token"})
         assert got.pop("/nope") == 404 and got.pop("/ws") == 101
         assert set(got.values()) == {200}
+        async def page():                 # the page's own references carry the token
+            async with aiohttp.ClientSession() as s, \
+                    s.get(base(srv) + "/", params={"token": "s3cret-token"}) as r:
+                return await r.text()
+        html = run(page())
+        for ref in ("app.js", "style.css", "favicon.svg"):
+            assert f'"{ref}?token=s3cret-token"' in html
     finally:
         srv.stop()
 

@@ -43,6 +43,7 @@ import secrets
 import socket
 import threading
 import time
+import urllib.parse
 from collections import deque
 from importlib import resources
 from typing import Any, Callable
@@ -447,6 +448,14 @@ class LiveServer:
         if self.view_default["mode"] not in self.modes:
             self.modes.insert(0, self.view_default["mode"])
         self._assets = self._read_assets()
+        if self.token is not None:
+            # the page's own references carry the token (every request needs it)
+            q = ("?token=" + urllib.parse.quote(self.token, safe="")).encode()
+            for path in ("/", "/index.html"):
+                body, ctype = self._assets[path]
+                for ref in (b'"app.js"', b'"style.css"', b'"favicon.svg"'):
+                    body = body.replace(ref, ref[:-1] + q + b'"')
+                self._assets[path] = (body, ctype)
         # state kept on the loop thread
         self._view = dict(self.view_default, rotate=list(self.view_default["rotate"]))
         self._view_seq: int | None = None

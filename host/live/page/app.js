@@ -260,10 +260,10 @@
   function renderLiveCaption() {
     const s = (S.showCoded && IMG.coded.shown) ? IMG.coded : IMG.live;
     const meta = s.meta;
-    if (!meta) { $('live-caption').textContent = 'waiting for the first slice…'; return; }
     const of = planned();
-    const z = meta.info && meta.info.depth_um;
-    $('live-caption').textContent = 'after ' + meta.nz + (of ? ' of ' + of : '') + ' slices' +
+    const z = meta && meta.info && meta.info.depth_um;
+    $('live-caption').textContent = !meta ? 'waiting for the first slice…' :
+      'after ' + meta.nz + (of ? ' of ' + of : '') + ' slices' +
       (isNum(z) ? ' · to z ' + fmt(z, 1) + ' µm' : '') + (s === IMG.coded ? ' · hue = depth' : '');
     const bits = [];
     if (S.info.mode) bits.push(String(S.info.mode));
@@ -611,7 +611,11 @@
       svg.setAttribute('width', W);
       svg.setAttribute('height', H);
       area.appendChild(svg);
-      if (last && isNum(last.y)) v.textContent = fmtSig(last.y);
+      if (last && isNum(last.y)) {
+        v.textContent = fmtSig(last.y);
+        const over = thresholds(m).filter((t) => (t.kind === 'max' && last.y > t.v) || (t.kind === 'min' && last.y < t.v));
+        if (over.length) { v.classList.add('over'); v.title = 'beyond the ' + over[0].kind + ' ' + fmtSig(over[0].v); }
+      }
       if (last && last.w.length) v.classList.add('bad');
     }
     const warned = [];
