@@ -846,6 +846,26 @@ def test_linger_and_lifecycle(hub):
     assert not s2.running
 
 
+def test_png_bytes():
+    from lscem.live import png_bytes
+    grey = np.arange(64, dtype=np.uint8).reshape(8, 8)
+    rgb = np.zeros((4, 5, 3), np.uint8)
+    rgb[..., 1] = 200
+    for a in (grey, rgb):
+        b = png_bytes(a)
+        assert b.startswith(b"\x89PNG")
+        assert np.array_equal(np.asarray(Image.open(io.BytesIO(b))), a)
+    with pytest.raises(ValueError, match="uint8"):
+        png_bytes(grey.astype(np.uint16))
+    with pytest.raises(ValueError, match="uint8"):
+        png_bytes(np.zeros((2, 2, 2), np.uint8))
+
+
+def test_localhost_url_names_the_bound_address(hub):
+    with LiveServer(hub, host="localhost") as s:
+        assert s.url == f"http://127.0.0.1:{s.port}/"
+
+
 def test_constructor_checks(hub):
     with pytest.raises(TypeError):
         LiveServer({"not": "a hub"})

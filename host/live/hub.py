@@ -18,7 +18,7 @@ import threading
 import time
 from typing import Any, Callable
 
-__all__ = ["LiveHub", "IMAGE_KINDS", "jsonable"]
+__all__ = ["LiveHub", "IMAGE_KINDS", "jsonable", "png_bytes"]
 
 #: The image slots a hub keeps (each the latest PNG of its kind).
 IMAGE_KINDS = ("live", "coded", "overview")
@@ -59,6 +59,26 @@ def jsonable(value: Any, _depth: int = 0) -> Any:
     if hasattr(value, "__fspath__"):
         return str(value)
     return str(value)
+
+
+def png_bytes(u8, compress_level: int = 1) -> bytes:
+    """An 8-bit grey (H, W) or RGB (H, W, 3) array as PNG bytes, in memory, for
+    :meth:`LiveHub.live` and the others.  ``compress_level`` 1 (the default) is fast
+    and a little larger than the file writers' default of 6; that suits a picture made
+    once per slice for a page on this machine or the local network."""
+    import numpy as np
+    from PIL import Image
+
+    a = np.asarray(u8)
+    if a.dtype != np.uint8 or not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (3, 4))):
+        raise ValueError(f"png_bytes needs uint8 (H, W), (H, W, 3) or (H, W, 4), got "
+                         f"{a.dtype} {a.shape}")
+    import io
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(a)).save(buf, format="PNG",
+                                                  compress_level=int(compress_level))
+    return buf.getvalue()
 
 
 class _Image:

@@ -479,6 +479,7 @@ class LiveServer:
         self._runner: web.AppRunner | None = None
         self._viewer: _Viewer | None = None
         self._started = False
+        self._bound_host: str | None = None
         self._stopped = threading.Event()
         self._stop_lock = threading.Lock()
         self.counters = {"connections": 0, "rejected": 0, "bad_messages": 0,
@@ -528,6 +529,8 @@ class LiveServer:
         host = self.host
         if host in ("0.0.0.0", "::", ""):
             host = socket.gethostname() or "127.0.0.1"
+        elif host.lower().rstrip(".") == "localhost" and self._bound_host:
+            host = self._bound_host          # the address bound (a browser may try ::1 first)
         q = f"?token={self.token}" if self.token else ""
         return f"http://{_url_host(host)}:{self.port}/{q}"
 
@@ -563,7 +566,7 @@ class LiveServer:
             hint = (" (another program, or another lscem, uses that port: pick another, "
                     "or 0 for a free one)" if e.errno == errno.EADDRINUSE else "")
             raise ServeError(f"cannot serve on {where}: {e.strerror or e}{hint}") from None
-        self.port = sock.getsockname()[1]
+        self._bound_host, self.port = sock.getsockname()[:2]
         return sock
 
     def _make_app(self) -> web.Application:
