@@ -485,10 +485,13 @@
     const pw = $('p-warnings');
     pw.textContent = String(nw);
     pw.classList.toggle('bad', nw > 0);
-    const lines = [];
-    if (faults.length) lines.push('faults: ' + faults.slice(-6).map(faultText).join(', ') + (faults.length > 6 ? ' …' : ''));
-    if (p.error) lines.push('error: ' + (typeof p.error === 'object' ? (p.error.message || JSON.stringify(p.error)) : p.error));
-    $('p-faultlist').textContent = lines.join('   ');
+    const fl = $('p-faultlist');
+    fl.textContent = '';
+    if (faults.length) fl.appendChild(el('span', null, 'faults: ' + faults.slice(-6).map(faultText).join(', ') + (faults.length > 6 ? ' …' : '')));
+    if (p.error) {
+      const e = p.error;
+      fl.appendChild(el('span', { class: 'err' }, 'error: ' + (typeof e === 'object' ? (e.type ? e.type + ': ' : '') + (e.message || JSON.stringify(e)) : e)));
+    }
     renderLiveCaption();
   }
 
