@@ -94,7 +94,7 @@ from ._version import __version__
 from .stackbase import SUPPORTED_DTYPES, StackError, _catch_tifffile_log, check_spacing
 
 __all__ = ["Recording", "RecordingError", "read_recording", "is_recording", "RECORDING_FORMAT",
-           "RECORDING_TAG", "SLICE_TAG", "MAX_FILE_SIZE"]
+           "RECORDING_TAG", "SLICE_TAG", "read_slice_info", "MAX_FILE_SIZE"]
 
 #: Value of the ``lscem_recording`` key in the recording's JSON (format 1: BigTIFF
 #: with a JSON ImageDescription on every page, still read by :func:`read_recording`).
@@ -390,7 +390,8 @@ class Recording:
         os.fsync(self._file.fileno())
 
     # -- appending -----------------------------------------------------------
-    def append(self, slice2d: np.ndarray, *, depth_um: float, timestamp) -> int:
+    def append(self, slice2d: np.ndarray, *, depth_um: float, timestamp,
+               extra: dict | None = None) -> int:
         """Append one slice and make it durable on disk.
 
         Parameters
@@ -403,6 +404,11 @@ class Recording:
         timestamp : float or datetime.datetime
             Acquisition time: seconds (e.g. :func:`time.time`) or a
             timezone-aware datetime (stored as POSIX seconds).
+        extra : dict, optional
+            More fields of the slice's JSON (e.g. ``{"shift_px": [dy, dx]}``, the
+            motion correction applied to it; :func:`read_slice_info` returns them).
+            Its JSON must fit the slice's fixed-size description with the standard
+            fields (about 40 characters are left).
 
         Returns
         -------
@@ -445,9 +451,19 @@ class Recording:
                 f"{src}: slice {k} would take the recording past 4 GiB, the most a classic TIFF "
                 f"(ImageJ's format) holds: {self.max_slices} slices of {h}x{w} {self.dtype} fit; "
                 "record the rest into a new file")
-        info = json.dumps({"index": k, "depth_um": depth, "timestamp": ts}, allow_nan=False).encode("ascii")
-        # floats and an index this size never need more (a float's repr is at most 24 characters)
-        assert len(info) < SLICE_INFO_SIZE, info
+        fields = {"index": k, "depth_um": depth, "timestamp": ts}
+        clash = set(extra or {}) & set(fields)
+        if clash:
+            raise RecordingError(f"{src}: extra slice fields {sorted(clash)} would replace the standard ones")
+        try:
+            info = json.dumps({**fields, **(extra or {})}, allow_nan=False).encode("ascii")
+        except (TypeError, ValueError) as exc:
+            raise RecordingError(f"{src}: extra slice fields are not finite JSON: {exc}") from None
+        # floats and an index this size never need more (a float's repr is at most 24
+        # characters); extra fields must fit what is left
+        if len(info) >= SLICE_INFO_SIZE:
+            raise RecordingError(f"{src}: the slice's JSON ({len(info)} bytes) does not fit its "
+                                 f"{SLICE_INFO_SIZE - 1}-byte description: {info[:60]!r}...")
         info = info.ljust(SLICE_INFO_SIZE - 1, b" ") + b"\0"
         pixels = np.ascontiguousarray(arr, dtype=self.dtype.newbyteorder("<")).tobytes()
         at = self._end
@@ -609,6 +625,18 @@ def read_recording(
     it are dropped, with a log message.  The count in page 0's ImageJ
     description is not used: it may be one short after a crash.
     """
+    stack, spacing, depths, stamps, _ = _read(path)
+    return stack, spacing, depths, stamps
+
+
+def read_slice_info(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """Each complete slice's JSON of a recording (as :func:`read_recording` reads the
+    slices): ``index``, ``depth_um``, ``timestamp`` and any ``extra`` fields given to
+    :meth:`Recording.append` (a motion-corrected session's ``shift_px``)."""
+    return _read(path)[4]
+
+
+def _read(path):
     import tifffile
 
     p = Path(path)
@@ -627,6 +655,7 @@ def read_recording(
     slices: list[np.ndarray] = []
     depths: list[float] = []
     stamps: list[float] = []
+    infos: list[dict[str, Any]] = []
     reason = None
     try:
         with _catch_tifffile_log() as log, tifffile.TiffFile(p) as tif:
@@ -669,6 +698,7 @@ def read_recording(
                 slices.append(data)
                 depths.append(depth)
                 stamps.append(stamp)
+                infos.append(info)
                 k += 1
             if log.messages and reason is None and k < len(pages):
                 reason = log.messages[0]
@@ -690,4 +720,4 @@ def read_recording(
     stack = np.stack(slices)
     if not stack.dtype.isnative:
         stack = stack.astype(stack.dtype.newbyteorder("="))
-    return stack, spacing, depths, stamps
+    return stack, spacing, depths, stamps, infos

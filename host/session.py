@@ -123,6 +123,20 @@ class SessionConfig:
         each slice enters the volume (so the live image, the overview and MPI ranks see
         compensated slices); the recording keeps the raw slices; each slice's gain is in
         its report record and the report's ``attenuation`` section.
+    quality : bool
+        Run the online quality monitor (:mod:`lscem.quality`): per slice, on its own
+        thread off the capture path, the in-plane shift against the previous slice, a
+        focus measure, noise and SNR, the saturated fraction and the mean signal,
+        checked against ``quality_thresholds``.  Rows it cannot keep up with are
+        dropped (bounded queue) and counted in the report.
+    quality_thresholds : lscem.quality.Thresholds or str or None
+        The warning thresholds (a Thresholds, its ``parse`` text, or None: defaults).
+    motion_correct : bool
+        Shift each slice by its estimated in-plane shift, accumulated against slice 0,
+        before it enters the volume (so the live image, the overview and MPI ranks see
+        registered slices).  The shift is estimated on the capture thread before the
+        slice is recorded; the recording keeps the raw slice and stores the shift in
+        its slice JSON (``shift_px``, :func:`lscem.recording.read_slice_info`).
     """
 
     slices: int = 40
@@ -143,12 +157,19 @@ class SessionConfig:
     overview_every_s: float | None = None
     metadata: dict = dataclasses.field(default_factory=dict)
     attenuation: str | float = "off"
+    quality: bool = True
+    quality_thresholds: Any = None
+    motion_correct: bool = False
 
     def check(self) -> None:
         from . import params as _params
         from .attenuation import parse_mode
 
         self.attenuation = parse_mode(self.attenuation)   # ValueError on a bad value
+        if isinstance(self.quality_thresholds, str):
+            from .quality import Thresholds
+
+            self.quality_thresholds = Thresholds.parse(self.quality_thresholds)
 
         if not 1 <= int(self.slices) <= 0xFFFF:
             raise ValueError(f"slices must be in 1..65535, got {self.slices}")
@@ -196,6 +217,7 @@ class SessionConfig:
             "overview_mode": self.overview_mode or self.mode,
             "overview_every_s": self.overview_period_s,
             "attenuation": self.attenuation,
+            "quality": bool(self.quality), "motion_correct": bool(self.motion_correct),
         }
 
 
@@ -348,6 +370,13 @@ class SliceRecord:
     render_batch: list | None = None     #: slices absorbed by that update
     faults: list = dataclasses.field(default_factory=list)
     gain: float | None = None     #: depth-attenuation gain applied in the volume
+    #: motion correction: this slice's shift against the previous one and the cumulative
+    #: shift against slice 0 (px, (dy, dx), lscem.quality's convention), None without it
+    step_shift_px: list | None = None
+    shift_px: list | None = None
+    shift_ms: float | None = None  #: time to estimate the shift (capture thread)
+    #: the quality monitor's warnings for this slice (filled in when its row arrives)
+    warnings: list = dataclasses.field(default_factory=list)
 
     @property
     def capture_ms(self) -> float:
@@ -442,6 +471,9 @@ class Session:
     on_overview : callable, optional
         ``on_overview(frame, nz)``, from the render thread (``frame``: a
         :class:`lscem.Frame`).
+    on_quality : callable, optional
+        ``on_quality(row)``, from the quality monitor's thread, with each slice's row
+        (:class:`lscem.quality.QualityMonitor`).
 
     Attributes
     ----------
@@ -455,7 +487,7 @@ class Session:
                  renderer=None, backend=None, overwrite: bool = False,
                  accumulator_factory: Callable | None = None,
                  on_slice: Callable | None = None, on_render: Callable | None = None,
-                 on_overview: Callable | None = None):
+                 on_overview: Callable | None = None, on_quality: Callable | None = None):
         self.config = config or SessionConfig()
         self.config.check()
         self.imager, self.relay, self.backend = imager, relay, backend
@@ -464,6 +496,11 @@ class Session:
         self._renderer = renderer
         self._factory = accumulator_factory
         self.on_slice, self.on_render, self.on_overview = on_slice, on_render, on_overview
+        self.on_quality = on_quality
+        self.quality_monitor = None
+        self._motion = None                # lscem.quality.MotionCorrector with motion_correct
+        #: set while the render thread waits for work (a viewer may render then)
+        self.render_idle = threading.Event()
         self.volume: Volume | None = None
         self.recording = None
         self.accumulator = None
@@ -562,6 +599,15 @@ class Session:
             "emulated": self.backend is not None,
         }
         self._warm_up(dtype)
+        if cfg.quality or cfg.motion_correct:
+            from . import quality as _q
+
+            if cfg.motion_correct:
+                self._motion = _q.MotionCorrector()
+            if cfg.quality:
+                self.quality_monitor = _q.QualityMonitor(
+                    bits=int(cfg.bits), pixel_um=tuple(float(p) for p in cfg.pixel_um),
+                    thresholds=cfg.quality_thresholds, on_row=self._quality_row)
         meta = {"lscem_session": REPORT_FORMAT, "config": cfg.as_dict(),
                 "devices": self.devices, **cfg.metadata}
         self.recording = Recording(self.recording_path, shape_yx=(height, width), dtype=dtype,
@@ -605,6 +651,9 @@ class Session:
             self.stop()
         self.wait()
         self._closed = True
+        self.render_idle.set()
+        if self.quality_monitor is not None:
+            self.quality_monitor.close()
         if self.recording is not None:
             self.recording.close()
         if self.accumulator is not None and hasattr(self.accumulator, "close"):
@@ -741,6 +790,7 @@ class Session:
         last_start = None
         draining = None           # frames still to read after stop() (stream mode)
         phase = (0, False)        # (slice index, completed) faults are attributed to
+        previous = None           # the slice before (motion correction)
         try:
             if stream:
                 rl.set_auto_step(True)
@@ -776,11 +826,14 @@ class Session:
                 with self._cond:
                     self.records.append(rec)
                     self.faults.extend(rec.faults)
+                extra = self._motion_step(rec, frame.data, previous)
+                previous = frame.data
                 try:
                     # room for the slice and, after it, the report (lscem.session_outputs)
                     self._check_room(frame.data.nbytes)
                     # durable on disk first ...
-                    self.recording.append(frame.data, depth_um=frame.depth_um, timestamp=stamp)
+                    self.recording.append(frame.data, depth_um=frame.depth_um, timestamp=stamp,
+                                          extra=extra)
                     rec.t_recorded = self._now()
                 finally:
                     # ... then to the render thread, which appends it to the volume (it
@@ -789,6 +842,9 @@ class Session:
                         self._inbox.append((rec, frame.data))
                         self._cond.notify_all()
                 k += 1
+                if self.quality_monitor is not None:
+                    self.quality_monitor.submit(rec.index, rec.depth_um, frame.data,
+                                                known_shift=rec.step_shift_px)
                 if self.on_slice is not None:
                     self._call(self.on_slice, rec)
                 if not stream and not self._stop.is_set():
@@ -827,6 +883,29 @@ class Session:
                 self._capture_done = True
                 self._t_capture_end = self._now()
                 self._cond.notify_all()
+
+    def _motion_step(self, rec, data, previous) -> dict | None:
+        """Motion correction: the slice's shift against the previous one and against
+        slice 0 (kept in ``rec``); the recording's extra slice fields."""
+        if self._motion is None:
+            return None
+        from .quality import estimate_shift
+
+        t = time.perf_counter()
+        step = (0.0, 0.0) if previous is None else estimate_shift(previous, data)
+        cum = self._motion.add(step)
+        rec.shift_ms = 1e3 * (time.perf_counter() - t)
+        rec.step_shift_px = [float(step[0]), float(step[1])]
+        rec.shift_px = [float(cum[0]), float(cum[1])]
+        return {"shift_px": [round(v, 3) for v in rec.shift_px]}
+
+    def _quality_row(self, row: dict) -> None:
+        k = int(row.get("index", -1))
+        with self._cond:
+            if 0 <= k < len(self.records):
+                self.records[k].warnings = list(row.get("warnings") or [])
+        if self.on_quality is not None:
+            self._call(self.on_quality, row)
 
     # render ----------------------------------------------------------------
     def _call(self, fn, *args) -> None:
@@ -874,7 +953,9 @@ class Session:
                         if inbox or pending or ov_due or done or self._view_requests:
                             break
                         wait = period - since if ov_wanted else None
+                        self.render_idle.set()
                         self._cond.wait(None if wait is None else max(0.001, wait))
+                        self.render_idle.clear()
                 try:
                     # only this thread appends to the volume: nothing changes under a render
                     self._ingest(inbox)
@@ -914,6 +995,11 @@ class Session:
 
     def _ingest(self, inbox) -> None:
         for rec, data in inbox:
+            if rec.shift_px is not None and any(rec.shift_px):
+                from .quality import apply_shift
+
+                # register onto slice 0: undo the displacement accumulated so far
+                data = apply_shift(data, (-rec.shift_px[0], -rec.shift_px[1]))
             # depth-attenuation gain, fixed once given; the recording holds the raw slice
             rec.gain = self.compensator.gain_for(rec.index, rec.depth_um, data)
             self.volume.append(self.compensator.apply(data, rec.gain))
@@ -1052,6 +1138,10 @@ class Session:
             "stop_requested_at": self._stop_requested_at,
             "callback_errors": getattr(self, "callback_errors", []),
             "attenuation": self.compensator.as_dict(),
+            "quality": self._quality_report(),
+            "motion": {"corrected": self._motion is not None,
+                       "shifts_px": [r["shift_px"] for r in recs],
+                       "shift_ms": stats([r["shift_ms"] for r in recs])},
             "outputs": outputs or {},
             "totals": {
                 "slices": n,
@@ -1075,6 +1165,14 @@ class Session:
         if extra:
             rep.update(extra)
         return _json_safe(rep)
+
+    def _quality_report(self) -> dict | None:
+        m = self.quality_monitor
+        if m is None:
+            return None
+        out = dict(m.summary())
+        out["rows"] = list(m.rows)
+        return out
 
     def write_report(self, path, outputs: dict | None = None, extra: dict | None = None) -> Path:
         """Write :meth:`report` as JSON (atomically: a temporary file renamed)."""

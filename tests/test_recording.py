@@ -690,3 +690,27 @@ def test_old_names_stay_importable_from_io():
     assert io_mod.StackError is base.StackError and io_mod.check_spacing is base.check_spacing
     assert io_mod.SUPPORTED_DTYPES is base.SUPPORTED_DTYPES
     assert io_mod._catch_tifffile_log is base._catch_tifffile_log
+
+
+def test_extra_slice_fields(tmp_path):
+    """A motion-corrected session stores each slice's shift in its slice JSON: read back
+    with read_slice_info, invisible to read_recording's pixels; clashes and oversize or
+    non-finite extras are refused before anything is written."""
+    from lscem.recording import read_slice_info
+
+    path = tmp_path / "rec.tif"
+    with Recording(path, shape_yx=(6, 7), dtype=np.uint16, spacing=SPACING) as rec:
+        for k in range(3):
+            rec.append(_slice(k), depth_um=1.5 * k, timestamp=100.0 + k,
+                       extra={"shift_px": [-1234.567, 0.5 * k]})
+        for bad, match in (({"index": 9}, "replace the standard"),
+                           ({"shift_px": [float("nan"), 0.0]}, "not finite JSON"),
+                           ({"note": "x" * 100}, "does not fit")):
+            with pytest.raises(RecordingError, match=match):
+                rec.append(_slice(3), depth_um=4.5, timestamp=103.0, extra=bad)
+        assert rec.count == 3
+    stack, _, depths, _ = read_recording(path)
+    assert stack.shape == (3, 6, 7) and depths == [0.0, 1.5, 3.0]
+    infos = read_slice_info(path)
+    assert [i["shift_px"] for i in infos] == [[-1234.567, 0.0], [-1234.567, 0.5], [-1234.567, 1.0]]
+    assert [i["index"] for i in infos] == [0, 1, 2]
