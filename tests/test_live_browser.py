@@ -98,7 +98,9 @@ INFO = {"slices": N, "step_um": STEP, "mode": "mip", "window": [0, 4095],
         "view": "0,0,0 96x96", "source": "synthetic blobs", "device": "test",
         "modes": ["mip", "minip", "alpha"],
         "overview_view": {"rotate": [30, 20, 0], "zoom": 1, "mode": "mip", "window": [0, 4095]},
-        "thresholds": {"shift_um": {"max": 2.0}, "snr": {"min": 4.0}, "saturated": {"max": 0.01}}}
+        # as lscem.quality.Thresholds.as_dict() gives them (focus_ratio is relative: no line)
+        "thresholds": {"max_shift_um": 2.0, "focus_ratio": 0.5, "focus_window": 8,
+                       "max_saturated": 0.01, "min_snr": 4.0}}
 
 
 class Session:
@@ -255,6 +257,12 @@ def test_page_follows_a_session(browser, shots):
         assert len(shift.find_elements(By.CSS_SELECTOR, "circle.warn")) == 1
         assert len(shift.find_elements(By.CSS_SELECTOR, "line.thr")) == 1      # max 2 µm
         assert len(drv.find_elements(By.CSS_SELECTOR, '.plot[data-metric="snr"] circle')) == 6
+        assert len(drv.find_elements(By.CSS_SELECTOR, '.plot[data-metric="snr"] line.thr')) == 1
+        assert len(drv.find_elements(By.CSS_SELECTOR, '.plot[data-metric="saturated"] line.thr')) == 1
+        assert not drv.find_elements(By.CSS_SELECTOR, '.plot[data-metric="focus"] line.thr')
+        # the newest saturated value (1.2 %) is past its 1 % line
+        assert "over" in drv.find_element(
+            By.CSS_SELECTOR, '.plot[data-metric="saturated"] .pv').get_attribute("class")
         warnings = drv.find_element(By.ID, "warnings")
         assert warnings.get_attribute("data-count") == "1"
         assert "motion" in warnings.text and "slice 4" in warnings.text

@@ -124,7 +124,8 @@ class LiveHub:
         source, device, ...).  Keys the page itself uses: ``slices`` (planned count, for
         the progress bar), ``modes`` (the overview modes a page may ask for),
         ``thresholds`` (quality thresholds: ``{metric: number or {"min": a, "max": b}}``
-        with the metrics ``shift_um``, ``focus``, ``snr``, ``saturated``, ``mean``) and
+        with the metrics ``shift_um``, ``focus``, ``snr``, ``saturated``, ``mean``, or
+        ``lscem.quality.Thresholds.as_dict()``: ``max_shift_um``, ``min_snr``, ...) and
         ``overview_view`` (the overview's default request: rotate, zoom, mode, window,
         tf).  Everything else is listed as given.
 

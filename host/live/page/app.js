@@ -513,6 +513,11 @@
     else if (spec && typeof spec === 'object') { add(spec.min, 'min'); add(spec.max, 'max'); }
     add(t[m.key + '_min'], 'min');
     add(t[m.key + '_max'], 'max');
+    const bare = m.key.replace('_um', '');
+    for (const k of new Set([m.key, bare])) {          // lscem.quality.Thresholds names
+      add(t['min_' + k], 'min');
+      add(t['max_' + k], 'max');
+    }
     return out;
   }
   function warnsFor(r, m) {
@@ -659,7 +664,7 @@
       const parts = [];
       for (const k of Object.keys(thr)) {
         const t = thr[k];
-        if (isNum(t)) parts.push(k + ' ' + fmtSig(t));
+        if (isNum(t)) parts.push(k.replace(/^max_(.*)$/, '$1 ≤').replace(/^min_(.*)$/, '$1 ≥') + ' ' + fmtSig(t));
         else if (t && typeof t === 'object') {
           if (isNum(t.min)) parts.push(k + ' ≥ ' + fmtSig(t.min));
           if (isNum(t.max)) parts.push(k + ' ≤ ' + fmtSig(t.max));
@@ -698,6 +703,11 @@
     let nw = warningCount();
     const q = r.quality;
     if (q && typeof q === 'object' && Array.isArray(q.warnings)) nw = Math.max(nw, q.warnings.length);
+    else if (q && q.warnings && typeof q.warnings === 'object') {      // {kind: {count, slices}}
+      let c = 0;
+      for (const v of Object.values(q.warnings)) if (v && isNum(v.count)) c += v.count;
+      nw = Math.max(nw, c);
+    }
     sum.appendChild(tile('warnings', String(nw), nw ? 'see the quality panel' : '', nw ? 'bad' : 'good'));
     const errs = [];
     for (const key of ['error', 'render_error']) {
