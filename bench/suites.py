@@ -38,6 +38,8 @@ from typing import Callable
 from .benchmarks import (AccumulateBench, BuildBench, Context, EmptyKernelBench, NativeBench,
                          PhantomBench, RenderBench, TransferBench)
 from .lifecycle import PairedBench, run_benchmark
+from .live_bench import OverviewLatencyBench, SessionRateBench
+from .quality_bench import QualityBench
 
 __all__ = ["SUITES", "SuiteConfig", "build_suite", "run_suite", "feature_support", "Item"]
 
@@ -303,6 +305,19 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
     add(EmptyKernelBench, launches=50)
     # -- the phantom itself (host CPU): one 1024x1024 slice per stratum of the default volume
     add(PhantomBench, shape=(40, 64, 64) if cfg.name == "tiny" else (40, 1024, 1024))
+    add(QualityBench, shape=(40, 128, 128) if cfg.name == "tiny" else (40, 1024, 1024))
+    # -- the live page: drag-to-frame latency; its cost to the session rate at interval 0
+    #    (subprocess sessions, page open vs none, alternated; full and tiny suites only)
+    live = {"tiny": ((6, 64, 64), (64, 64)), "quick": ((32, 256, 256), (256, 256)),
+            "full": ((40, 1024, 1024), (512, 512))}[cfg.name]
+    add(OverviewLatencyBench, shape=live[0], size=live[1])
+    if cfg.name in ("tiny", "full"):
+        a = SessionRateBench(ctx, shape=live[0], size=live[1], page=True)
+        b = SessionRateBench(ctx, shape=live[0], size=live[1], page=False)
+        name = f"pair/live session/page open vs no page/{a.name.split('/', 2)[2]}"
+        items.append(Item(name, make=lambda a=a, b=b, name=name: PairedBench(a, b, name),
+                          reps=1 if cfg.name == "tiny" else 3,
+                          warmup=0 if cfg.name == "tiny" else 1))
     return items
 
 

@@ -92,7 +92,7 @@ def _check_image(a, name: str) -> np.ndarray:
 
 
 def _register_prep(a: np.ndarray, ds: int, smooth: float, saturation) -> np.ndarray | None:
-    """The image cross-correlated: saturated pixels set to the median of the others, a
+    """The image cross-correlated: saturated pixels set to the mean of the others, a
     Gaussian low-pass of ``smooth * ds`` pixels (the anti-aliasing filter of the
     decimation too), every ``ds``-th pixel, the mean subtracted.  None when nothing is
     left to correlate (a flat image)."""
@@ -101,7 +101,7 @@ def _register_prep(a: np.ndarray, ds: int, smooth: float, saturation) -> np.ndar
         bad = f >= np.float32(saturation)
         if bad.any():
             good = f[~bad]
-            f[bad] = np.median(good) if good.size else 0.0
+            f[bad] = good.mean(dtype=np.float64) if good.size else 0.0
     if smooth > 0:
         f = ndimage.gaussian_filter(f, smooth * ds)
     if ds > 1:
@@ -142,7 +142,7 @@ def estimate_shift(reference, moving, *, upsample: int = DEFAULT_UPSAMPLE,
         ``smooth * downsample`` full-resolution pixels; 0: none (and no anti-aliasing).
     saturation : float, optional
         Pixels at or above this value carry no structure (clipped): they are replaced
-        by the median of the others before correlating, so a saturated patch does not
+        by the mean of the others before correlating, so a saturated patch does not
         pull the shift towards itself.  Default: no masking.
     return_match : bool, optional
         Also return the match: the normalised cross-correlation of the two prepared

@@ -495,3 +495,39 @@ def test_close_drains_the_queue(stack):
     assert QualityMonitor(bits=BITS, thresholds="shift=5").thresholds.max_shift_um == 5.0
     with pytest.raises(ValueError, match="maxsize"):
         QualityMonitor(bits=BITS, maxsize=0)
+
+
+# --------------------------------------------------------------------------
+# the bench row
+# --------------------------------------------------------------------------
+def test_quality_bench_validates_and_times(runtime):
+    from lscem.bench import quality_bench
+    from lscem.bench.benchmarks import Context
+    from lscem.bench.lifecycle import run_benchmark
+    from lscem.bench.suites import SUITES, build_suite
+
+    e = run_benchmark(quality_bench.QualityBench(shape=(40, 128, 128), slices=3), reps=2,
+                      warmup=0)
+    assert e["status"] == "ok", e
+    assert (e["kind"], e["group"], e["label"]) == ("quality", "overhead",
+                                                   "host NumPy/scikit-image")
+    assert e["validation"]["ok"] and e["validation"]["error"] <= 0.1
+    assert set(e["per_metric_ms"]) == {"shift", "focus", "noise", "snr", "saturated", "mean",
+                                       "apply_shift"}
+    assert e["median"] > 0 and 0 < e["budget_fraction"] < 1
+    json.dumps(e, allow_nan=False)
+
+    class Wrong(quality_bench.QualityBench):
+        def generate(self):
+            super().generate()
+            ref, moved = self.probe
+            self.probe = (ref, np.roll(moved, 1, axis=0))    # one pixel more than known
+
+    bad = run_benchmark(Wrong(shape=(40, 128, 128), slices=2), reps=2, warmup=0)
+    assert bad["status"] == "invalid" and bad["reps"] == []
+    assert bad["validation"]["error"] == pytest.approx(1.0, abs=0.1)
+    # the suites list the row: a small shape in tiny, a 1024² slice elsewhere
+    ctx = Context(runtime=runtime, validate_budget=None)
+    names = [it.name for it in build_suite(ctx, SUITES["tiny"], {"native": "off"})
+             if it.name.startswith("quality")]
+    assert names == ["quality metrics/slice/128x128/of 40x128x128"]
