@@ -97,7 +97,7 @@ def test_flat_images_and_bad_input():
 def test_saturated_patch_does_not_pull_the_shift(stack):
     """A clipped patch in one slice only: with `saturation` masked, the shift against
     the slice before stays the structure's (measured 0.20 px, 0.16 without the patch);
-    unmasked the patch pulls it (measured 235 px)."""
+    unmasked the patch pulls it (measured 237 px)."""
     a, b = stack[4].copy(), stack[5].copy()
     b[:160, :160] = 4095
     masked = estimate_shift(a, b, saturation=4095)
