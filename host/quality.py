@@ -106,9 +106,10 @@ def _register_prep(a: np.ndarray, ds: int, smooth: float, saturation) -> np.ndar
         f = ndimage.gaussian_filter(f, smooth * ds)
     if ds > 1:
         f = np.ascontiguousarray(f[::ds, ::ds])
-    f -= np.float32(f.mean(dtype=np.float64))
-    if not np.any(f):
-        return None
+    level = f.mean(dtype=np.float64)
+    f -= np.float32(level)
+    if float(np.abs(f).max()) <= 1e-6 * (abs(level) + 1.0):
+        return None         # flat (to rounding): nothing to correlate
     return f
 
 
@@ -120,11 +121,11 @@ def estimate_shift(reference, moving, *, upsample: int = DEFAULT_UPSAMPLE,
     Cross-correlation (:func:`skimage.registration.phase_cross_correlation` with
     ``normalization=None``, sub-pixel by its upsampled DFT) of the two images after a
     Gaussian low-pass of ``smooth * downsample`` pixels, keeping every
-    ``downsample``-th pixel, and subtracting the mean.  No window: measured on the phantom, a
-    Hann or Tukey window costs accuracy between successive slices (it discards the
-    border area, and successive slices share only part of their structure), and the
-    periodic border's discontinuity is negligible against the tissue's texture
-    (``docs/quality.md``).  Phase normalisation (whitening) is not used either: it
+    ``downsample``-th pixel, and subtracting the mean.  No window: measured on the
+    phantom, a Hann or Tukey window costs accuracy between successive slices (it
+    discards the border area, and successive slices share only part of their
+    structure), and the periodic border's discontinuity is negligible against the
+    tissue's texture (``docs/quality.md``).  Phase normalisation (whitening) is not used either: it
     weighs the speckle and shot noise, which change from slice to slice, as much as the
     structure that persists.
 
@@ -252,7 +253,7 @@ def focus_measure(image, *, smooth: float = FOCUS_SMOOTH_PX, mean: float | None 
     attenuation with depth, detector gain): ``focus(c * image) == focus(image)``.
     0.0 for an image whose mean is not positive.
     """
-    a = _check_image(image, "image").astype(np.float32)
+    a = _check_image(image, "image").astype(np.float32, copy=False)
     m = float(a.mean(dtype=np.float64)) if mean is None else float(mean)
     if not m > 0:
         return 0.0
@@ -632,6 +633,8 @@ class QualityMonitor:
     # caller side -----------------------------------------------------------
     def submit(self, index: int, depth_um: float, slice_yx, known_shift=None) -> bool:
         """Queue one slice; returns False if its row was dropped (queue full).
+
+        Call it from one thread (the slices' order defines the pairs).
 
         Parameters
         ----------
