@@ -67,15 +67,8 @@ WARNING_KINDS = ("motion", "focus", "saturated", "snr")
 SUMMARY_METRICS = ("shift_abs_um", "shift_match", "focus", "noise_sigma", "snr", "saturated",
                    "mean", "ms_total")
 
-# Daubechies-2 decomposition high-pass filter (PyWavelets' ``Wavelet("db2").dec_hi``),
-# the wavelet skimage.restoration.estimate_sigma uses.
-_S3 = math.sqrt(3.0)
-_DB2_HI = tuple(c / (4.0 * math.sqrt(2.0)) for c in (-(1.0 + _S3), 3.0 + _S3, -(3.0 - _S3),
-                                                     1.0 - _S3))
 #: Quantisation noise of integer counts, 1/sqrt(12): the least noise the SNR assumes.
 _QUANT_SIGMA = 1.0 / math.sqrt(12.0)
-# 75th percentile of the standard normal (|N(0, 1)| has median 0.6745)
-_MAD_TO_SIGMA = 0.6744897501960817
 
 
 # --------------------------------------------------------------------------
@@ -200,14 +193,12 @@ def estimate_shift(reference, moving, *, upsample: int = DEFAULT_UPSAMPLE,
 # per-slice metrics
 # --------------------------------------------------------------------------
 def noise_sigma(image) -> float:
-    """Noise standard deviation of `image`: Donoho & Johnstone's robust estimator.
+    """Noise standard deviation of `image`: :func:`skimage.restoration.estimate_sigma`.
 
-    ``median(|d|) / 0.6745`` over the finest diagonal detail coefficients ``d`` of a
-    one-level Daubechies-2 wavelet transform (symmetric borders), zero coefficients left
-    out (and those at rounding level: a flat image gives 0) -- what :func:`skimage.restoration.estimate_sigma` computes, here without its
-    PyWavelets dependency (which lscem does not declare); the tests check the two agree
-    where PyWavelets is installed.  The median makes it robust to structure: most
-    diagonal details of a natural image are noise.
+    Donoho & Johnstone's robust estimator, ``median(|d|) / 0.6745`` over the finest
+    diagonal detail coefficients ``d`` of a one-level Daubechies-2 wavelet transform
+    (PyWavelets); the median makes it robust to structure: most diagonal details of a
+    natural image are noise.
 
     Parameters
     ----------
@@ -217,30 +208,14 @@ def noise_sigma(image) -> float:
     Returns
     -------
     float
-        Sigma in the image's units (0.0 for an image without detail).
+        Sigma in the image's units (0.0 for a flat image, which has no detail).
     """
+    from skimage.restoration import estimate_sigma
+
     a = _check_image(image, "image").astype(np.float64)
-    scale = float(np.abs(a).max()) if a.size else 0.0
-    for axis in (0, 1):
-        n = a.shape[axis]
-        pad = [(0, 0), (0, 0)]
-        pad[axis] = (3, 3)
-        e = np.pad(a, pad, mode="symmetric")
-        length = (n + 3) // 2
-        out = None
-        for j, h in enumerate(_DB2_HI):
-            idx = [slice(None), slice(None)]
-            idx[axis] = slice(4 - j, 4 - j + 2 * (length - 1) + 1, 2)
-            term = h * e[tuple(idx)]
-            out = term if out is None else out + term
-        a = out
-    # zero coefficients are left out (as skimage does), and so are those at rounding
-    # level: the filter sums to 0 only to rounding, so flat areas give ~1e-16 x the level
-    d = np.abs(a)
-    d = d[d > 1e-12 * scale]
-    if d.size == 0:
+    if a.size == 0 or not np.any(a != a.flat[0]):
         return 0.0
-    return float(np.median(d) / _MAD_TO_SIGMA)
+    return float(estimate_sigma(a))
 
 
 def focus_measure(image, *, smooth: float = FOCUS_SMOOTH_PX, mean: float | None = None) -> float:
@@ -523,9 +498,12 @@ class Thresholds:
         out: list[dict] = []
         idx = metrics.get("index")
         prev_idx = metrics.get("previous_index")
-        name = f"slice {idx}" if idx is not None else "this slice"
-        prev = (f"slice {prev_idx}" if prev_idx is not None
-                else f"slice {idx - 1}" if isinstance(idx, int) else "the previous slice")
+        # what a person reads: slices counted from 1 (as lscem acquire's lines), with depth
+        depth = metrics.get("depth_um")
+        name = (f"slice {idx + 1}" if isinstance(idx, int) else "this slice") + (
+            f" (z {depth:.1f} µm)" if isinstance(depth, (int, float)) else "")
+        prev = (f"slice {prev_idx + 1}" if isinstance(prev_idx, int)
+                else f"slice {idx}" if isinstance(idx, int) else "the previous slice")
 
         def warn(kind, message, value, limit):
             out.append({"kind": kind, "message": message, "value": value, "limit": limit})

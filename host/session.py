@@ -892,11 +892,14 @@ class Session:
         from .quality import estimate_shift
 
         t = time.perf_counter()
-        step = (0.0, 0.0) if previous is None else estimate_shift(previous, data)
+        # saturated pixels (a reflection, a clipped patch) are masked: they would pull
+        # the correlation to themselves
+        step = (0.0, 0.0) if previous is None else estimate_shift(
+            previous, data, saturation=(1 << int(self.config.bits)) - 1)
         cum = self._motion.add(step)
         rec.shift_ms = 1e3 * (time.perf_counter() - t)
-        rec.step_shift_px = [float(step[0]), float(step[1])]
-        rec.shift_px = [float(cum[0]), float(cum[1])]
+        rec.step_shift_px = [round(float(step[0]), 4), round(float(step[1]), 4)]
+        rec.shift_px = [round(float(cum[0]), 4), round(float(cum[1]), 4)]
         return {"shift_px": [round(v, 3) for v in rec.shift_px]}
 
     def _quality_row(self, row: dict) -> None:

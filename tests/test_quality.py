@@ -241,17 +241,6 @@ def test_noise_sigma_of_known_gaussian_noise():
     assert noise_sigma(np.full((16, 16), 7.0)) == 0.0
 
 
-def test_noise_sigma_is_skimages_estimate_sigma(stack):
-    """Where PyWavelets is installed: the same numbers as
-    skimage.restoration.estimate_sigma (checked with PyWavelets 1.9: 1e-15 relative)."""
-    pytest.importorskip("pywt")
-    from skimage.restoration import estimate_sigma
-
-    for img in (stack[0], stack[25, :301, :257]):
-        assert noise_sigma(img) == pytest.approx(estimate_sigma(img.astype(np.float64)),
-                                                 rel=1e-9)
-
-
 def test_focus_ignores_the_gain_and_falls_with_blur(stack):
     img = stack[15].astype(np.float32)
     f = focus_measure(img)
@@ -330,7 +319,8 @@ def test_flags_fire_on_slices_made_bad_on_purpose(stack):
     flagged.pop(37, None)       # the noise frame's successor: registered against noise
     assert flagged == {}, flagged
     msg = next(w for w in rows[30]["warnings"] if w["kind"] == "motion")
-    assert msg["message"] == "slice 30 moved 4.7 µm against slice 29 (limit 3 µm)"
+    # counted from 1 with the depth, as lscem acquire's lines
+    assert msg["message"] == "slice 31 (z 90.0 µm) moved 4.7 µm against slice 30 (limit 3 µm)"
     assert msg["value"] == pytest.approx(np.hypot(4.0, 2.5), abs=0.3) and msg["limit"] == 3.0
     s = mon.summary()
     assert s["warnings"]["saturated"] == {"count": 1, "slices": [20]}
