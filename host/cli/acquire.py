@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from . import common as _cli
+from . import serve as _serve
 
 #: Emulator fault kinds taking a set of numbers, and those taking one.
 SET_FAULTS = ("timeout", "stall", "short", "crc", "duplicate", "out_of_order",
@@ -103,7 +104,7 @@ def add_acquire_parser(subparsers) -> argparse.ArgumentParser:
                     "and composite each into a live image as it arrives.",
         epilog="Outputs in --out: recording.tif, slices/acc-NNNN.png (the live image), "
                "slices/depth-NNNN.png (depth-coded), newest.png, side.png, overview.png, "
-               "accumulation.gif, montage.png, session.json. Exit status 0 when every slice was acquired, "
+               "accumulation.gif, montage.png, session.json; with --serve, the live page. Exit status 0 when every slice was acquired, "
                "1 on a device (or render) error -- the outputs are still written --, 2 on a "
                "usage error, 130 when interrupted.")
     g = p.add_argument_group("acquisition")
@@ -167,6 +168,8 @@ def add_acquire_parser(subparsers) -> argparse.ArgumentParser:
     o.add_argument("--frame-ms", type=int, default=120,
                    help="animation frame duration in ms (default 120)")
 
+    _serve.add_serve_args(p)
+    _serve.add_quality_args(p)
     _cli.add_input_args(p)
     _cli.add_view_args(p)
     _cli.add_render_args(p)
@@ -267,11 +270,8 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
     """``lscem acquire``. The keywords are for ``lscem acquire --mpi`` on rank 0
     (lscem.cli.mpi): the renderer to use, the Session's ``accumulator_factory``, a
     callable returning extra report entries, and a line printed after the banner."""
-    from ..devices import DeviceError, DeviceNotFoundError
     from ..outputs import OutputError
-    from ..session import Session, SessionConfig, open_emulated, open_usb, replay_accumulation
-    from ..session_outputs import SessionOutputs, check_session_folder
-    from ..view import View, ray_geometry
+    from ..session_outputs import check_session_folder
 
     # ---- everything is checked before any work
     try:
@@ -291,7 +291,55 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
     if args.window is not None and args.mode == "alpha":
         raise _cli.CliError("--window sets the grey modes' display window; alpha's picture is "
                             "its own colours (set them with --tf)")
+    thresholds = _serve.quality_args(args)
+    motion = None
+    if args.inject_motion is not None:
+        if usb:
+            raise _cli.CliError("--inject-motion moves the emulator's replayed slices; it does "
+                                "not apply to --source usb")
+        from ..quality import parse_motion
+
+        try:
+            motion = parse_motion(args.inject_motion)
+        except ValueError as exc:
+            raise _cli.CliError(f"--inject-motion: {exc}") from None
+    # the page first, so it is up (and its URL the first line) while the source loads
+    viewer_box: dict = {}
+
+    def page_render(request):
+        viewer = viewer_box.get("viewer")
+        if viewer is None:
+            raise ValueError("the overview is not ready yet (no slice acquired)")
+        return viewer(request)
+
+    srv = _serve.start_server(args, title="lscem acquire", render=page_render,
+                              info={"state": "preparing", "source": args.source})
+    try:
+        return _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_box,
+                        renderer=renderer, accumulator_factory=accumulator_factory,
+                        report_extra=report_extra, banner=banner)
+    finally:
+        if srv is not None:
+            srv.stop()
+
+
+def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_box, *,
+             renderer, accumulator_factory, report_extra, banner) -> int:
+    from ..devices import DeviceError, DeviceNotFoundError
+    from ..session import Session, SessionConfig, open_emulated, open_usb, replay_accumulation
+    from ..session_outputs import SessionOutputs
+    from ..view import View, ray_geometry
+
+    hub = srv.hub if srv is not None else None
     stack, spacing, desc = _load_source(args)
+    if motion is not None:
+        from ..quality import inject_motion
+
+        stack, truth = inject_motion(stack, drift=motion[0], jitter=motion[1],
+                                     seed=args.motion_seed)
+        desc["injected_motion"] = {"drift_px": list(motion[0]), "jitter_px": motion[1],
+                                   "seed": args.motion_seed,
+                                   "truth_px": np.asarray(truth).round(4).tolist()}
     z_step = args.z_step or float(spacing[0])
     n = args.slices or (40 if stack is None else int(stack.shape[0]))
     if stack is not None and n > stack.shape[0]:
@@ -320,7 +368,9 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
         view=view, mode=args.mode, mode_kw=mode_kw,
         overview_view=None if args.no_overview else View(
             rotate=args.overview_rotate, size=tuple(args.overview_size)),
-        metadata={"source": desc}, attenuation=args.attenuation)
+        metadata={"source": desc}, attenuation=args.attenuation,
+        quality=not args.no_quality, quality_thresholds=thresholds,
+        motion_correct=args.motion_correct)
     try:
         cfg.check()
     except ValueError as exc:
@@ -347,7 +397,9 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
                       backend=rig.backend, overwrite=args.overwrite,
                       accumulator_factory=accumulator_factory,
                       on_render=lambda ev: events.put(("render", ev)),
-                      on_overview=lambda fr, nz: events.put(("overview", fr, nz)))
+                      on_overview=lambda fr, nz: events.put(("overview", fr, nz)),
+                      on_slice=lambda rec: events.put(("slice", rec)),
+                      on_quality=lambda row: events.put(("quality", row)))
     w, h = view.size
     itemsize = 1 if bits == 8 else 2
     if stack is not None:
@@ -396,12 +448,46 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
                                          + tuple(v.global_shape[1:]), v.spacing)
         return outs.geometry
 
+    def page_progress(state: str = "acquiring", k: int | None = None) -> None:
+        if hub is None:
+            return
+        recs = session.records
+        k = len(recs) if k is None else k
+        r = recs[k - 1] if 0 < k <= len(recs) else None
+        faults = [f for rr in recs for f in rr.faults]
+        hub.progress({"slice": k, "of": n, "depth_um": None if r is None else r.depth_um,
+                      "relay": ("stream: steps on the imager's sync line" if cfg.pacing == "stream"
+                                else "stepped" if r is not None and r.t_stepped is not None
+                                else "stepping" if r is not None else "idle"),
+                      "faults": [{"slice": f.get("slice", None), "device": f["device"],
+                                  "kind": f["kind"], "action": f["action"]} for f in faults][-50:],
+                      "fault_count": len(faults),
+                      "retries": sum(1 for f in faults if f["action"] not in ("none", "ignored")),
+                      "rendered": len(outs.frames), "state": state,
+                      "shift_px": None if r is None else r.shift_px})
+
     def handle(item) -> None:
+        if item[0] == "slice":
+            page_progress()
+            return
+        if item[0] == "quality":
+            row = item[1]
+            for w in row.get("warnings") or []:
+                say(f"  quality: {w.get('message', w.get('kind'))}")
+            if hub is not None:
+                hub.quality(row)
+            return
         if item[0] == "render":
             ev = item[1]
             if ev.depth is not None:
                 live_geometry()
             outs.live(ev.image, ev.nz, ev.depth)
+            if hub is not None and ev.nz in outs.frames:
+                hub.live(_serve.png_bytes(outs.frames[ev.nz]), ev.nz,
+                         {"kernel_ms": ev.kernel_ms, "slices": list(ev.slices)})
+                if ev.nz in outs.coded:
+                    hub.coded(_serve.png_bytes(outs.coded[ev.nz]), ev.nz)
+                page_progress()
             data = session.volume.data
             if 0 < ev.nz <= len(data):
                 outs.newest(data[ev.nz - 1], ev.nz - 1)
@@ -412,6 +498,9 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
         elif item[0] == "overview":
             fr = item[1]
             outs.overview(fr.image, item[2], fr.depth, fr.geometry)
+            if hub is not None and "overview" in outs.last:
+                hub.overview(_serve.png_bytes(outs.last["overview"]), item[2],
+                             {"kernel_ms": float(fr.kernel_ms), "auto": True})
         flush()
 
     src_name = desc["source"] if desc["source"] in ("phantom", "usb") else Path(desc["source"]).name
@@ -421,12 +510,31 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
         f"{view.size[0]}x{view.size[1]} on {renderer.device_info.device} -> {out}/")
     if banner:
         say(banner)
+    if hub is not None:
+        hub.set_info({"state": "acquiring", "source": desc, "slices": n, "interval_s": cfg.interval_s,
+                      "step_um": z_step, "pacing": cfg.pacing, "mode": cfg.mode,
+                      "window": None if window is None else list(window),
+                      "view": list(view.rotate), "size": list(view.size),
+                      "overview_view": {"rotate": list(args.overview_rotate), "zoom": 1.0,
+                                        "mode": cfg.overview_mode or cfg.mode,
+                                        "window": None if window is None else list(window)},
+                      "device": renderer.device_info.device, "out": str(out),
+                      "modes": ["mip", "minip", "average", "nearest", "alpha"],
+                      "motion_correct": bool(cfg.motion_correct),
+                      "thresholds": _thresholds_dict(cfg)})
     try:
         try:
             session.start()
         except DeviceError as exc:
             print(f"lscem: error: {str(exc).splitlines()[0]}", file=sys.stderr)
             return 1
+        if hub is not None:
+            viewer_box["viewer"] = _serve.OverviewViewer(
+                lambda: _cli.renderer_from_args(args), session.volume,
+                cfg.overview_view or View(rotate=args.overview_rotate,
+                                          size=tuple(args.overview_size)),
+                cfg.overview_mode or cfg.mode, session.render_kw, window,
+                z_range_um=outs.z_range, idle=session.render_idle)
         while True:
             try:
                 try:
@@ -450,6 +558,11 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
                 session.stop()
     finally:
         _close_quietly(session, rig)
+    while True:                      # what came after the loop (the last quality rows)
+        try:
+            handle(events.get_nowait())
+        except queue.Empty:
+            break
 
     vol = session.volume
     nz = vol.nz if vol is not None else 0
@@ -482,9 +595,11 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
              "aborted": aborted}
     if report_extra is not None:
         extra.update(report_extra())
+    if hub is not None:
+        extra["live_page"] = {"url": srv.url.split("?")[0], "viewer_changes": hub.viewer_changes()}
     outs.close()
     report_error = outs.write_report(session, recording=rec_path, extra=extra)
-    rep = session.report()
+    rep = session.report(outs.outputs(rec_path), {**extra, **outs.report_fields()})
     tot = rep["totals"]
     ren = rep["renders"]
     print(f"{tot['slices']}/{n} slices in {tot['capture_wall_s']:.2f} s "
@@ -525,8 +640,41 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
     if interrupted and status == 0:
         print(f"lscem: interrupted after {nz} of {n} slices (kept in {rec_path})",
               file=sys.stderr)
-        return 130
+        status = 130
+    if hub is not None:
+        _page_end(args, srv, hub, page_progress, rep, status, outs, session, rec_path, extra)
     return status
+
+
+def _thresholds_dict(cfg) -> dict | None:
+    if not cfg.quality:
+        return None
+    from ..quality import Thresholds
+
+    th = cfg.quality_thresholds or Thresholds()
+    # the page's form: {metric: {"min": a} | {"max": b}} (focus is relative: no line)
+    out = {"shift_um": {"max": th.max_shift_um}, "snr": {"min": th.min_snr},
+           "saturated": {"max": th.max_saturated}}
+    return {k: v for k, v in out.items() if None not in v.values()}
+
+
+def _page_end(args, srv, hub, page_progress, rep, status, outs, session, rec_path, extra):
+    """The report on the page, then --serve-linger; a view changed meanwhile is added to
+    session.json."""
+    state = "done" if status == 0 else ("stopped" if status == 130 else "error")
+    try:
+        page_progress(state)
+        hub.report(rep)
+        linger = float(args.serve_linger or 0.0)
+        if linger > 0:
+            print(f"the page stays up {linger:g} s: {srv.url}", file=sys.stderr, flush=True)
+            seen = len(hub.viewer_changes())
+            srv.linger(linger)
+            if len(hub.viewer_changes()) != seen:
+                extra["live_page"]["viewer_changes"] = hub.viewer_changes()
+                outs.write_report(session, recording=rec_path, extra=extra)
+    except KeyboardInterrupt:
+        pass
 
 
 def _close_quietly(session, rig) -> None:

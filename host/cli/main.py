@@ -4,7 +4,8 @@
 
     lscem devices
     lscem render [STACK] -o out.png --mode mip --rotate 30,20,0 --size 512x512 [--json]
-    lscem acquire [...]            (see `lscem acquire --help`)
+    lscem acquire [...]            (see `lscem acquire --help`; --serve PORT: the live page)
+    lscem view STACK --serve PORT  (the live page of a finished stack; --json: its quality)
     lscem bench [--full]           (see `lscem bench --help`)
     lscem build / lscem emit       (prebuilt binaries, vendor sources)
     mpiexec -n 4 lscem render --mpi ... / mpiexec -n 4 lscem acquire --mpi ...
@@ -17,7 +18,7 @@ import os
 import sys
 
 from .._version import __version__
-from . import acquire, bench, render
+from . import acquire, bench, render, serve
 from .common import CliError
 
 __all__ = ["build_parser", "main"]
@@ -29,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     render.add_parsers(sub)
     acquire.add_acquire_parser(sub)
+    serve.add_view_parser(sub)
     bench.add_bench_parser(sub)
     return p
 

@@ -155,7 +155,7 @@ class LiveHub:
     def subscribe(self, fn: Callable[[str, Any], None]) -> None:
         """Call ``fn(kind, payload)`` after every change (from the producer's thread:
         ``fn`` must not block).  ``kind`` is one of the image kinds, ``"progress"``,
-        ``"quality"`` (payload: the row), ``"report"``."""
+        ``"quality"`` (payload: the row), ``"report"``, ``"info"``."""
         with self._lock:
             if fn not in self._listeners:
                 self._listeners.append(fn)
@@ -196,6 +196,15 @@ class LiveHub:
     def overview(self, png: bytes, nz: int, info: dict | None = None) -> int:
         """The session's own overview render of ``nz`` slices."""
         return self._image("overview", png, nz, info)
+
+    def set_info(self, info: dict) -> None:
+        """Replace the static facts (a session that starts serving before its source is
+        loaded tells them once known); the server recomputes the overview's default view
+        and modes from it and sends every page a fresh state."""
+        info = jsonable(dict(info or {}))
+        with self._lock:
+            self.info = info
+        self._notify("info")
 
     def progress(self, info: dict) -> None:
         """Progress, merged key by key into what was published before: ``slice``, ``of``,

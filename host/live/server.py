@@ -436,17 +436,8 @@ class LiveServer:
         self.min_interval_s = max(0.0, float(min_interval_s))
         self.heartbeat_s = float(heartbeat_s)
         self.max_clients = int(max_clients)
-        info = hub.info if isinstance(hub.info, dict) else {}
-        self.view_default = self._default_view(view_default or info.get("overview_view"),
-                                               info)
-        m = modes if modes is not None else info.get("modes")
-        if m is None:
-            m = [self.view_default["mode"]]
-        self.modes = [str(x) for x in m]
-        if not self.modes:
-            raise ValueError("modes must name at least one mode")
-        if self.view_default["mode"] not in self.modes:
-            self.modes.insert(0, self.view_default["mode"])
+        self._view_default_arg, self._modes_arg = view_default, modes
+        self._apply_info()
         self._assets = self._read_assets()
         if self.token is not None:
             # the page's own references carry the token (every request needs it)
@@ -486,6 +477,22 @@ class LiveServer:
                          "view_requests": 0, "forbidden": 0, "sent": 0, "coalesced": 0}
 
     # ------------------------------------------------------------------ set-up
+    def _apply_info(self) -> None:
+        """The overview's default view and the modes, from the arguments, else the
+        hub's info (again after :meth:`LiveHub.set_info`)."""
+        info = self.hub.info if isinstance(self.hub.info, dict) else {}
+        self.view_default = self._default_view(self._view_default_arg
+                                               or info.get("overview_view"), info)
+        m = self._modes_arg if self._modes_arg is not None else info.get("modes")
+        if m is None:
+            m = [self.view_default["mode"]]
+        modes = [str(x) for x in m]
+        if not modes:
+            raise ValueError("modes must name at least one mode")
+        if self.view_default["mode"] not in modes:
+            modes.insert(0, self.view_default["mode"])
+        self.modes = modes
+
     @staticmethod
     def _default_view(v, info: dict) -> dict:
         v = dict(v) if isinstance(v, dict) else {}
@@ -761,6 +768,15 @@ class LiveServer:
         if not (kinds or rows or overflow):
             return
         hub = self.hub
+        if "info" in kinds:
+            try:
+                self._apply_info()
+            except ValueError:                        # a bad info keeps the old view
+                pass
+            if not self._view_active:
+                self._view = dict(self.view_default, rotate=list(self.view_default["rotate"]))
+            for c in self._clients:
+                c.put("state", self._state(c))
         for kind in ("live", "coded"):
             if kind in kinds:
                 meta = hub.image_meta(kind)

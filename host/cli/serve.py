@@ -1,0 +1,362 @@
+"""The live page on the command line: ``--serve`` for ``lscem acquire`` and ``lscem view``.
+
+::
+
+    lscem acquire --serve 8080                      # http://127.0.0.1:8080/ while acquiring
+    lscem acquire --serve 0.0.0.0:8080              # on the network: a token is printed in the URL
+    lscem view lscem-out/recording.tif --serve 0    # the same page for a finished stack
+    lscem view stack.tif --json                     # no page: the quality report as JSON
+
+The page and its server are :mod:`lscem.live`; this module feeds it: the live image,
+progress and quality rows from a session (or a finished stack), and an
+:class:`OverviewViewer` that re-renders the overview for the page on its own OpenCL
+context, from a copy of the growing volume, at low priority (it waits for the session's
+render thread to be idle, at most ``max_wait_s``), so capture and the live image never
+wait on the viewer.  See docs/live.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import common as _cli
+
+__all__ = ["add_serve_args", "start_server", "OverviewViewer", "png_bytes",
+           "add_view_parser", "cmd_view", "quality_args"]
+
+
+# --------------------------------------------------------------------------
+# arguments
+# --------------------------------------------------------------------------
+def _address(text: str):
+    from ..live import parse_serve_address
+
+    try:
+        return parse_serve_address(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_serve_args(p, *, group=None, view: bool = False) -> None:
+    g = group or p.add_argument_group("live page")
+    g.add_argument("--serve", type=_address, default=None, metavar="[HOST:]PORT",
+                   help="serve the live page at http://HOST:PORT/ (HOST default 127.0.0.1; "
+                        "PORT 0 picks a free one); the URL is the first line on stdout. Bound "
+                        "beyond loopback, the page needs a token (see --serve-token)")
+    g.add_argument("--serve-token", default=None, metavar="TOKEN",
+                   help="the page's access token (default: none on loopback, a random one "
+                        "printed in the URL elsewhere)")
+    g.add_argument("--serve-linger", type=_nonneg, default=None if view else 0.0, metavar="S",
+                   help=("serve S seconds, then exit (default: until Ctrl-C)" if view else
+                         "keep the page up S seconds after the session ends (default 0)"))
+
+
+def _nonneg(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not (v >= 0 and np.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return v
+
+
+def add_quality_args(p, *, group=None, acquire: bool = True) -> None:
+    g = group or p.add_argument_group("quality monitor")
+    if acquire:
+        g.add_argument("--no-quality", action="store_true",
+                       help="no online quality monitor (shift, focus, SNR, saturation, mean "
+                            "signal per slice; see docs/quality.md)")
+        g.add_argument("--motion-correct", action="store_true",
+                       help="shift each slice by its estimated in-plane shift (accumulated "
+                            "against slice 0) before compositing; the recording keeps the raw "
+                            "slice and stores the shift")
+        g.add_argument("--inject-motion", default=None, metavar="DY,DX[,JITTER]",
+                       help="emulator: probe motion replayed into the source, drift in pixels "
+                            "per slice and random jitter (std, pixels), seeded by --motion-seed")
+        g.add_argument("--motion-seed", type=int, default=0, help="seed of --inject-motion's jitter")
+    g.add_argument("--quality-thresholds", default=None, metavar="K=V,...",
+                   help="warning thresholds, e.g. shift=3,focus=0.5,saturated=0.01,snr=2 "
+                        "(docs/quality.md; default: its table)")
+
+
+def quality_args(args):
+    """The Thresholds --quality-thresholds asks for (None: defaults); CliError if bad."""
+    text = getattr(args, "quality_thresholds", None)
+    if text is None:
+        return None
+    from ..quality import Thresholds
+
+    try:
+        return Thresholds.parse(text)
+    except ValueError as exc:
+        raise _cli.CliError(f"--quality-thresholds: {exc}") from None
+
+
+def png_bytes(u8: np.ndarray) -> bytes:
+    """An 8-bit grey or RGB picture as PNG bytes (:func:`lscem.live.png_bytes`)."""
+    from ..live import png_bytes as _png
+
+    return _png(u8)
+
+
+def start_server(args, *, title: str, info: dict, render=None):
+    """The LiveServer that ``--serve`` asks for, started, its URL printed first (even
+    with --quiet); None without --serve.  CliError if it cannot bind."""
+    if getattr(args, "serve", None) is None:
+        return None
+    from ..live import LiveHub, LiveServer, ServeError
+
+    host, port = args.serve
+    hub = LiveHub(title=title, info=info)
+    srv = LiveServer(hub, host=host, port=port, token=args.serve_token, render=render)
+    try:
+        srv.start()
+    except ServeError as exc:
+        raise _cli.CliError(f"--serve: {exc}") from None
+    print(srv.url, flush=True)
+    return srv
+
+
+# --------------------------------------------------------------------------
+# the page's overview
+# --------------------------------------------------------------------------
+class OverviewViewer:
+    """Renders the page's turnable overview (``render(request) -> (png, info)`` of
+    :class:`lscem.live.LiveServer`).
+
+    Parameters
+    ----------
+    make_renderer : callable
+        Returns the viewer's own Renderer (built on the first request: its own OpenCL
+        context and queue, so it never shares a queue with the live image).
+    source : lscem.Volume
+        The (growing) volume; slices present are copied into the viewer's own volume
+        under its lock, so an append never changes what is being rendered.
+    base_view : lscem.View
+        The overview's view; a request replaces its rotation and zoom.
+    mode : str
+        Default mode; ``kw_for(mode)`` gives the mode parameters (the session's).
+    window : (lo, hi) or None
+        Default display window of the grey modes.
+    idle : threading.Event, optional
+        Set while the session's render thread waits for work; the viewer waits for it
+        up to ``max_wait_s`` before each render (low priority).
+    """
+
+    def __init__(self, make_renderer, source, base_view, mode: str, kw_for, window, *,
+                 z_range_um=None, idle: threading.Event | None = None,
+                 max_wait_s: float = 0.25):
+        self.make_renderer, self.source, self.base_view = make_renderer, source, base_view
+        self.mode, self.kw_for, self.window = mode, kw_for, window
+        self.idle, self.max_wait_s = idle, float(max_wait_s)
+        self.z_range_um = z_range_um
+        self._renderer = None
+        self._vol = None
+        self.renders = 0
+
+    def _volume(self):
+        from ..volume import Volume
+
+        src = self.source
+        with src.lock:
+            nz = src.nz
+            if self._vol is None:
+                self._vol = Volume.growing(src.shape[1:], max(2, src.capacity), src.dtype,
+                                           src.spacing)
+            for k in range(self._vol.nz, nz):
+                self._vol.append(src.data[k])
+        return self._vol
+
+    def _tf(self, text, spacing):
+        try:
+            return _cli.parse_tf(text, min(spacing))
+        except (_cli.CliError, ValueError, OSError) as exc:
+            raise ValueError(f"transfer function {text!r}: {exc}") from None
+
+    def __call__(self, request: dict):
+        from ..outputs import display_u8
+        from ..pictures import depth_coded, with_depth_legend
+
+        if self.idle is not None:
+            self.idle.wait(self.max_wait_s)
+        vol = self._volume()
+        if vol.nz < 1:
+            raise ValueError("no slice acquired yet")
+        if self._renderer is None:
+            self._renderer = self.make_renderer()
+        mode = request.get("mode") or self.mode
+        view = dataclasses.replace(
+            self.base_view,
+            rotate=tuple(float(a) for a in (request.get("rotate") or self.base_view.rotate)),
+            zoom=float(request.get("zoom") or self.base_view.zoom))
+        kw = dict(self.kw_for(mode))
+        if mode == "alpha" and request.get("tf"):
+            kw["tf"] = self._tf(request["tf"], vol.spacing)
+        if mode == "nearest" and kw.get("threshold") is None:
+            kw["threshold"] = float(self._renderer.default_threshold(vol))
+        if mode == "alpha" and kw.get("tf") is None:
+            kw["tf"] = self._renderer.default_tf(vol)
+        t = time.perf_counter()
+        fr = self._renderer.render(vol, view, mode, **kw)
+        ms = 1e3 * (time.perf_counter() - t)
+        window = request.get("window") or self.window
+        if fr.image.ndim == 3:
+            pic = display_u8(fr.image, None)
+        else:
+            if window is None:
+                from ..outputs import default_window
+
+                window = default_window(fr.image)
+            window = (float(window[0]), float(window[1]))
+            pic = display_u8(fr.image, window)
+            if fr.depth is not None and mode in ("mip", "minip") and self.z_range_um:
+                z_um = fr.geometry.sample_z(fr.depth) * vol.spacing[0]
+                pic = with_depth_legend(depth_coded(fr.image, z_um, window, self.z_range_um),
+                                        self.z_range_um)
+        self.renders += 1
+        return png_bytes(pic), {"nz": int(vol.nz), "mode": mode, "kernel_ms": float(fr.kernel_ms),
+                                "render_ms": ms, "rotate": list(view.rotate),
+                                "zoom": view.zoom,
+                                "window": None if window is None else list(window)}
+
+
+# --------------------------------------------------------------------------
+# lscem view
+# --------------------------------------------------------------------------
+def add_view_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "view", help="the live page (--serve) or the quality report (--json) of a finished stack",
+        description="Serve the acquisition page for a finished stack or recording: the full "
+                    "render as the live image, a turnable overview, the quality metrics of "
+                    "every slice and, beside a recording, its session report. Without "
+                    "--serve, print the quality report.")
+    p.add_argument("stack", metavar="STACK|recording.tif",
+                   help="TIFF / OME-TIFF / LSM / .npy stack, or an lscem recording")
+    p.add_argument("--json", action="store_true",
+                   help="print the quality report (every slice's row and the summary) as JSON")
+    p.add_argument("--overview-rotate", type=_cli._rotate, default=(30.0, 20.0, 0.0),
+                   metavar="AX,AY,AZ", help="the overview's first rotation (default 30,20,0)")
+    add_serve_args(p, view=True)
+    add_quality_args(p, acquire=False)
+    _cli.add_input_args(p)
+    _cli.add_view_args(p)
+    _cli.add_render_args(p)
+    p.set_defaults(func=cmd_view)
+    return p
+
+
+def _bits(data: np.ndarray) -> int:
+    if data.dtype == np.uint8:
+        return 8
+    if data.dtype == np.uint16:
+        return 12 if int(data.max()) <= 4095 else 16
+    return 16
+
+
+def cmd_view(args) -> int:
+    from ..quality import QualityMonitor
+    from ..view import View
+
+    thresholds = quality_args(args)
+    vol, desc = _cli.load_input(args)
+    data = vol.data
+    nz = int(vol.nz if not vol.single_plane else 1)
+    bits = _bits(data)
+    report = None
+    src = Path(args.stack)
+    beside = src.parent / "session.json"
+    if beside.is_file() and src.name == "recording.tif":
+        try:
+            report = json.loads(beside.read_text())
+        except (OSError, ValueError):
+            report = None
+    # quality rows of every slice (float stacks: scaled to 16 bits' range for the metrics)
+    qdata = data
+    if data.dtype.kind == "f":
+        lo, hi = float(data.min()), float(data.max())
+        qdata = np.rint((data - lo) / ((hi - lo) or 1.0) * 65535.0).astype(np.uint16)
+    mon = QualityMonitor(bits=bits, pixel_um=(vol.spacing[1], vol.spacing[2]),
+                         thresholds=thresholds, maxsize=max(2, nz + 1))
+    for k in range(nz):
+        mon.submit(k, k * vol.spacing[0], qdata[k])
+    mon.close()
+    rows = list(mon.rows)
+    summary = dict(mon.summary())
+    if not getattr(args, "serve", None):
+        print(json.dumps({"source": desc, "quality": {**summary, "rows": rows}}, indent=1,
+                         default=float))
+        return 0
+
+    view = _cli.view_from_args(args)
+    mode = args.mode
+    kw: dict = {}
+    if args.threshold is not None:
+        kw["threshold"] = float(args.threshold)
+    if args.tf is not None:
+        kw["tf"] = _cli.parse_tf(args.tf, min(vol.spacing))
+    shading = _cli.shading_from_args(args)
+    if shading is not None:
+        kw["shading"] = shading
+    window = None if mode == "alpha" else (
+        tuple(args.window) if args.window is not None else (0.0, float((1 << bits) - 1))
+        if data.dtype.kind == "u" else None)
+
+    def kw_for(m):
+        out = dict(kw)
+        if m != "nearest":
+            out.pop("threshold", None)
+        if m != "alpha":
+            out.pop("tf", None)
+        if m not in ("alpha", "nearest"):
+            out.pop("shading", None)
+        return out
+
+    renderer = _cli.renderer_from_args(args)
+    z_range = (0.0, max(1e-6, (nz - 1) * vol.spacing[0]))
+    viewer = OverviewViewer(lambda: _cli.renderer_from_args(args), vol,
+                            View(rotate=args.overview_rotate, size=tuple(args.size)), mode,
+                            kw_for, window, z_range_um=z_range)
+    info = {"source": desc, "slices": nz, "step_um": vol.spacing[0], "mode": mode,
+            "window": None if window is None else list(window), "view": list(view.rotate),
+            "size": list(view.size), "device": renderer.device_info.device,
+            "modes": ["mip", "minip", "average", "nearest", "alpha"],
+            "thresholds": summary.get("thresholds"), "finished": True,
+            "overview_view": {"rotate": list(args.overview_rotate), "zoom": 1.0, "mode": mode,
+                              "window": None if window is None else list(window)}}
+    srv = start_server(args, title=f"lscem view: {src.name}", info=info, render=viewer)
+    hub = srv.hub
+    try:
+        live = OverviewViewer(lambda: renderer, vol, view, mode, kw_for, window,
+                              z_range_um=z_range)
+        png, linfo = live({"rotate": list(view.rotate), "zoom": view.zoom})
+        hub.live(png, nz, linfo)
+        png, oinfo = viewer({"rotate": list(args.overview_rotate), "zoom": 1.0})
+        hub.overview(png, nz, oinfo)
+        for row in rows:
+            hub.quality(row)
+        hub.progress({"slice": nz, "of": nz, "depth_um": (nz - 1) * vol.spacing[0],
+                      "state": "done", "faults": [], "retries": 0})
+        hub.report(report if report is not None else
+                   {"source": desc, "quality": summary, "note": "a finished stack: no session "
+                    "report (lscem acquire writes one beside recording.tif)"})
+        print(f"serving {src.name} ({nz} slices); Ctrl-C to stop", file=sys.stderr, flush=True)
+        try:
+            if args.serve_linger is not None:
+                srv.linger(args.serve_linger)
+            else:
+                while srv.running:
+                    srv.linger(3600.0)
+        except KeyboardInterrupt:
+            pass
+    finally:
+        srv.stop()
+    return 0
