@@ -183,6 +183,11 @@ class OverviewViewer:
             raise ValueError(f"transfer function {text!r}: {exc}") from None
 
     def __call__(self, request: dict):
+        grey, coded, info = self.pictures(request)
+        return (coded if coded is not None else grey), info
+
+    def pictures(self, request: dict):
+        """(grey PNG, depth-coded PNG or None, info) of one render."""
         from ..outputs import display_u8
         from ..pictures import depth_coded, with_depth_legend
 
@@ -209,6 +214,7 @@ class OverviewViewer:
         fr = self._renderer.render(vol, view, mode, **kw)
         ms = 1e3 * (time.perf_counter() - t)
         window = request.get("window") or self.window
+        coded = None
         if fr.image.ndim == 3:
             pic = display_u8(fr.image, None)
         else:
@@ -220,10 +226,10 @@ class OverviewViewer:
             pic = display_u8(fr.image, window)
             if fr.depth is not None and mode in ("mip", "minip") and self.z_range_um:
                 z_um = fr.geometry.sample_z(fr.depth) * vol.spacing[0]
-                pic = with_depth_legend(depth_coded(fr.image, z_um, window, self.z_range_um),
-                                        self.z_range_um)
+                coded = with_depth_legend(depth_coded(fr.image, z_um, window, self.z_range_um),
+                                          self.z_range_um)
         self.renders += 1
-        return png_bytes(pic), {"nz": int(vol.nz), "mode": mode, "kernel_ms": float(fr.kernel_ms),
+        return png_bytes(pic), None if coded is None else png_bytes(coded), {"nz": int(vol.nz), "mode": mode, "kernel_ms": float(fr.kernel_ms),
                                 "render_ms": ms, "rotate": list(view.rotate),
                                 "zoom": view.zoom,
                                 "window": None if window is None else list(window)}
@@ -337,8 +343,10 @@ def cmd_view(args) -> int:
     try:
         live = OverviewViewer(lambda: renderer, vol, view, mode, kw_for, window,
                               z_range_um=z_range)
-        png, linfo = live({"rotate": list(view.rotate), "zoom": view.zoom})
-        hub.live(png, nz, linfo)
+        grey, coded, linfo = live.pictures({"rotate": list(view.rotate), "zoom": view.zoom})
+        hub.live(grey, nz, linfo)
+        if coded is not None:
+            hub.coded(coded, nz, linfo)
         png, oinfo = viewer({"rotate": list(args.overview_rotate), "zoom": 1.0})
         hub.overview(png, nz, oinfo)
         for row in rows:
