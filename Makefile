@@ -13,9 +13,10 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test,intel]'
 	touch $@
 
-# The main job on the built-in data.
+# The main job on the built-in data; the live page's URL is the first line printed
+# (open it in a browser; it stays up 30 s after the session, Ctrl-C ends that early).
 demo: setup
-	$(BIN)/lscem acquire --out lscem-out --overwrite
+	$(BIN)/lscem acquire --out lscem-out --overwrite --serve 0 --serve-linger 30
 
 test: setup
 	$(BIN)/python -m pytest

@@ -883,3 +883,29 @@ def test_constructor_checks(hub):
     assert v6.loopback and v6.token is None
     assert LiveServer(hub, host="localhost").token is None
     assert LiveServer(hub, host="192.0.2.1").token                # not bound: no traffic
+
+
+def test_refreshes_of_a_turned_view_are_rate_limited(hub):
+    """The growing volume re-renders a turned view only view_refresh_s after the last
+    render (and duty x its duration); a page's own request never waits for that."""
+    render = SlowRender(delay=0.05)
+    srv = LiveServer(hub, render=render, view_refresh_s=30.0, view_duty=3.0).start()
+    try:
+        async def go():
+            async with aiohttp.ClientSession() as s, s.ws_connect(base(srv) + "/ws") as ws:
+                await recv(ws)
+                await ws.send_json({"type": "view", "rotate": [45, 0, 0], "seq": 1})
+                await until(ws, lambda m: m["type"] == "overview" and m["seq"] == 1)
+                n0 = len(render.calls)
+                for k in range(20):                      # the volume grows at 20 Hz
+                    hub.overview(png(k), 3 + k)
+                    await asyncio.sleep(0.05)
+                assert len(render.calls) == n0           # every refresh waits 30 s
+                # a page's request runs at once (until() gives up after 5 s, not 30)
+                await ws.send_json({"type": "view", "rotate": [60, 0, 0], "seq": 2})
+                m = (await until(ws, lambda m: m["type"] == "overview" and m["seq"] == 2))[-1]
+                assert m["source"] == "view" and render.calls[-1]["rotate"][0] == 60
+        run(go())
+        assert srv.stats()["renders"] == 2
+    finally:
+        srv.stop()

@@ -257,13 +257,23 @@ def _same_view(a: dict, b: dict) -> bool:
 # the viewer thread
 # --------------------------------------------------------------------------
 class _Viewer:
-    """One thread that runs ``render(request)``; only the latest pending request waits."""
+    """One thread that runs ``render(request)``; only the latest pending request waits.
 
-    def __init__(self, render: Callable, deliver: Callable):
+    A *refresh* (the same turned view again because the volume grew, not a page's own
+    request) waits until ``refresh_s`` after the previous render ended, and at least
+    ``duty`` times that render's duration: so a turned view follows the growing volume
+    without taking more than 1/(1+duty) of the machine from the live image.  A page's
+    request replaces a waiting refresh and runs at once."""
+
+    def __init__(self, render: Callable, deliver: Callable, *, refresh_s: float = 2.0,
+                 duty: float = 3.0):
         self._render = render
         self._deliver = deliver
+        self.refresh_s, self.duty = max(0.0, float(refresh_s)), max(0.0, float(duty))
+        self._last_end = -math.inf
+        self._last_s = 0.0
         self._cond = threading.Condition()
-        self._pending: tuple[dict, Any] | None = None
+        self._pending: tuple[dict, Any, bool] | None = None
         self._stop = False
         self.busy = False
         self.requests = self.renders = self.replaced = self.errors = 0
@@ -273,11 +283,11 @@ class _Viewer:
     def start(self) -> None:
         self.thread.start()
 
-    def submit(self, request: dict, tag) -> None:
+    def submit(self, request: dict, tag, refresh: bool = False) -> None:
         with self._cond:
             if self._pending is not None:
                 self.replaced += 1
-            self._pending = (request, tag)
+            self._pending = (request, tag, bool(refresh))
             self.requests += 1
             self._cond.notify()
 
@@ -292,12 +302,20 @@ class _Viewer:
     def _run(self) -> None:
         while True:
             with self._cond:
-                while self._pending is None and not self._stop:
-                    self._cond.wait()
-                if self._stop:
-                    return
-                request, tag = self._pending
-                self._pending = None
+                while True:
+                    while self._pending is None and not self._stop:
+                        self._cond.wait()
+                    if self._stop:
+                        return
+                    request, tag, refresh = self._pending
+                    if refresh:
+                        due = self._last_end + max(self.refresh_s, self.duty * self._last_s)
+                        left = due - time.monotonic()
+                        if left > 0:               # a page's request may come meanwhile
+                            self._cond.wait(left)
+                            continue
+                    self._pending = None
+                    break
                 self.busy = True
             t0 = time.perf_counter()
             png = info = err = None
@@ -319,6 +337,7 @@ class _Viewer:
             ms = (time.perf_counter() - t0) * 1e3
             self.renders += 1
             with self._cond:
+                self._last_end, self._last_s = time.monotonic(), ms / 1e3
                 self.busy = False
                 if self._stop:
                     return
@@ -410,7 +429,8 @@ class LiveServer:
                  render: Callable | None = None, max_message_bytes: int = 65536, *,
                  modes=None, view_default: dict | None = None,
                  min_interval_s: float = 1 / 30, heartbeat_s: float = 20.0,
-                 max_clients: int = MAX_CLIENTS):
+                 max_clients: int = MAX_CLIENTS, view_refresh_s: float = 2.0,
+                 view_duty: float = 3.0):
         if not isinstance(hub, LiveHub):
             raise TypeError(f"LiveServer needs a LiveHub, got {type(hub).__name__}")
         if not isinstance(host, str) or not host:
@@ -436,6 +456,7 @@ class LiveServer:
         self.min_interval_s = max(0.0, float(min_interval_s))
         self.heartbeat_s = float(heartbeat_s)
         self.max_clients = int(max_clients)
+        self.view_refresh_s, self.view_duty = float(view_refresh_s), float(view_duty)
         self._view_default_arg, self._modes_arg = view_default, modes
         self._apply_info()
         self._assets = self._read_assets()
@@ -636,7 +657,8 @@ class LiveServer:
             self._stopped.set()
             raise ServeError(f"cannot serve on {_url_host(self.host)}:{self.port}: {why}")
         if self.render is not None:
-            self._viewer = _Viewer(self.render, self._from_viewer)
+            self._viewer = _Viewer(self.render, self._from_viewer,
+                                   refresh_s=self.view_refresh_s, duty=self.view_duty)
             self._viewer.start()
         self.hub.subscribe(self._on_hub)
         # what the hub had before we listened
@@ -820,7 +842,8 @@ class LiveServer:
             return
         self._session_ov_version = meta["version"]
         if self._view_active and self._viewer is not None:
-            self._viewer.submit(self._view, (self._view_seq, meta["nz"], self._view_client))
+            self._viewer.submit(self._view, (self._view_seq, meta["nz"], self._view_client),
+                                refresh=True)
             return
         self._show_overview(png, meta["nz"], meta["info"], None, "session")
 
