@@ -5,9 +5,11 @@
     -- ``--serve 0`` and a WebSocket client that reads every notice and fetches every
     live, depth-coded and overview image, as a browser does -- against the same run
     without ``--serve``, timed alternately (:class:`lifecycle.PairedBench`); the metric
-    is the capture wall time from ``session.json`` (``totals.capture_wall_s``), so the
-    phantom and program builds before the session do not count.  Goal: the page costs
-    at most 10 % of the rate (ratio <= 1.1).
+    is the session's wall time from ``session.json`` (``totals.wall_s``: from the start
+    to the last slice composited into the live image), so the phantom and program
+    builds before the session do not count; the capture's own rate
+    (``totals.slices_per_s``, which by design never waits for rendering) is in the entry
+    too.  Goal: the page costs at most 10 % of the rate (time ratio <= 1.1).
 ``live overview latency``
     From a view request sent over the WebSocket (a drag) to the new overview image
     fetched by the client, against a :class:`lscem.cli.serve.OverviewViewer` on a
@@ -30,9 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from .benchmarks import shape_name
-from .lifecycle import Benchmark, Outcome, Validation
+from .lifecycle import Benchmark, Outcome, PairedBench, Validation
 
-__all__ = ["SessionRateBench", "OverviewLatencyBench", "PageClient"]
+__all__ = ["SessionRateBench", "SessionRatePair", "OverviewLatencyBench", "PageClient"]
 
 LABEL = "host session (PoCL) + aiohttp page"
 
@@ -104,6 +106,7 @@ class SessionRateBench(Benchmark):
     metric = "session_ms"
 
     def __init__(self, ctx=None, *, shape=(40, 256, 256), size=(256, 256), page: bool = True):
+        """``session_ms``: start to the last slice in the live image (totals.wall_s)."""
         self.ctx, self.shape, self.size, self.page = ctx, tuple(shape), tuple(size), bool(page)
         self.name = (f"live session/{'page open' if page else 'no page'}/"
                      f"{shape_name(self.shape)}/{self.size[0]}x{self.size[1]}")
@@ -141,7 +144,8 @@ class SessionRateBench(Benchmark):
                      "fetched": client.fetched, "last_nz": client.last_nz["live"],
                      "messages": client.messages, "errors": client.errors},
                  "quality_dropped": (rep.get("quality") or {}).get("dropped")}
-        return Outcome(None, {"session_ms": 1e3 * float(tot["capture_wall_s"]),
+        return Outcome(None, {"session_ms": 1e3 * float(tot["wall_s"]),
+                              "capture_ms": 1e3 * float(tot["capture_wall_s"]),
                               "slices_per_s": float(tot["slices_per_s"])}, extra)
 
     def validate(self, o):
@@ -159,8 +163,28 @@ class SessionRateBench(Benchmark):
     def report(self, entry, validation, reps):
         if reps:
             entry["slices_per_s"] = float(np.median([o.times["slices_per_s"] for o in reps]))
+            entry["rendered_slices_per_s"] = float(np.median(
+                [self.shape[0] / (o.times["session_ms"] / 1e3) for o in reps]))
             if self.page:
                 entry["page_fetched"] = [o.extra["client"]["fetched"] for o in reps]
+        return entry
+
+
+class SessionRatePair(PairedBench):
+    """Page open (A) against no page (B), alternated; the entry adds both sides' capture
+    rates and rendered rates (slices per second to the last slice in the live image)."""
+
+    def report(self, entry, validation, reps):
+        entry = super().report(entry, validation, reps)
+        if reps:
+            for side in ("a", "b"):
+                outs = [o.extra[side] for o in reps]
+                n = getattr(self, side).shape[0]
+                entry[f"{side}_slices_per_s"] = float(np.median(
+                    [o.times["slices_per_s"] for o in outs]))
+                entry[f"{side}_rendered_slices_per_s"] = float(np.median(
+                    [n / (o.times["session_ms"] / 1e3) for o in outs]))
+                entry[f"{side}_capture_ms"] = [o.times["capture_ms"] for o in outs]
         return entry
 
 

@@ -38,7 +38,7 @@ from typing import Callable
 from .benchmarks import (AccumulateBench, BuildBench, Context, EmptyKernelBench, NativeBench,
                          PhantomBench, RenderBench, TransferBench)
 from .lifecycle import PairedBench, run_benchmark
-from .live_bench import OverviewLatencyBench, SessionRateBench
+from .live_bench import OverviewLatencyBench, SessionRateBench, SessionRatePair
 from .quality_bench import QualityBench
 
 __all__ = ["SUITES", "SuiteConfig", "build_suite", "run_suite", "feature_support", "Item"]
@@ -315,7 +315,7 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
         a = SessionRateBench(ctx, shape=live[0], size=live[1], page=True)
         b = SessionRateBench(ctx, shape=live[0], size=live[1], page=False)
         name = f"pair/live session/page open vs no page/{a.name.split('/', 2)[2]}"
-        items.append(Item(name, make=lambda a=a, b=b, name=name: PairedBench(a, b, name),
+        items.append(Item(name, make=lambda a=a, b=b, name=name: SessionRatePair(a, b, name),
                           reps=1 if cfg.name == "tiny" else 3,
                           warmup=0 if cfg.name == "tiny" else 1))
     return items
