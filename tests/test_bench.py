@@ -297,3 +297,23 @@ def test_feature_rows_perspective_and_shading_validate(ctx):
         assert e["status"] in ("ok", "unstable"), (e["name"], e.get("error"))
         assert e["validation"]["ok"], (e["name"], e["validation"])
         assert e["params"]["shade"] == e["name"].endswith("/shade")
+
+
+def test_live_and_quality_rows_run_and_validate(ctx):
+    """The live page's rows (drag-to-frame latency over a real socket; page open vs
+    none, subprocess sessions) and the quality monitor's row run and validate in the
+    tiny suite; the pair carries both sides' rates."""
+    from lscem.bench.suites import run_suite
+
+    rec = run_suite("tiny", ctx=ctx, only=["live", "quality"])
+    rows = {e["name"]: e for e in rec["results"]}
+    assert any(n.startswith("quality metrics/") for n in rows), sorted(rows)
+    assert any(n.startswith("live overview latency/") for n in rows), sorted(rows)
+    pair = [e for n, e in rows.items() if n.startswith("pair/live session/")]
+    assert len(pair) == 1, sorted(rows)
+    for e in rows.values():
+        assert e["status"] in ("ok", "unstable"), (e["name"], e.get("error"))
+        assert e["validation"]["ok"], (e["name"], e["validation"])
+    p = pair[0]
+    assert p["a_rendered_slices_per_s"] > 0 and p["b_rendered_slices_per_s"] > 0
+    assert p["validation"]["details"]["a"]["details"]["client"]["last_nz"] == 6
