@@ -268,3 +268,19 @@ def test_cli_rank_error_reported_without_hang(tmp_path):
     assert data.shape[0] == NZ
     rep = json.loads((out / "session.json").read_text())
     assert not rep["mpi"]["aborted"] and "planted failure" in rep["mpi"]["error"]
+
+
+@pytest.mark.mpi
+def test_cli_acquire_mpi_serves_the_page(tmp_path):
+    """``mpiexec -n 2 lscem acquire --mpi --serve 0 --quiet``: rank 0 serves the page (its
+    URL the first line), the session's report names it; the live images are the MPI
+    composite, as without the page."""
+    out = tmp_path / "mpi"
+    code, so, se = _acquire(2, out, "--serve", "0", "--quiet")
+    assert code == 0, f"stdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
+    first = so.splitlines()[0]
+    assert first.startswith("http://127.0.0.1:") and first.endswith("/")
+    rep = json.loads((out / "session.json").read_text())
+    assert rep["totals"]["complete"] and rep["mpi"]["ranks"] == 2
+    assert rep["live_page"]["url"] == first
+    assert [r["index"] for r in rep["quality"]["rows"]] == list(range(NZ))
