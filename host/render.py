@@ -136,6 +136,92 @@ def default_tf_from(params: dict) -> TransferFunction:
                                  unit=params["tf_unit"])
 
 
+#: The kernels' index widths (kernels/include/sample.h): the linear layout addresses
+#: voxels with 32-bit signed offsets, the cubic layout its cells with 32-bit unsigned
+#: indices.  A volume past them is refused before anything is allocated.
+LINEAR_MAX_VOXELS = 2 ** 31 - 1
+CUBIC_MAX_CELLS = 2 ** 32 - 1
+
+
+def layout_needs(shape_zyx, dtype, layout: str, brick: int) -> tuple[int, int, int]:
+    """(device bytes, index count, index limit) of a volume in ``layout``."""
+    nz, ny, nx = (int(s) for s in shape_zyx)
+    item = np.dtype(dtype).itemsize
+    if layout == "cubic":
+        nbytes = CubicBricked.nbytes_for((nz, ny, nx), dtype, brick)
+        return nbytes, nbytes // (8 * item), CUBIC_MAX_CELLS
+    return nz * ny * nx * item, nz * ny * nx, LINEAR_MAX_VOXELS
+
+
+def _size(nbytes: int) -> str:
+    return f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:.1f} MiB"
+
+
+def check_layout_fits(rt: Runtime, shape_zyx, dtype, layout: str, brick: int) -> int:
+    """The device bytes of the volume in ``layout``; RenderError (index widths) or
+    MemoryError (device memory) naming what was wrong and the layout, if any, that fits."""
+    nz, ny, nx = (int(s) for s in shape_zyx)
+    what = f"{nz}x{ny}x{nx} {np.dtype(dtype)}"
+    nbytes, count, limit = layout_needs(shape_zyx, dtype, layout, brick)
+    other = "linear" if layout == "cubic" else "cubic"
+    o_bytes, o_count, o_limit = layout_needs(shape_zyx, dtype, other, brick)
+    d = rt.device
+    room = min(d.max_mem_alloc_size, d.global_mem_size)
+    # a CPU device's buffers are host memory, beside the host's own copy of the cubic
+    # cells: both must fit what the machine has free
+    free = _host_available() if _is_cpu(d) else None
+
+    def host_need(layout_, nbytes_):
+        return nbytes_ * (2 if layout_ == "cubic" else 1)
+
+    o_fits = o_count <= o_limit and o_bytes <= room and (
+        free is None or host_need(other, o_bytes) <= free)
+
+    def alternative() -> str:
+        if o_fits:
+            return (f"the {other} layout fits ({_size(o_bytes)}, "
+                    f"{'cells' if other == 'cubic' else 'voxels'} within its index range): "
+                    f"layout={other!r} / --layout {other}")
+        return ("no layout fits it on this device: split it over MPI ranks (render --mpi: "
+                "each rank holds and indexes only its slab) or render a smaller stack")
+
+    if count > limit:
+        unit = "cells" if layout == "cubic" else "voxels"
+        bits = "unsigned" if layout == "cubic" else "signed"
+        raise RenderError(f"a {what} volume has {count} {unit} in the {layout} layout, more "
+                          f"than the kernels' 32-bit {bits} indices address ({limit}); "
+                          + alternative())
+    if nbytes > room:
+        raise MemoryError(f"the {layout} volume buffer of {what} needs {_size(nbytes)}, more "
+                          f"than the device {d.name!r} allows ({_size(d.max_mem_alloc_size)} "
+                          f"per buffer, {_size(d.global_mem_size)} in all); " + alternative())
+    if free is not None and host_need(layout, nbytes) > free:
+        raise MemoryError(f"the {layout} volume of {what} needs {_size(host_need(layout, nbytes))} "
+                          f"of this machine's memory ({'the host cells and ' if layout == 'cubic' else ''}"
+                          f"the CPU device's buffer), more than the {_size(free)} available; "
+                          + alternative())
+    return nbytes
+
+
+def _is_cpu(device) -> bool:
+    try:
+        return bool(device.type & cl.device_type.CPU)
+    except Exception:  # noqa: BLE001 - a device that does not say
+        return False
+
+
+def _host_available() -> int | None:
+    """MemAvailable from /proc/meminfo in bytes (None where it cannot be read)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
 class _DeviceVolume:
     """A volume's buffer on one device in one layout, kept in step with its slices."""
 
@@ -143,11 +229,7 @@ class _DeviceVolume:
         self.layout, self.brick = layout, brick
         ny, nx = vol.shape[1:]
         cap = vol.capacity
-        if layout == "cubic":
-            nbytes = CubicBricked.nbytes_for((cap, ny, nx), vol.dtype, brick)
-        else:
-            nbytes = cap * ny * nx * vol.dtype.itemsize
-        rt.check_alloc(nbytes, f"the {layout} volume buffer of {cap}x{ny}x{nx} {vol.dtype}")
+        nbytes = check_layout_fits(rt, (cap, ny, nx), vol.dtype, layout, brick)
         self.buffer = cl.Buffer(rt.context, cl.mem_flags.READ_ONLY, size=max(nbytes, 16))
         self.nbytes = nbytes
         self.host: CubicBricked | None = None

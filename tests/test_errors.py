@@ -84,8 +84,54 @@ def test_volume_larger_than_device_memory_is_refused_before_allocating(runtime, 
 
     monkeypatch.setattr(r.rt, "device", Tiny(r.rt.device))
     vol = lscem.Volume(np.zeros((20, 64, 64), np.uint16))     # cubic: ~1.3 MiB > 1 MiB
-    with pytest.raises(MemoryError, match=r"cubic volume buffer .* needs 1\.\d MiB, more than the device"):
+    with pytest.raises(MemoryError, match=r"cubic volume buffer .* needs 1\.\d MiB, more than "
+                       r"the device .* the linear layout fits \(0\.2 MiB"):
         r.render(vol, lscem.View(size=(8, 8)))
+    big = lscem.Volume(np.zeros((80, 64, 64), np.uint16))     # linear 0.6 MiB, cubic 5 MiB
+    limit = 1 << 19
+    for layout in ("linear", "cubic"):
+        with pytest.raises(MemoryError, match=r"no layout fits it on this device: split it over "
+                                              r"MPI ranks"):
+            Renderer(runtime=r.rt, layout=layout).render(big, lscem.View(size=(8, 8)))
+
+
+class _Limits:
+    """A device with the given memory limits (the rest as the real one)."""
+
+    def __init__(self, d, limit):
+        self._d, self._limit = d, limit
+
+    def __getattr__(self, k):
+        if k in ("max_mem_alloc_size", "global_mem_size"):
+            return self._limit
+        return getattr(self._d, k)
+
+
+def test_index_widths_are_checked_before_allocating(runtime, monkeypatch):
+    """The linear layout's 32-bit signed voxel offsets end at 2**31 - 1 voxels, the cubic
+    layout's cell indices at 2**32 - 1: a volume past them is refused, naming the layout
+    that fits (a growing volume's host array is calloc'ed: nothing is touched here)."""
+    from lscem import render as render_mod
+
+    vol = lscem.Volume.growing((1024, 1024), 2049, np.uint8, (1, 1, 1))   # 2.15e9 voxels
+    for _ in range(2):
+        vol.append(np.zeros((1024, 1024), np.uint8))
+    r = Renderer(runtime=runtime, layout="linear")
+    monkeypatch.setattr(r.rt, "device", _Limits(r.rt.device, 1 << 40))     # memory no limit
+    monkeypatch.setattr(render_mod, "_host_available", lambda: 1 << 40)
+    with pytest.raises(lscem.RenderError, match=r"2148532224 voxels in the linear layout, more "
+                       r"than the kernels' 32-bit signed indices address \(2147483647\); the "
+                       r"cubic layout fits \(16\.\d+ GiB"):
+        r.render(vol, lscem.View(size=(8, 8)))
+    # the cubic layout's own limit, on its own rule (no 4e9-cell volume needed)
+    nbytes, cells, limit = render_mod.layout_needs((2049, 1024, 1024), np.uint8, "cubic", 8)
+    # (2049 - 1) cell layers of (1024 - 1)^2 cells, each axis padded to whole bricks of 8
+    assert cells == 2048 * 1024 * 1024 and limit == 2 ** 32 - 1 and nbytes == 8 * cells
+    monkeypatch.setattr(render_mod, "CUBIC_MAX_CELLS", cells - 1)
+    monkeypatch.setattr(render_mod, "LINEAR_MAX_VOXELS", 2 ** 40)
+    with pytest.raises(lscem.RenderError, match=r"cells in the cubic layout, more than the "
+                       r"kernels' 32-bit unsigned indices .* the linear layout fits"):
+        Renderer(runtime=r.rt, layout="cubic").render(vol, lscem.View(size=(8, 8)))
 
 
 def test_no_opencl_platform_says_how_to_get_pocl(monkeypatch):
@@ -100,3 +146,20 @@ def test_no_opencl_platform_says_how_to_get_pocl(monkeypatch):
 def test_unknown_device_lists_what_is_visible():
     with pytest.raises(NoDeviceError, match="no OpenCL device matches 'nonexistent-gpu'; visible: 0:0"):
         select_device("nonexistent-gpu")
+
+
+def test_cpu_device_needs_the_host_memory_too(runtime, monkeypatch):
+    """On a CPU device the buffer is host memory, and the cubic layout also keeps its
+    cells on the host: refused when the machine has less free, naming what fits."""
+    from lscem import render as render_mod
+
+    if not render_mod._is_cpu(runtime.device):
+        pytest.skip("the host-memory rule is for CPU devices")
+    vol = lscem.Volume(np.zeros((40, 64, 64), np.uint16))   # linear 320 KiB, cubic 2.5 MiB x 2
+    monkeypatch.setattr(render_mod, "_host_available", lambda: 2 << 20)
+    with pytest.raises(MemoryError, match=r"cubic volume of .* needs 5\.\d MiB of this "
+                       r"machine's memory \(the host cells and the CPU device's buffer\), "
+                       r"more than the 2\.0 MiB available; the linear layout fits"):
+        Renderer(runtime=runtime, layout="cubic").render(vol, lscem.View(size=(8, 8)))
+    img = Renderer(runtime=runtime, layout="linear").render(vol, lscem.View(size=(8, 8))).image
+    assert img.shape == (8, 8)
