@@ -318,3 +318,36 @@ def test_browser_watches_an_emulated_session(tmp_path):
     rep = json.loads((tmp_path / "out" / "session.json").read_text())
     assert rep["totals"]["complete"]
     assert rep["live_page"]["viewer_changes"], "the drag is in the report"
+
+
+def test_page_progress_counts_faults_and_retries(tmp_path):
+    """A recovered CRC fault: the page's progress names it and counts one retry (a
+    re-requested frame), as session.json does; the state ends "done"."""
+    out = tmp_path / "out"
+    p = lscem("acquire", *BASE, "--interval", "0", "--out", str(out), "--fault", "crc=3",
+              "--serve", "0", "--serve-linger", "30")
+    url = first_line(p)
+
+    async def final():
+        async with aiohttp.ClientSession() as http:
+            for _ in range(600):
+                async with http.get(url_path(url, "/state.json")) as r:
+                    st = await r.json()
+                if st["report"] is not None:
+                    return st
+                await asyncio.sleep(0.1)
+        raise AssertionError("no report on the page")
+
+    try:
+        st = asyncio.run(final())
+    finally:
+        p.terminate()
+        p.communicate(timeout=60)
+    rep = json.loads((out / "session.json").read_text())
+    assert [f["kind"] for f in rep["faults"]] == ["crc"]
+    assert rep["faults"][0]["action"] == "re-requested"
+    pr = st["progress"]
+    assert pr["state"] == "done" and pr["slice"] == N and pr["of"] == N
+    assert pr["fault_count"] == 1 and pr["retries"] == 1
+    assert [(f["kind"], f["action"], f["slice"]) for f in pr["faults"]] == \
+        [("crc", "re-requested", rep["faults"][0]["slice"])]

@@ -462,7 +462,9 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
                       "faults": [{"slice": f.get("slice", None), "device": f["device"],
                                   "kind": f["kind"], "action": f["action"]} for f in faults][-50:],
                       "fault_count": len(faults),
-                      "retries": sum(1 for f in faults if f["action"] not in ("none", "ignored")),
+                      # what the drivers re-did: frames re-requested, relay steps re-sent
+                      "retries": sum(1 for f in faults if f["action"] in ("re-requested",
+                                                                          "re-sent")),
                       "rendered": len(outs.frames), "state": state,
                       "shift_px": None if r is None else r.shift_px})
 
