@@ -137,7 +137,8 @@ def test_acquire_serves_the_session(tmp_path):
     assert got["report"]["totals"]["slices"] == N and got["report"]["motion"]["corrected"]
     # --quiet: after the URL (read above, the first line) comes the summary alone
     lines = [ln for ln in stdout.splitlines() if ln.strip()]
-    assert lines[0].startswith(f"{N}/{N} slices") and len(lines) == 1, lines
+    assert lines[0].startswith(f"{N}/{N} slices"), lines
+    assert all(ln.startswith("quality: ") for ln in lines[1:]), lines   # rows dropped, if any
 
 
 def test_a_page_that_leaves_and_a_token(tmp_path):

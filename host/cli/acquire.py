@@ -621,6 +621,10 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
         print(f"lscem: error: {err['type']}: {err['message']} -- kept the {err['slices_kept']} "
               f"completed slice(s) of {n} in {rec_path}", file=sys.stderr)
         status = 1
+    q = rep.get("quality") or {}
+    if q.get("dropped"):
+        print(f"quality: {q['dropped']} of {q.get('submitted', nz)} slices not measured (the "
+              f"monitor fell behind the capture; session.json lists them)", flush=True)
     att = rep.get("attenuation") or {}
     if att.get("mode", "off") != "off":
         gains = att.get("gains") or [1.0]
