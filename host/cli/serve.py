@@ -245,8 +245,9 @@ def add_view_parser(subparsers) -> argparse.ArgumentParser:
                     "render as the live image, a turnable overview, the quality metrics of "
                     "every slice and, beside a recording, its session report. Without "
                     "--serve, print the quality report.")
-    p.add_argument("stack", metavar="STACK|recording.tif",
-                   help="TIFF / OME-TIFF / LSM / .npy stack, or an lscem recording")
+    p.add_argument("stack", metavar="STACK|recording.tif", nargs="?", default=None,
+                   help="TIFF / OME-TIFF / LSM / .npy stack, or an lscem recording (default: "
+                        "the built-in phantom)")
     p.add_argument("--json", action="store_true",
                    help="print the quality report (every slice's row and the summary) as JSON")
     p.add_argument("--overview-rotate", type=_cli._rotate, default=(30.0, 20.0, 0.0),
@@ -278,9 +279,9 @@ def cmd_view(args) -> int:
     nz = int(vol.nz if not vol.single_plane else 1)
     bits = _bits(data)
     report = None
-    src = Path(args.stack)
+    src = Path(args.stack) if args.stack else Path("phantom")
     beside = src.parent / "session.json"
-    if beside.is_file() and src.name == "recording.tif":
+    if args.stack and beside.is_file() and src.name == "recording.tif":
         try:
             report = json.loads(beside.read_text())
         except (OSError, ValueError):
