@@ -326,7 +326,7 @@ def test_page_progress_counts_faults_and_retries(tmp_path):
     re-requested frame), as session.json does; the state ends "done"."""
     out = tmp_path / "out"
     p = lscem("acquire", *BASE, "--interval", "0", "--out", str(out), "--fault", "crc=3",
-              "--serve", "0", "--serve-linger", "30")
+              "--serve", "0", "--serve-linger", "3")
     url = first_line(p)
 
     async def final():
@@ -341,9 +341,11 @@ def test_page_progress_counts_faults_and_retries(tmp_path):
 
     try:
         st = asyncio.run(final())
+        _, err = p.communicate(timeout=60)
     finally:
-        p.terminate()
-        p.communicate(timeout=60)
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err                   # a recovered fault: a complete session
     rep = json.loads((out / "session.json").read_text())
     assert [f["kind"] for f in rep["faults"]] == ["crc"]
     assert rep["faults"][0]["action"] == "re-requested"
@@ -352,3 +354,35 @@ def test_page_progress_counts_faults_and_retries(tmp_path):
     assert pr["fault_count"] == 1 and pr["retries"] == 1
     assert [(f["kind"], f["action"], f["slice"]) for f in pr["faults"]] == \
         [("crc", "re-requested", rep["faults"][0]["slice"])]
+
+
+def test_page_shows_a_session_that_ends_in_an_error(tmp_path):
+    """The imager disconnects at frame 4: acquire exits 1 as without the page, and the
+    page's final state is "error" with the report's error and the 4 slices kept."""
+    out = tmp_path / "out"
+    p = lscem("acquire", *BASE, "--interval", "0", "--out", str(out), "--fault",
+              "disconnect=4", "--serve", "0", "--serve-linger", "3")
+    url = first_line(p)
+
+    async def final():
+        async with aiohttp.ClientSession() as http:
+            for _ in range(600):
+                async with http.get(url_path(url, "/state.json")) as r:
+                    st = await r.json()
+                if st["report"] is not None:
+                    return st
+                await asyncio.sleep(0.1)
+        raise AssertionError("no report on the page")
+
+    try:
+        st = asyncio.run(final())
+        _, err = p.communicate(timeout=60)          # the linger ends, the exit status comes
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 1, err                   # as without the page
+    assert "disconnect" in err.lower() or "error" in err.lower()
+    rep = json.loads((out / "session.json").read_text())
+    assert rep["error"]["slices_kept"] == 4
+    assert st["progress"]["state"] == "error" and st["progress"]["slice"] == 4
+    assert st["report"]["error"]["type"] == rep["error"]["type"]
