@@ -284,3 +284,26 @@ def test_cli_acquire_mpi_serves_the_page(tmp_path):
     assert rep["totals"]["complete"] and rep["mpi"]["ranks"] == 2
     assert rep["live_page"]["url"] == first
     assert [r["index"] for r in rep["quality"]["rows"]] == list(range(NZ))
+
+
+@pytest.mark.mpi
+def test_cli_acquire_mpi_motion_correct_equals_one_process(tmp_path):
+    """Rank 0 registers each slice before the ranks get it: the MPI live images and the
+    shifts are those of one process (injected probe motion, --motion-correct)."""
+    from PIL import Image
+
+    from lscem.cli import main
+
+    extra = ["--inject-motion", "1.5,-1", "--motion-correct", "--quiet"]
+    out = tmp_path / "mpi"
+    code, so, se = _acquire(2, out, *extra)
+    assert code == 0, f"stdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
+    assert main(["acquire", *TINY, *extra, "--out", str(tmp_path / "one")]) == 0
+    a_rep = json.loads((out / "session.json").read_text())
+    b_rep = json.loads((tmp_path / "one" / "session.json").read_text())
+    assert a_rep["motion"]["corrected"] and a_rep["motion"]["shifts_px"] == b_rep["motion"]["shifts_px"]
+    assert any(any(s) for s in a_rep["motion"]["shifts_px"][1:])     # it did move them
+    for k in (2, 5, NZ):
+        a = np.asarray(Image.open(out / "slices" / f"acc-{k:04d}.png"), int)
+        b = np.asarray(Image.open(tmp_path / "one" / "slices" / f"acc-{k:04d}.png"), int)
+        assert np.abs(a - b).max() <= 1, k
