@@ -59,7 +59,7 @@ from .view import View
 from .volume import Volume
 
 __all__ = ["SessionConfig", "Session", "SliceRecord", "Rig", "open_emulated", "open_usb",
-           "replay_accumulation", "REPORT_FORMAT"]
+           "replay_accumulation", "mode_kw_for", "REPORT_FORMAT"]
 
 #: ``lscem_session`` value of every report.
 REPORT_FORMAT = 1
@@ -746,15 +746,7 @@ class Session:
         return time.perf_counter() - self._t0
 
     def _kw_for(self, mode: str) -> dict:
-        kw = dict(self.mode_kw)
-        if mode != "nearest":
-            kw.pop("threshold", None)
-        if mode != "alpha":
-            kw.pop("tf", None)
-            kw.pop("ert", None)
-        if mode not in ("alpha", "nearest"):
-            kw.pop("shading", None)
-        return kw
+        return mode_kw_for(self.mode_kw, mode)
 
     def _warm_up(self, dtype) -> None:
         """Build the kernels before the first slice (the first build takes seconds)."""
@@ -1225,6 +1217,19 @@ def replay_accumulation(renderer, data, spacing, capacity: int, view: View, mode
         if hasattr(acc, "close"):
             acc.close()
     return out
+
+
+def mode_kw_for(kw: dict, mode: str) -> dict:
+    """The mode parameters of ``kw`` (threshold, tf, ert, shading) that ``mode`` takes."""
+    kw = dict(kw)
+    if mode != "nearest":
+        kw.pop("threshold", None)
+    if mode != "alpha":
+        kw.pop("tf", None)
+        kw.pop("ert", None)
+    if mode not in ("alpha", "nearest"):
+        kw.pop("shading", None)
+    return kw
 
 
 def _render_info(r) -> dict:

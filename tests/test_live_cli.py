@@ -103,6 +103,19 @@ async def follow(url: str, *, view_at: int | None = None, leave_after: int | Non
     return got
 
 
+async def reported_state(url: str, timeout: float = 60.0) -> dict:
+    """The page's state (``/state.json``) once it holds the session's report."""
+    async with aiohttp.ClientSession() as http:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            async with http.get(url_path(url, "/state.json")) as r:
+                st = await r.json()
+            if st["report"] is not None:
+                return st
+            await asyncio.sleep(0.1)
+    raise AssertionError("no report on the page")
+
+
 def decode(png: bytes) -> np.ndarray:
     import io
 
@@ -329,18 +342,8 @@ def test_page_progress_counts_faults_and_retries(tmp_path):
               "--serve", "0", "--serve-linger", "3")
     url = first_line(p)
 
-    async def final():
-        async with aiohttp.ClientSession() as http:
-            for _ in range(600):
-                async with http.get(url_path(url, "/state.json")) as r:
-                    st = await r.json()
-                if st["report"] is not None:
-                    return st
-                await asyncio.sleep(0.1)
-        raise AssertionError("no report on the page")
-
     try:
-        st = asyncio.run(final())
+        st = asyncio.run(reported_state(url))
         _, err = p.communicate(timeout=60)
     finally:
         if p.poll() is None:
@@ -364,18 +367,8 @@ def test_page_shows_a_session_that_ends_in_an_error(tmp_path):
               "disconnect=4", "--serve", "0", "--serve-linger", "3")
     url = first_line(p)
 
-    async def final():
-        async with aiohttp.ClientSession() as http:
-            for _ in range(600):
-                async with http.get(url_path(url, "/state.json")) as r:
-                    st = await r.json()
-                if st["report"] is not None:
-                    return st
-                await asyncio.sleep(0.1)
-        raise AssertionError("no report on the page")
-
     try:
-        st = asyncio.run(final())
+        st = asyncio.run(reported_state(url))
         _, err = p.communicate(timeout=60)          # the linger ends, the exit status comes
     finally:
         if p.poll() is None:

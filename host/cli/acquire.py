@@ -65,16 +65,6 @@ def _rate(text: str) -> tuple[str, float]:
     return kind, prob
 
 
-def _nonneg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = -1.0
-    if not (v >= 0 and np.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
-    return v
-
-
 def _depth(text: str) -> int:
     try:
         v = int(text)
@@ -114,7 +104,7 @@ def add_acquire_parser(subparsers) -> argparse.ArgumentParser:
                         "through the emulator")
     g.add_argument("--slices", type=_count, default=None,
                    help="slices to acquire (default: the source's depth; 40 for usb)")
-    g.add_argument("--interval", type=_nonneg, default=1.4, metavar="S",
+    g.add_argument("--interval", type=_cli.nonneg, default=1.4, metavar="S",
                    help="slice period in s (default 1.4, the real device's cadence; 0: as "
                         "fast as possible, emulated)")
     g.add_argument("--z-step", type=_cli.positive, default=None, metavar="UM",
@@ -180,12 +170,6 @@ def add_acquire_parser(subparsers) -> argparse.ArgumentParser:
 # --------------------------------------------------------------------------
 # sources
 # --------------------------------------------------------------------------
-def _bits_for(data: np.ndarray) -> int:
-    if data.dtype == np.uint8:
-        return 8
-    return 12 if (data.size == 0 or int(data.max()) <= 4095) else 16
-
-
 def _load_source(args):
     """(stack or None, spacing, description) for --source."""
     src = args.source
@@ -331,6 +315,9 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
     from ..view import View, ray_geometry
 
     hub = srv.hub if srv is not None else None
+    if hub is not None:
+        from ..live import png_bytes
+        from ..quality import Thresholds
     stack, spacing, desc = _load_source(args)
     if motion is not None:
         from ..quality import inject_motion
@@ -346,7 +333,7 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
         raise _cli.CliError(f"--slices {n}: the source holds {stack.shape[0]} slice(s); the "
                             f"emulator replays recorded slices and never invents more")
     _check_faults_fit(args, n)
-    bits = args.bits or (12 if stack is None else _bits_for(stack))
+    bits = args.bits or (12 if stack is None else _cli.bits_for(stack))
     if stack is not None and bits == 8 and stack.dtype != np.uint8 or \
             stack is not None and bits != 8 and stack.dtype != np.uint16:
         raise _cli.CliError(f"--bits {bits} does not fit the source's {stack.dtype} samples")
@@ -485,10 +472,10 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
                 live_geometry()
             outs.live(ev.image, ev.nz, ev.depth)
             if hub is not None and ev.nz in outs.frames:
-                hub.live(_serve.png_bytes(outs.frames[ev.nz]), ev.nz,
+                hub.live(png_bytes(outs.frames[ev.nz]), ev.nz,
                          {"kernel_ms": ev.kernel_ms, "slices": list(ev.slices)})
                 if ev.nz in outs.coded:
-                    hub.coded(_serve.png_bytes(outs.coded[ev.nz]), ev.nz)
+                    hub.coded(png_bytes(outs.coded[ev.nz]), ev.nz)
                 page_progress()
             data = session.volume.data
             if 0 < ev.nz <= len(data):
@@ -501,7 +488,7 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
             fr = item[1]
             outs.overview(fr.image, item[2], fr.depth, fr.geometry)
             if hub is not None and "overview" in outs.last:
-                hub.overview(_serve.png_bytes(outs.last["overview"]), item[2],
+                hub.overview(png_bytes(outs.last["overview"]), item[2],
                              {"kernel_ms": float(fr.kernel_ms), "auto": True})
         flush()
 
@@ -523,7 +510,9 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
                       "device": renderer.device_info.device, "out": str(out),
                       "modes": ["mip", "minip", "average", "nearest", "alpha"],
                       "motion_correct": bool(cfg.motion_correct),
-                      "thresholds": _thresholds_dict(cfg)})
+                      # as lscem.quality.Thresholds names them (the page reads them)
+                      "thresholds": (cfg.quality_thresholds or Thresholds()).as_dict()
+                      if cfg.quality else None})
     try:
         try:
             session.start()
@@ -650,18 +639,6 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
     if hub is not None:
         _page_end(args, srv, hub, page_progress, rep, status, outs, session, rec_path, extra)
     return status
-
-
-def _thresholds_dict(cfg) -> dict | None:
-    if not cfg.quality:
-        return None
-    from ..quality import Thresholds
-
-    th = cfg.quality_thresholds or Thresholds()
-    # the page's form: {metric: {"min": a} | {"max": b}} (focus is relative: no line)
-    out = {"shift_um": {"max": th.max_shift_um}, "snr": {"min": th.min_snr},
-           "saturated": {"max": th.max_saturated}}
-    return {k: v for k, v in out.items() if None not in v.values()}
 
 
 def _page_end(args, srv, hub, page_progress, rep, status, outs, session, rec_path, extra):

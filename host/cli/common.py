@@ -93,6 +93,26 @@ def positive(text: str) -> float:
     return v
 
 
+def nonneg(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not (v >= 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return v
+
+
+def bits_for(data: np.ndarray) -> int:
+    """Detector bit depth of integer counts: 8 for uint8, 12 for uint16 within 0..4095,
+    else 16."""
+    if data.dtype == np.uint8:
+        return 8
+    return 12 if (data.dtype == np.uint16 and (data.size == 0 or int(data.max()) <= 4095)) \
+        else 16
+
+
 def _phong(text):
     v = _floats(text, 4, "--phong")
     if min(v[:3]) < 0 or v[3] <= 0:

@@ -29,7 +29,7 @@ import numpy as np
 
 from . import common as _cli
 
-__all__ = ["add_serve_args", "start_server", "OverviewViewer", "png_bytes",
+__all__ = ["add_serve_args", "start_server", "OverviewViewer",
            "add_view_parser", "cmd_view", "quality_args"]
 
 
@@ -54,19 +54,9 @@ def add_serve_args(p, *, group=None, view: bool = False) -> None:
     g.add_argument("--serve-token", default=None, metavar="TOKEN",
                    help="the page's access token (default: none on loopback, a random one "
                         "printed in the URL elsewhere)")
-    g.add_argument("--serve-linger", type=_nonneg, default=None if view else 0.0, metavar="S",
+    g.add_argument("--serve-linger", type=_cli.nonneg, default=None if view else 0.0, metavar="S",
                    help=("serve S seconds, then exit (default: until Ctrl-C)" if view else
                          "keep the page up S seconds after the session ends (default 0)"))
-
-
-def _nonneg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = -1.0
-    if not (v >= 0 and np.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
-    return v
 
 
 def add_quality_args(p, *, group=None, acquire: bool = True) -> None:
@@ -99,13 +89,6 @@ def quality_args(args):
         return Thresholds.parse(text)
     except ValueError as exc:
         raise _cli.CliError(f"--quality-thresholds: {exc}") from None
-
-
-def png_bytes(u8: np.ndarray) -> bytes:
-    """An 8-bit grey or RGB picture as PNG bytes (:func:`lscem.live.png_bytes`)."""
-    from ..live import png_bytes as _png
-
-    return _png(u8)
 
 
 def start_server(args, *, title: str, info: dict, render=None):
@@ -188,6 +171,7 @@ class OverviewViewer:
 
     def pictures(self, request: dict):
         """(grey PNG, depth-coded PNG or None, info) of one render."""
+        from ..live import png_bytes
         from ..outputs import display_u8
         from ..pictures import depth_coded, with_depth_legend
 
@@ -261,23 +245,18 @@ def add_view_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def _bits(data: np.ndarray) -> int:
-    if data.dtype == np.uint8:
-        return 8
-    if data.dtype == np.uint16:
-        return 12 if int(data.max()) <= 4095 else 16
-    return 16
-
-
 def cmd_view(args) -> int:
     from ..quality import QualityMonitor
+    from ..session import mode_kw_for
     from ..view import View
 
     thresholds = quality_args(args)
     vol, desc = _cli.load_input(args)
+    # the mode's options checked as lscem render checks them, before any work
+    opts = _cli.mode_options(args, vol, default_window=False)
     data = vol.data
     nz = int(vol.nz if not vol.single_plane else 1)
-    bits = _bits(data)
+    bits = _cli.bits_for(data)
     report = None
     src = Path(args.stack) if args.stack else Path("phantom")
     beside = src.parent / "session.json"
@@ -305,27 +284,13 @@ def cmd_view(args) -> int:
 
     view = _cli.view_from_args(args)
     mode = args.mode
-    kw: dict = {}
-    if args.threshold is not None:
-        kw["threshold"] = float(args.threshold)
-    if args.tf is not None:
-        kw["tf"] = _cli.parse_tf(args.tf, min(vol.spacing))
-    shading = _cli.shading_from_args(args)
-    if shading is not None:
-        kw["shading"] = shading
-    window = None if mode == "alpha" else (
-        tuple(args.window) if args.window is not None else (0.0, float((1 << bits) - 1))
-        if data.dtype.kind == "u" else None)
+    kw = {k: v for k, v in opts.items() if k != "window" and v is not None}
+    window = opts["window"]
+    if window is None and mode != "alpha" and data.dtype.kind == "u":
+        window = (0.0, float((1 << bits) - 1))
 
     def kw_for(m):
-        out = dict(kw)
-        if m != "nearest":
-            out.pop("threshold", None)
-        if m != "alpha":
-            out.pop("tf", None)
-        if m not in ("alpha", "nearest"):
-            out.pop("shading", None)
-        return out
+        return mode_kw_for(kw, m)
 
     renderer = _cli.renderer_from_args(args)
     z_range = (0.0, max(1e-6, (nz - 1) * vol.spacing[0]))
