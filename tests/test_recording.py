@@ -714,3 +714,25 @@ def test_extra_slice_fields(tmp_path):
     infos = read_slice_info(path)
     assert [i["shift_px"] for i in infos] == [[-1234.567, 0.0], [-1234.567, 0.5], [-1234.567, 1.0]]
     assert [i["index"] for i in infos] == [0, 1, 2]
+
+
+def test_imagej_opens_a_motion_corrected_recording(tmp_path):
+    """``--motion-correct`` adds ``shift_px`` to each slice's JSON tag: the file ImageJ
+    opens is still the z-stack of the raw (moved) slices, exactly as acquired."""
+    from lscem.phantom import PHANTOM_SPACING, phantom
+    from lscem.quality import inject_motion
+    from lscem.recording import read_slice_info
+
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "lscem.cli", "acquire", "--phantom-shape", "6x64x64",
+                        "--interval", "0", "--size", "48x40", "--overview-size", "40x32",
+                        "--inject-motion", "1.5,-1", "--motion-correct", "--out", str(out),
+                        "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    path = out / "recording.tif"
+    moved, _ = inject_motion(phantom((6, 64, 64)), drift=(1.5, -1.0), jitter=0.0, seed=0)
+    assert all("shift_px" in i for i in read_slice_info(path))
+    ij = _imagej(tmp_path, path)
+    assert (int(ij["stack"]), int(ij["slices"]), int(ij["frames"]), int(ij["channels"])) == (6, 6, 1, 1)
+    assert float(ij["pixelDepth"]) == pytest.approx(PHANTOM_SPACING[0])
+    assert ij["planes"] == _planes(moved)  # the raw slices, as the emulator replayed them
