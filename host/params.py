@@ -194,6 +194,15 @@ PARAMS: dict[str, Param] = {
             lambda v: v in (0, 1), "0 or 1",
         ),
         Param(
+            "INLINE_BUILTINS", 1,
+            "Emulation builds: select, min, max, clamp, fmin, fmax, floor and ceil as "
+            "compiler built-ins, one vector instruction each (kernels/include/builtins.h), "
+            "instead of the OpenCL library's functions, which the PoCL 3.0 wheel leaves as "
+            "calls where the host CPU lacks a feature its library was built for; 0 keeps "
+            "the library's. FPGA builds ignore it.",
+            lambda v: v in (0, 1), "0 or 1",
+        ),
+        Param(
             "COUNT_ACCESS", 0,
             "Instrumented build: count words read per buffer (1) or not (0).",
             lambda v: v in (0, 1), "0 or 1",

@@ -370,7 +370,8 @@ class Renderer:
         else:
             if skip:
                 build["SKIP"] = 1
-            self.base_params = _params.resolve(self.preset, LAYOUT=layout, **build)
+            self.base_params = _params.resolve(
+                self.preset, LAYOUT=layout, **{**self.rt.platform_params(), **build})
             if not (self.rt.device.type & cl.device_type.CPU):
                 self.base_params["PAIR_READS"] = 0      # misaligned reads: CPUs only
         try:

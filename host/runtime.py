@@ -45,6 +45,7 @@ __all__ = [
     "RuntimeBroken",
     "BENIGN_LOG",
     "PLATFORM_OPTIONS",
+    "PLATFORM_PARAMS",
     "platform_target",
     "DeviceInfo",
     "list_devices",
@@ -94,6 +95,13 @@ PLATFORM_OPTIONS = {
     # Oclgrind 21.10 aborts on the LLVM intrinsic llvm.experimental.noalias.scope.decl,
     # which clang's optimiser emits for restrict pointers; unoptimised code has none
     r"^Oclgrind$": ["-cl-opt-disable"],
+}
+
+#: Build-parameter defaults a platform needs (a value the caller gives wins).
+PLATFORM_PARAMS = {
+    # Oclgrind 21.10 cannot execute the vector intrinsics (llvm.floor.v8f32, ...) that
+    # the compiler built-ins of kernels/include/builtins.h lower to
+    r"^Oclgrind$": {"INLINE_BUILTINS": 0},
 }
 
 # pyopencl's own framing of build logs in its warnings
@@ -302,6 +310,14 @@ class Runtime:
         """The options this device's platform needs (:data:`PLATFORM_OPTIONS`)."""
         return [o for plat, extra in PLATFORM_OPTIONS.items()
                 if re.search(plat, self.device.platform.name) for o in extra]
+
+    def platform_params(self) -> dict:
+        """The build-parameter defaults this device's platform needs (:data:`PLATFORM_PARAMS`)."""
+        out = {}
+        for plat, values in PLATFORM_PARAMS.items():
+            if re.search(plat, self.device.platform.name):
+                out.update(values)
+        return out
 
     def check_usable(self) -> None:
         if self.broken:

@@ -162,8 +162,9 @@ static inline void comp_step(comp_t* s, sampleL smp, intL upd, intL n, float dt,
 
 /*
  * A packet's partial pixels in memory are LANES consecutive float4 (x, y, z, w); the
- * state keeps them per component.  Full packets of 8 move with four 8-float transfers
- * and a transpose (AoS <-> SoA), others lane by lane.
+ * state keeps them per component.  Full packets of 8 move as eight float4 and a
+ * transpose (AoS <-> SoA), others lane by lane.  (Not vload8/vstore8: the PoCL 3.0
+ * wheel leaves those as library calls, builtins.h.)
  */
 typedef struct {
     floatL x, y, z, w;
@@ -173,9 +174,9 @@ static inline partialL partial_load(__global const float4* restrict p, int nvali
 {
     partialL q;
 #if LANES == 8
-    if (nvalid == 8) {
-        __global const float* f = (__global const float*)p;
-        float8 a = vload8(0, f), b = vload8(1, f), c = vload8(2, f), d = vload8(3, f);
+    if (nvalid == 8) {      /* eight float4 loads (16-byte aligned at any pixel), transposed */
+        float4 v0 = p[0], v1 = p[1], v2 = p[2], v3 = p[3], v4 = p[4], v5 = p[5], v6 = p[6], v7 = p[7];
+        float8 a = (float8)(v0, v1), b = (float8)(v2, v3), c = (float8)(v4, v5), d = (float8)(v6, v7);
         q.x = (float8)(a.s04, b.s04, c.s04, d.s04);
         q.y = (float8)(a.s15, b.s15, c.s15, d.s15);
         q.z = (float8)(a.s26, b.s26, c.s26, d.s26);
@@ -198,11 +199,10 @@ static inline void partial_store(__global float4* restrict p, partialL q, int nv
 {
 #if LANES == 8
     if (nvalid == 8) {
-        __global float* f = (__global float*)p;
-        vstore8((float8)(q.x.s0, q.y.s0, q.z.s0, q.w.s0, q.x.s1, q.y.s1, q.z.s1, q.w.s1), 0, f);
-        vstore8((float8)(q.x.s2, q.y.s2, q.z.s2, q.w.s2, q.x.s3, q.y.s3, q.z.s3, q.w.s3), 1, f);
-        vstore8((float8)(q.x.s4, q.y.s4, q.z.s4, q.w.s4, q.x.s5, q.y.s5, q.z.s5, q.w.s5), 2, f);
-        vstore8((float8)(q.x.s6, q.y.s6, q.z.s6, q.w.s6, q.x.s7, q.y.s7, q.z.s7, q.w.s7), 3, f);
+        p[0] = (float4)(q.x.s0, q.y.s0, q.z.s0, q.w.s0); p[1] = (float4)(q.x.s1, q.y.s1, q.z.s1, q.w.s1);
+        p[2] = (float4)(q.x.s2, q.y.s2, q.z.s2, q.w.s2); p[3] = (float4)(q.x.s3, q.y.s3, q.z.s3, q.w.s3);
+        p[4] = (float4)(q.x.s4, q.y.s4, q.z.s4, q.w.s4); p[5] = (float4)(q.x.s5, q.y.s5, q.z.s5, q.w.s5);
+        p[6] = (float4)(q.x.s6, q.y.s6, q.z.s6, q.w.s6); p[7] = (float4)(q.x.s7, q.y.s7, q.z.s7, q.w.s7);
         return;
     }
 #endif

@@ -103,6 +103,12 @@
 #error "PAIR_READS=1 is for CPU builds (misaligned reads); FPGA builds take 0"
 #endif
 
+#ifndef INLINE_BUILTINS
+#error "INLINE_BUILTINS (0 or 1: compiler built-ins for the library's lane-wise functions) is required"
+#elif INLINE_BUILTINS != 0 && INLINE_BUILTINS != 1
+#error "INLINE_BUILTINS must be 0 or 1"
+#endif
+
 #ifndef COUNT_ACCESS
 #error "COUNT_ACCESS (0 or 1) is required"
 #elif COUNT_ACCESS != 0 && COUNT_ACCESS != 1

@@ -208,4 +208,9 @@
 #define STAGE_KERNELS(s) LSCEM_CAT(REPLICAS_, NUM_CU)(s)
 #endif
 
+/* Emulation builds: the library's lane-wise built-ins as compiler built-ins (builtins.h). */
+#if defined(LSCEM_EMULATION)
+#include "builtins.h"
+#endif
+
 #endif /* LSCEM_TARGET_H */
