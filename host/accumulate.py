@@ -27,11 +27,25 @@ Four framebuffers, as in the seed system: two on the device for compositing (rea
 previous image, write the next, swap) and two on the host for display (the display
 reads the last completed one while the next is produced; read-back runs on a queue of
 its own and never blocks compositing).
+
+Device ring (``device="ring"``, the default), as in the seed system's accumulative mode:
+an update reads only the slices its slab touches (the newest two; with shading one more
+on either side for the gradient), so only those are on the device, in a small buffer
+refilled each update (:meth:`lscem.Volume.refill`) and placed by its z_offset; the
+whole volume never needs to be.  A render that needs more (the first, a view change)
+sizes the ring to what it reads, and the ring shrinks back at the next update.  Views
+that cannot accumulate keep the whole volume on the device (``device="volume"`` always
+does).  :attr:`Accumulator.device_bytes` tells what the live image holds on the device.
+The samples are the same as from the whole volume: positions relative to the ring's
+first slice differ from the whole volume's by a whole number of slices, which float32
+subtracts exactly; only MARCH=float's additions along a ray round differently (last
+bits; MARCH=fixed is exact).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 
 import numpy as np
@@ -84,13 +98,20 @@ class Accumulator:
         Composite only the samples with global z in ``(z0, z1]`` (``[0, z1]`` for
         z0 = 0) although the volume holds more: an MPI rank's slab with a ghost slice
         either side (lscem.cluster.online, shaded).
+    device : {"ring", "volume"}
+        What the updates read on the device: a ring of the slices each one needs
+        (default), or the renderer's copy of the whole volume (see the module text).
     """
 
     def __init__(self, renderer: Renderer, volume: Volume, view: View, mode: str = "mip", *,
                  threshold: float | None = None, tf=None, ert: float = ERT_DEFAULT,
-                 shading=None, z_limits: tuple | None = None):
+                 shading=None, z_limits: tuple | None = None, device: str = "ring"):
         if not isinstance(renderer, Renderer):
             raise RenderError("Accumulator needs a lscem.Renderer")
+        if device not in ("ring", "volume"):
+            raise RenderError(f"device must be 'ring' or 'volume', got {device!r}")
+        self.device = device
+        self._ring: Volume | None = None
         self.renderer, self.volume, self.mode = renderer, volume, mode
         self._kw = dict(threshold=threshold, tf=tf, ert=ert, shading=shading)
         self._zhi = None                       # global z up to which the image holds samples
@@ -232,10 +253,44 @@ class Accumulator:
         wait = [e for e in (self._readback[nxt],) if e is not None]
         ms = self.renderer.launch(self._job, z_lo, z_hi, lo_open, self._fb[nxt],
                                   prev=self._fb[self._cur] if acc else None, acc=acc,
-                                  wait_for=wait or None)
+                                  wait_for=wait or None, volume=self._source(z_lo, z_hi))
         self._cur = nxt
         self.updates += 1
         return ms
+
+    def _source(self, z_lo: float, z_hi: float) -> Volume | None:
+        """The volume a launch over global z in [z_lo, z_hi] reads: the ring refilled
+        with the slices it touches, or None (the whole volume)."""
+        if self.device != "ring" or not self.exact:
+            return None
+        vol = self.volume
+        halo = 1 if self.shaded else 0             # the gradient's neighbours at z +- 1
+        with vol.lock:
+            z_off, nz = vol.z_offset, vol.nz
+            a = max(math.floor(z_lo) - halo - z_off, 0)
+            b = min(math.ceil(z_hi) + halo - z_off, nz - 1)
+            if b - a + 1 < 2:                      # the kernels need two slices
+                a = max(b - 1, 0)
+                b = min(a + 1, nz - 1)
+            n = b - a + 1
+            ring = self._ring
+            if ring is None or ring.capacity < n or ring.capacity > max(2 * n, 4):
+                if ring is not None:
+                    self.renderer.release(ring)
+                ring = self._ring = Volume.growing(
+                    vol.shape[1:], max(n, 2), vol.dtype, vol.spacing,
+                    global_nz=vol.global_nz)
+            ring.refill(vol.data[a:b + 1], z_off + a)
+        return ring
+
+    @property
+    def device_bytes(self) -> int:
+        """Bytes the live image holds on the device: the ring, or the renderer's copy of
+        the whole volume (``device="volume"``, or a view that cannot accumulate); the
+        two framebuffers not counted."""
+        if self.device == "ring" and self._job is not None and self.exact:
+            return self.renderer.device_bytes(self._ring) if self._ring is not None else 0
+        return self.renderer.device_bytes(self.volume)
 
     def _result(self, slices, ms, full) -> AccumUpdate:
         h, w = self.view.size[1], self.view.size[0]
@@ -280,3 +335,5 @@ class Accumulator:
 
     def close(self) -> None:
         self._read_queue.finish()
+        if self._ring is not None:
+            self.renderer.release(self._ring)

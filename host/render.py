@@ -235,12 +235,15 @@ class _DeviceVolume:
         self.host: CubicBricked | None = None
         self.nz = 0
         self.version = -1
+        self.generation = vol.generation
         self.update(rt, vol)
 
     def update(self, rt: Runtime, vol: Volume) -> None:
         if vol.version == self.version and vol.nz == self.nz:
             return
         with vol.lock:
+            if vol.generation != self.generation:      # refilled (Volume.refill): afresh
+                self.generation, self.nz, self.host = vol.generation, 0, None
             data, nz, version = vol.data, vol.nz, vol.version
             if self.layout == "cubic":
                 if self.host is None or nz < self.nz:
@@ -437,6 +440,16 @@ class Renderer:
             dv.update(self.rt, vol)
         return dv
 
+    def release(self, vol: Volume) -> bool:
+        """Drop this renderer's device copy of ``vol`` (its buffer is freed once no
+        launch uses it); the next render uploads it again.  Returns whether one was held."""
+        return self._volumes.pop(vol, None) is not None
+
+    def device_bytes(self, vol: Volume) -> int:
+        """Bytes of this renderer's device copy of ``vol`` (0: none held)."""
+        dv = self._volumes.get(vol)
+        return 0 if dv is None else int(dv.nbytes)
+
     def default_threshold(self, vol: Volume) -> float:
         """Nearest-point threshold when none is given: Otsu's threshold of the volume."""
         cached = self._thresholds.get(vol)
@@ -556,12 +569,14 @@ class Renderer:
                     shading=shading)
 
     def launch(self, job: "_Job", z_lo: float, z_hi: float, lo_open: int, out,
-               prev=None, acc: int = 0, wait_for=None) -> float:
+               prev=None, acc: int = 0, wait_for=None, volume: Volume | None = None) -> float:
         """Cast the rays of ``job`` through z in [z_lo, z_hi] (lower bound open if
         ``lo_open``) into the device buffer ``out``; ``prev``/``acc`` accumulate onto a
-        previous partial image (see kernels/include/frame.h).  Returns kernel
+        previous partial image (see kernels/include/frame.h).  ``volume``: read the
+        samples from this part of ``job``'s volume instead (its z_offset placing it; it
+        must hold every slice the range's samples touch).  Returns kernel
         milliseconds."""
-        vol = job.vol
+        vol = job.vol if volume is None else volume
         dv = self.device_volume(vol)
         w, h = job.view.size
         g = job.geometry

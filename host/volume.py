@@ -82,6 +82,7 @@ class Volume:
         self._global_nz = global_nz
         self.lock = threading.RLock()
         self.version = 0
+        self.generation = 0
 
     @classmethod
     def growing(cls, shape_yx, nz_max: int, dtype, spacing, *, z_offset: int = 0,
@@ -111,6 +112,7 @@ class Volume:
         v._global_nz = int(global_nz) if global_nz is not None else v.z_offset + int(nz_max)
         v.lock = threading.RLock()
         v.version = 0
+        v.generation = 0
         return v
 
     def append(self, slice_yx) -> int:
@@ -130,6 +132,26 @@ class Volume:
             self.nz += 1
             self.version += 1
             return self.nz - 1
+
+    def refill(self, slices, z_offset: int) -> None:
+        """Replace the contents with ``slices`` (at most the capacity), now global slices
+        ``z_offset ..``: a window that moves along a larger volume (the accumulator's
+        device ring, :mod:`lscem.accumulate`).  Device copies start afresh
+        (:attr:`generation` changes)."""
+        s = np.asarray(slices)
+        with self.lock:
+            if s.ndim != 3 or s.shape[1:] != self._data.shape[1:] or s.dtype != self._data.dtype:
+                raise VolumeError(f"refill takes (n, {self._data.shape[1]}, {self._data.shape[2]}) "
+                                  f"{self._data.dtype} slices, got {s.shape} {s.dtype}")
+            if not 1 <= s.shape[0] <= self._data.shape[0]:
+                raise VolumeError(f"refill takes 1..{self._data.shape[0]} slices, got {s.shape[0]}")
+            if z_offset < 0:
+                raise VolumeError(f"z_offset must be >= 0, got {z_offset}")
+            self._data[: s.shape[0]] = s
+            self.nz = s.shape[0]
+            self.z_offset = int(z_offset)
+            self.version += 1
+            self.generation += 1
 
     @property
     def data(self) -> np.ndarray:
