@@ -242,7 +242,29 @@ def markdown_table(records: Iterable[dict], *, groups: Iterable[str] | None = No
         out.append("'vs native C': native vectorised C time / this time for the same mode, "
                    "dtype, volume, image and view (>1: faster than native C).")
         out.append("")
+        out.extend(_live_goal_table(res))
     return "\n".join(out)
+
+
+def _live_goal_table(res) -> list:
+    """The accumulative live image's goal figures (bench/accumulate_bench.py), if any."""
+    rows = [e for e in res if e.get("kind") == "accumulate-live" and e.get("median")]
+    if not rows:
+        return []
+    out = ["Accumulative update, one slice per update over a whole acquisition (kernel ms "
+           "from profiling events; goals: median <= 5 ms, late / early <= 1.1, "
+           "full / update >= 30):", "",
+           "| live update | layout | median update ms | slices 2-6 | last 5 | late / early | "
+           "full re-render ms | full / update | device MiB | update wall - kernel ms |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for e in rows:
+        out.append(f"| {e['name']} | {e.get('layout')} | {_fmt(e['median'])} | "
+                   f"{_fmt(e.get('early_ms'))} | {_fmt(e.get('late_ms'))} | "
+                   f"{e.get('flatness', float('nan')):.2f} | {_fmt(e.get('full_ms'))} | "
+                   f"{e.get('full_over_update', float('nan')):.1f} | "
+                   f"{(e.get('device_bytes') or 0) / 2**20:.1f} | {_fmt(e.get('read_ms'))} |")
+    out.append("")
+    return out
 
 
 # ------------------------------------------------------------------- plots

@@ -40,6 +40,7 @@ from .benchmarks import (AccumulateBench, BuildBench, Context, EmptyKernelBench,
 from .lifecycle import PairedBench, run_benchmark
 from .live_bench import OverviewLatencyBench, SessionRateBench, SessionRatePair
 from .quality_bench import QualityBench
+from .accumulate_bench import LiveUpdateBench
 
 __all__ = ["SUITES", "SuiteConfig", "build_suite", "run_suite", "feature_support", "Item"]
 
@@ -284,6 +285,14 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
         add(RenderBench, variant="ndrange", layout="cubic", mode="mip", shape=dshape, size=dsize,
             depth=d, group="scaling-depth", series="full re-render", x=d, x_label="depth (slices)")
         b = AccumulateBench(ctx, depth=d, chunk=cfg.depth_chunk, shape=dshape, size=dsize)
+        if features.get("accumulate"):
+            items.append(Item(b.name, skip=features["accumulate"]))
+        else:
+            items.append(Item(b.name, make=lambda b=b: b))
+    # -- the accumulative live image against its goal (issue 16): whole acquisitions at
+    #    the depth suite's size, one slice per update, axis and oblique
+    for rot in (AXIS, OBLIQUE):
+        b = LiveUpdateBench(ctx, shape=dshape, size=dsize, rotate=rot)
         if features.get("accumulate"):
             items.append(Item(b.name, skip=features["accumulate"]))
         else:

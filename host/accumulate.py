@@ -64,8 +64,8 @@ class AccumUpdate:
 
     slices: list          #: slice indices absorbed by this update (empty: nothing new)
     kernel_ms: float      #: device time of the composite (profiling events)
-    image: np.ndarray     #: finished display image after the update
-    partial: np.ndarray   #: partial form (composite.h)
+    image: np.ndarray | None     #: finished display image after the update (None: update(read=False))
+    partial: np.ndarray | None   #: partial form (composite.h) (None: update(read=False))
     nz: int               #: slices in the image
     full_render: bool     #: True when the update re-rendered instead of accumulating
     #: depth along the ray (µm) of the hit / extremum, as Frame.depth (nearest, mip,
@@ -202,12 +202,17 @@ class Accumulator:
         """Whether the image holds any sample yet (else it is the operator's empty)."""
         return self._zhi is not None
 
-    def update(self) -> AccumUpdate:
-        """Composite every slice appended since the last update (one launch)."""
+    def update(self, read: bool = True) -> AccumUpdate:
+        """Composite every slice appended since the last update (one launch).
+
+        ``read``: read the image back and return it (and make it the display image);
+        False skips that read (image, partial and depth are None): the image reaches
+        :meth:`display` through a read-back on a queue of its own, which the next
+        update does not wait for."""
         with self._lock:
             nz = self.volume.nz
             if nz == self.nz_done or not self._renderable(nz):
-                return self._result([], 0.0, False)
+                return self._result([], 0.0, False, read)
             self._prepare()
             first, self.nz_done = self.nz_done, nz
             z0 = self.volume.z_offset
@@ -215,15 +220,15 @@ class Accumulator:
             b = self._bounds(nz)
             prev = self._zhi
             if b is None or (prev is not None and b[2] <= prev):
-                return self._result(slices, 0.0, False)      # shaded: waits for the next
+                return self._result(slices, 0.0, False, read)      # shaded: waits for the next
             lo, lo_open, hi = b
             self._zhi = hi
             if not self.exact or prev is None:
                 ms = self._launch(lo, hi, lo_open, acc=0)
-                return self._result(slices, ms, not self.exact)
+                return self._result(slices, ms, not self.exact, read)
             behind = self._job.geometry.z_order > 0
             ms = self._launch(prev, hi, 1, acc=1 if behind else 2)
-            return self._result(slices, ms, False)
+            return self._result(slices, ms, False, read)
 
     def set_view(self, view: View) -> AccumUpdate:
         """Change the view: re-render once from the volume so far, then accumulate."""
@@ -292,15 +297,22 @@ class Accumulator:
             return self.renderer.device_bytes(self._ring) if self._ring is not None else 0
         return self.renderer.device_bytes(self.volume)
 
-    def _result(self, slices, ms, full) -> AccumUpdate:
+    def _result(self, slices, ms, full, read: bool = True) -> AccumUpdate:
         h, w = self.view.size[1], self.view.size[0]
+        if not read:
+            if self._zhi is not None and slices:
+                self._start_readback()
+            return AccumUpdate(slices=slices, kernel_ms=ms, image=None, partial=None,
+                               nz=self.nz_done, full_render=full, depth=None)
         partial = np.empty((h, w, 4), np.float32)
         if self._zhi is not None:
             cl.enqueue_copy(self.renderer.rt.queue, partial, self._fb[self._cur]).wait()
-            self._start_readback()
         else:
             partial[:] = 0
         image, depth = finish(self.mode, partial, shaded=self.shaded)
+        if self._zhi is not None:
+            with self._display_lock:       # this read is the display's too: no second one
+                self._display, self._pending = (image, self.nz_done), None
         return AccumUpdate(slices=slices, kernel_ms=ms, image=image, partial=partial,
                            nz=self.nz_done, full_render=full, depth=depth)
 

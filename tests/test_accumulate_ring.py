@@ -157,3 +157,29 @@ def test_unknown_device_is_refused(runtime):
     vol = lscem.Volume.growing((4, 5), 3, np.uint16, SPACING)
     with pytest.raises(lscem.RenderError, match="'ring' or 'volume'"):
         Accumulator(Renderer(runtime=runtime), vol, lscem.View(size=(5, 4)), "mip", device="gpu")
+
+
+def test_update_without_read_feeds_the_display(runtime):
+    """update(read=False) returns no image; display() catches up with the image that
+    update() returns, without a second read for it."""
+    import time
+
+    stack = smooth_volume((6, 18, 20), np.uint16, seed=6)
+    view = lscem.View(rotate=(30, 20, 0), size=(20, 18))
+    r = Renderer(runtime=runtime)
+    vols = [lscem.Volume.growing(stack.shape[1:], 6, stack.dtype, SPACING) for _ in range(2)]
+    a, b = (Accumulator(r, v, view, "mip") for v in vols)
+    for s in stack:
+        for v in vols:
+            v.append(s)
+        up = a.update(read=False)
+        assert up.image is None and up.partial is None and up.slices
+        want = b.update().image
+        assert b.display()[1] == vols[1].nz and np.array_equal(b.display()[0], want)
+        t = time.monotonic()
+        while a.display()[1] != vols[0].nz and time.monotonic() - t < 10:
+            time.sleep(0.005)
+        img, nz = a.display()
+        assert nz == vols[0].nz and np.array_equal(img, want)
+    a.close()
+    b.close()

@@ -317,3 +317,25 @@ def test_live_and_quality_rows_run_and_validate(ctx):
     p = pair[0]
     assert p["a_rendered_slices_per_s"] > 0 and p["b_rendered_slices_per_s"] > 0
     assert p["validation"]["details"]["a"]["details"]["client"]["last_nz"] == 6
+
+
+def test_live_update_goal_rows(tiny_record):
+    """The accumulative live image's goal rows (bench/accumulate_bench.py): one whole
+    acquisition per repetition, validated against a full re-render, with every update's
+    kernel time and the goal figures computed from them."""
+    rec, _ = tiny_record
+    rows = [e for e in rec["results"] if e["kind"] == "accumulate-live"]
+    assert {tuple(e["params"]["rotate"]) for e in rows} == {(0.0, 0.0, 0.0), (30.0, 20.0, 0.0)}
+    for e in rows:
+        assert e["status"] == "ok" and e["validation"]["ok"], e
+        nz = e["params"]["shape"][0]
+        per = e["update_kernel_ms"]
+        assert len(per) == len(e["reps"]) and all(len(p) == nz for p in per)
+        med = [float(np.median(p[1:])) for p in per]
+        assert e["reps"] == pytest.approx(med)
+        assert e["flatness"] == pytest.approx(float(np.median(
+            [np.median(p[-5:]) / np.median(p[1:6]) for p in per])))
+        assert e["full_over_update"] > 0 and e["full_ms"] > 0
+        assert e["device_bytes"] == 2 * e["params"]["shape"][1] * e["params"]["shape"][2] * 2
+        assert set(e["goals"]) == {"median update <= 5 ms", "late / early <= 1.1", "full / update >= 30"}
+    assert "| live update |" in records.markdown_table([rec])
