@@ -112,6 +112,8 @@ class Accumulator:
             raise RenderError(f"device must be 'ring' or 'volume', got {device!r}")
         self.device = device
         self._ring: Volume | None = None
+        #: the most :attr:`device_bytes` held after an update (kept after close)
+        self.peak_device_bytes = 0
         self.renderer, self.volume, self.mode = renderer, volume, mode
         self._kw = dict(threshold=threshold, tf=tf, ert=ert, shading=shading)
         self._zhi = None                       # global z up to which the image holds samples
@@ -261,6 +263,7 @@ class Accumulator:
                                   wait_for=wait or None, volume=self._source(z_lo, z_hi))
         self._cur = nxt
         self.updates += 1
+        self.peak_device_bytes = max(self.peak_device_bytes, self.device_bytes)
         return ms
 
     def _source(self, z_lo: float, z_hi: float) -> Volume | None:

@@ -1123,6 +1123,9 @@ class Session:
                 "overviews": self.overviews,
                 "overview_kernel_ms": stats(getattr(self, "_overview_ms", [])),
                 "overview_slices": self.overview_nz,
+                # what the live image held on the device at most (the accumulator's ring;
+                # a first render or view change reads more)
+                "live_device_bytes": getattr(self.accumulator, "peak_device_bytes", None),
                 "log": ups + views,
             },
             "faults": faults,

@@ -183,3 +183,25 @@ def test_update_without_read_feeds_the_display(runtime):
         assert nz == vols[0].nz and np.array_equal(img, want)
     a.close()
     b.close()
+
+
+def test_session_report_names_the_live_images_device_bytes(tmp_path, runtime):
+    """A session's live image holds the slices of its updates' slabs on the device
+    (renders.live_device_bytes), and the session's renderer holds no copy of the whole
+    volume without an overview."""
+    from lscem.session import Session, SessionConfig, open_emulated
+
+    stack = smooth_volume((5, 24, 20), np.uint16, seed=2)
+    cfg = SessionConfig(slices=5, interval_s=0.0, step_um=2.0, pixel_um=(0.6, 0.5),
+                        view=lscem.View(rotate=(30, 20, 0), size=(20, 16)), overview_view=None)
+    r = Renderer(runtime=runtime)
+    rig = open_emulated(stack, interval_s=0.0, step_um=2.0, imager_opts={"timeout_ms": 100},
+                        relay_opts={"ack_margin_s": 0.02, "poll_s": 0.001})
+    with rig:
+        s = Session(rig.imager, rig.relay, tmp_path / "rec.tif", cfg, renderer=r,
+                    backend=rig.backend)
+        rep = s.run()
+    held, one = rep["renders"]["live_device_bytes"], stack[0].nbytes
+    # two slices per update; one that absorbs a batch of b slices reads b + 1
+    assert 2 * one <= held <= max(2, rep["renders"]["max_batch"] + 1) * one
+    assert r.device_bytes(s.volume) == 0
