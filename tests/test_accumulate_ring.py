@@ -205,3 +205,28 @@ def test_session_report_names_the_live_images_device_bytes(tmp_path, runtime):
     # two slices per update; one that absorbs a batch of b slices reads b + 1
     assert 2 * one <= held <= max(2, rep["renders"]["max_batch"] + 1) * one
     assert r.device_bytes(s.volume) == 0
+
+
+@pytest.mark.parametrize("rot", [(30, 20, 0), (160, 25, 5)], ids=["behind", "in-front"])
+@pytest.mark.parametrize("lanes", [8, 16])
+def test_full_and_partial_packets_load_and_store_the_image(runtime, lanes, rot):
+    """Accumulation reads and writes the partial image a packet at a time (composite.h:
+    whole float4 and a transpose for full packets of 8 or 16, lane by lane for the
+    right edge's): a 35-pixel-wide image has both, and equals the full render of one
+    ray per work-item."""
+    stack = smooth_volume((7, 22, 35), np.uint16, seed=12)
+    view = lscem.View(rotate=rot, size=(35, 19))
+    r = Renderer(runtime=runtime, LANES=lanes, MARCH="fixed")
+    seq, _, _ = _run(r, stack, view, "alpha", "ring", **_kw("alpha"))
+    if rot[0] > 90:          # looking from below: early termination would cut the full ray
+        kw = {**_kw("alpha"), "ert": 2.0}
+        seq, _, _ = _run(r, stack, view, "alpha", "ring", **kw)
+    else:
+        kw = _kw("alpha")
+    # against one ray per work-item (LANES=1: no packets, no transposes); with the
+    # fixed-point march the samples are the same whatever the packet width
+    one = Renderer(runtime=runtime, LANES=1, MARCH="fixed")
+    full = one.render(lscem.Volume(stack, SPACING), view, "alpha", **kw).partial
+    np.testing.assert_allclose(seq[-1], full, rtol=0, atol=2e-6)
+    np.testing.assert_allclose(r.render(lscem.Volume(stack, SPACING), view, "alpha", **kw).partial,
+                               full, rtol=0, atol=2e-6)

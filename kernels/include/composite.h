@@ -162,7 +162,7 @@ static inline void comp_step(comp_t* s, sampleL smp, intL upd, intL n, float dt,
 
 /*
  * A packet's partial pixels in memory are LANES consecutive float4 (x, y, z, w); the
- * state keeps them per component.  Full packets of 8 move as eight float4 and a
+ * state keeps them per component.  Full packets of 8 or 16 move as whole float4 and a
  * transpose (AoS <-> SoA), others lane by lane.  (Not vload8/vstore8: the PoCL 3.0
  * wheel leaves those as library calls, builtins.h.)
  */
@@ -181,6 +181,16 @@ static inline partialL partial_load(__global const float4* restrict p, int nvali
         q.y = (float8)(a.s15, b.s15, c.s15, d.s15);
         q.z = (float8)(a.s26, b.s26, c.s26, d.s26);
         q.w = (float8)(a.s37, b.s37, c.s37, d.s37);
+        return q;
+    }
+#elif LANES == 16
+    if (nvalid == 16) {     /* sixteen float4, transposed four pixels at a time */
+        float16 a = (float16)(p[0], p[1], p[2], p[3]), b = (float16)(p[4], p[5], p[6], p[7]);
+        float16 c = (float16)(p[8], p[9], p[10], p[11]), d = (float16)(p[12], p[13], p[14], p[15]);
+        q.x = (float16)(a.s048c, b.s048c, c.s048c, d.s048c);
+        q.y = (float16)(a.s159d, b.s159d, c.s159d, d.s159d);
+        q.z = (float16)(a.s26ae, b.s26ae, c.s26ae, d.s26ae);
+        q.w = (float16)(a.s37bf, b.s37bf, c.s37bf, d.s37bf);
         return q;
     }
 #endif
@@ -203,6 +213,14 @@ static inline void partial_store(__global float4* restrict p, partialL q, int nv
         p[2] = (float4)(q.x.s2, q.y.s2, q.z.s2, q.w.s2); p[3] = (float4)(q.x.s3, q.y.s3, q.z.s3, q.w.s3);
         p[4] = (float4)(q.x.s4, q.y.s4, q.z.s4, q.w.s4); p[5] = (float4)(q.x.s5, q.y.s5, q.z.s5, q.w.s5);
         p[6] = (float4)(q.x.s6, q.y.s6, q.z.s6, q.w.s6); p[7] = (float4)(q.x.s7, q.y.s7, q.z.s7, q.w.s7);
+        return;
+    }
+#elif LANES == 16
+    if (nvalid == 16) {
+#define PS_(l, c) p[l] = (float4)(q.x.s##c, q.y.s##c, q.z.s##c, q.w.s##c);
+        PS_(0, 0) PS_(1, 1) PS_(2, 2) PS_(3, 3) PS_(4, 4) PS_(5, 5) PS_(6, 6) PS_(7, 7)
+        PS_(8, 8) PS_(9, 9) PS_(10, a) PS_(11, b) PS_(12, c) PS_(13, d) PS_(14, e) PS_(15, f)
+#undef PS_
         return;
     }
 #endif
