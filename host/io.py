@@ -37,9 +37,11 @@ from .stackbase import _LogCatcher  # noqa: F401 - old name, kept importable
 
 __all__ = [
     "Stack",
+    "ChannelStack",
     "StackError",
     "ParseError",
     "read_stack",
+    "read_channels",
     "check_spacing",
     "parse_spacing",
     "parse_size",
@@ -384,7 +386,8 @@ def _read_recording(path: Path, meta: dict):
     meta["format"] = "lscem-recording"
     meta["depths_um"] = list(depths)
     meta["timestamps"] = list(timestamps)
-    return stack, "ZYX", tuple(spacing), "lscem-recording"
+    # a recording of C > 1 channels reads as (c, z, y, x)
+    return stack, "ZYX" if stack.ndim == 3 else "CZYX", tuple(spacing), "lscem-recording"
 
 
 def _read_npy(path: Path, meta: dict) -> tuple[np.ndarray, str]:
@@ -541,6 +544,153 @@ def read_stack(
     resolution in centimetres.  When not all three are known, ``spacing`` is
     None and ``metadata["partial_spacing"]`` holds what is known.
     """
+    p, src, spacing, meta, data, axes, found, source = _open(path, spacing)
+    data = _select(p, data, axes, channel, meta)
+    data = _convert_dtype(p, data, meta)
+    final = _resolve_spacing(spacing, found, source, meta)
+    return Stack(data=data, spacing=final, source=src, metadata=meta)
+
+
+# --------------------------------------------------------------------------
+# multi-channel reading
+# --------------------------------------------------------------------------
+
+
+@dataclass
+class ChannelStack:
+    """Several channels of a stack, read together (:func:`read_channels`).
+
+    Attributes
+    ----------
+    data : numpy.ndarray
+        4-D array ``(c, z, y, x)``: ``data[k]`` is channel ``channels[k]`` of the file,
+        exactly what ``read_stack(path, channel=channels[k]).data`` gives.  C-contiguous,
+        native byte order, one dtype (uint8, uint16 or float32) for all channels.
+    channels : tuple of int
+        The file's channel indices, in the order of ``data`` (and of their colours).
+    spacing : tuple of float or None
+        Voxel spacing ``(z, y, x)`` in micrometres, as :attr:`Stack.spacing`.
+    source : str
+        The path that was read.
+    metadata : dict
+        As :attr:`Stack.metadata`, with ``channels`` the file's channel count,
+        ``channel_axis`` the axis letter it came from (``"C"``, ``"S"`` or None: no
+        channel axis), ``picked`` the indices read.
+    """
+
+    data: np.ndarray
+    channels: tuple[int, ...]
+    spacing: tuple[float, float, float] | None
+    source: str
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        """Shape ``(c, z, y, x)`` of :attr:`data`."""
+        return self.data.shape  # type: ignore[return-value]
+
+    @property
+    def n_channels(self) -> int:
+        """Channels read (C)."""
+        return int(self.data.shape[0])
+
+    def channel(self, k: int) -> Stack:
+        """The ``k``-th channel read (``channels[k]`` of the file) as a one-channel
+        :class:`Stack` (the data is a view)."""
+        return Stack(data=self.data[k], spacing=self.spacing, source=self.source,
+                     metadata={**self.metadata, "channel": self.channels[k]})
+
+
+def read_channels(
+    path: str | os.PathLike,
+    channels: Sequence[int] | None = None,
+    *,
+    spacing: Sequence[float] | None = None,
+) -> ChannelStack:
+    """Read several channels of a stack as one ``(c, z, y, x)`` array.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        What :func:`read_stack` reads: TIFF (plain, ImageJ hyperstack, OME-TIFF, Zeiss
+        LSM, an :mod:`lscem.recording` recording) or ``.npy``.  The channel axis is the
+        file's own (tifffile's series axes: ``C``, or ``S`` for samples such as RGB);
+        a 4-D ``.npy`` array is ``(z, c, y, x)`` -- the convention :func:`read_stack`
+        uses for ``channel=``, and ImageJ's hyperstack order -- and a 3-D one has a
+        single channel.
+    channels : sequence of int, optional
+        Channel indices, 1 to :data:`lscem.channels.MAX_CHANNELS`, each once, in the
+        order wanted.  Default: every channel of the file (at most 4).
+    spacing : sequence of float, optional
+        Voxel spacing ``(z, y, x)`` in micrometres; overrides the file's own.
+
+    Returns
+    -------
+    ChannelStack
+        ``data[k]`` equals ``read_stack(path, channel=channels[k]).data``.
+
+    Raises
+    ------
+    StackError
+        Naming the file and the problem: every error of :func:`read_stack`; more than
+        4 channels asked for (or, with ``channels`` omitted, in the file), a repeated,
+        negative or non-integer index, an index out of range, several channels asked
+        of a file that has no channel axis, a file with both a channel and a sample
+        axis.
+    """
+    from .channels import MAX_CHANNELS, ChannelError, check_channels
+
+    src = str(path)
+    picked = None
+    if channels is not None:
+        try:
+            picked = check_channels(channels, source=src)
+        except ChannelError as exc:
+            raise StackError(str(exc)) from None
+    p, src, spacing, meta, data, axes, found, source = _open(path, spacing)
+    if data.ndim < 2:
+        raise StackError(f"{p}: array has {data.ndim} dimension(s) {data.shape}; need 2-D or 3-D")
+    if data.ndim != len(axes):
+        raise StackError(f"{p}: axes {axes!r} do not match the data shape {data.shape}")
+    chan_axes = [i for i, a in enumerate(axes) if a in "CS" and data.shape[i] > 1]
+    if len(chan_axes) > 1:
+        raise StackError(f"{p}: has both channel and sample axes ({axes} {data.shape}); cannot "
+                         "pick channels")
+    nchan = int(data.shape[chan_axes[0]]) if chan_axes else 1
+    if picked is None:
+        if nchan > MAX_CHANNELS:
+            raise StackError(f"{p}: has {nchan} channels (axis {axes[chan_axes[0]]!r} of "
+                             f"{axes} {data.shape}); at most {MAX_CHANNELS} are rendered "
+                             f"together: pick them (--channels 0,1,...)")
+        picked = tuple(range(nchan))
+    elif len(picked) > 1 and nchan == 1:
+        raise StackError(f"{p}: has no channel axis (axes {axes!r}, shape {data.shape}): it holds "
+                         f"one channel, and {len(picked)} channels "
+                         f"({','.join(map(str, picked))}) were asked for")
+    try:
+        check_channels(picked, nchan, source=str(p))
+    except ChannelError as exc:
+        raise StackError(str(exc)) from None
+    planes = []
+    for c in picked:
+        m = {"notes": [], "format": meta.get("format")}
+        planes.append(_select(p, data, axes, c, m))
+        for k, v in m.items():
+            if k != "notes":
+                meta[k] = v
+    meta["channel"] = picked[0]
+    meta["channels"] = nchan
+    meta["channel_axis"] = axes[chan_axes[0]] if chan_axes else None
+    meta["picked"] = list(picked)
+    if chan_axes:
+        meta["notes"].append(f"read channel(s) {','.join(map(str, picked))} of {nchan}")
+    out = _convert_dtype(p, np.stack(planes), meta)
+    final = _resolve_spacing(spacing, found, source, meta)
+    return ChannelStack(data=out, channels=tuple(picked), spacing=final, source=src, metadata=meta)
+
+
+def _open(path, spacing):
+    """Check the arguments, sniff and read a file: everything before channel selection."""
     p = Path(path)
     src = str(path)
     if spacing is not None:
@@ -562,9 +712,12 @@ def read_stack(
         found, source = (None, None, None), None
     else:
         data, axes, found, source = _read_tiff(p, meta)
-    data = _select(p, data, axes, channel, meta)
-    data = _convert_dtype(p, data, meta)
+    return p, src, spacing, meta, data, axes, found, source
 
+
+def _resolve_spacing(spacing, found, source, meta):
+    """The final spacing (argument, else the file's when complete and valid); records
+    ``spacing_source`` and ``partial_spacing`` in ``meta``."""
     partial = tuple(float(v) if v is not None else None for v in found)
     if spacing is not None:
         final = spacing
@@ -581,7 +734,7 @@ def read_stack(
         final = None
         meta["spacing_source"] = None
     meta["partial_spacing"] = partial
-    return Stack(data=data, spacing=final, source=src, metadata=meta)
+    return final
 
 
 # --------------------------------------------------------------------------
