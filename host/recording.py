@@ -94,11 +94,18 @@ from ._version import __version__
 from .stackbase import SUPPORTED_DTYPES, StackError, _catch_tifffile_log, check_spacing
 
 __all__ = ["Recording", "RecordingError", "read_recording", "is_recording", "RECORDING_FORMAT",
-           "RECORDING_TAG", "SLICE_TAG", "read_slice_info", "MAX_FILE_SIZE"]
+           "RECORDING_FORMAT_CHANNELS", "RECORDING_TAG", "SLICE_TAG", "read_slice_info",
+           "recording_channels", "MAX_FILE_SIZE", "MAX_CHANNELS"]
 
 #: Value of the ``lscem_recording`` key in the recording's JSON (format 1: BigTIFF
 #: with a JSON ImageDescription on every page, still read by :func:`read_recording`).
 RECORDING_FORMAT = 2
+#: Value of ``lscem_recording`` in a recording of C > 1 channels (format 2 plus the
+#: ``channels`` key and C pages per slice): readers of format 2 alone refuse it rather
+#: than take its pages for slices.
+RECORDING_FORMAT_CHANNELS = 3
+#: Most channels per slice.
+MAX_CHANNELS = 4
 
 #: Private TIFF tag of page 0: the recording's JSON (ASCII).
 RECORDING_TAG = 65300
@@ -109,6 +116,8 @@ SLICE_TAG = 65301
 DESCRIPTION_SIZE = 256
 #: Bytes of every slice's JSON (padded with spaces), so that every page has one size.
 SLICE_INFO_SIZE = 128
+#: The same for a recording of several channels (its JSON has ``"channel"`` too).
+SLICE_INFO_SIZE_CHANNELS = 160
 #: Largest recording: classic TIFF addresses its content with 32-bit offsets.
 MAX_FILE_SIZE = 2**32 - 1
 
@@ -118,6 +127,8 @@ _RECORDING_OFFSET = _DESCRIPTION_OFFSET + DESCRIPTION_SIZE
 _MAGIC = b'{"lscem_recording": '
 _COUNT_KEY = "slices="
 _COUNT_WIDTH = 12  # bytes of the count's field: up to 10 digits, a newline, NULs
+_TAIL_KEY = "channels="
+_TAIL_WIDTH = 32  # channels=C\nslices=N\n (a multi-channel recording's last lines), NULs
 
 # TIFF field types
 _SHORT, _LONG, _RATIONAL, _ASCII = 3, 4, 5, 2
@@ -219,6 +230,7 @@ class Recording:
         spacing,
         metadata: Mapping[str, Any] | None = None,
         overwrite: bool = False,
+        channels: int = 1,
     ) -> None:
         self.path = Path(path)
         src = str(path)
@@ -238,10 +250,20 @@ class Recording:
             self.spacing = check_spacing(spacing)
         except ValueError as exc:
             raise RecordingError(f"{src}: {exc}") from None
+        if isinstance(channels, bool) or not isinstance(channels, (int, np.integer)) \
+                or not 1 <= int(channels) <= MAX_CHANNELS:
+            raise RecordingError(f"{src}: channels must be an integer 1..{MAX_CHANNELS}, "
+                                 f"got {channels!r}")
+        #: Channels per slice (C); 1 writes exactly the single-channel format.
+        self.channels = int(channels)
+        self._info_size = SLICE_INFO_SIZE if self.channels == 1 else SLICE_INFO_SIZE_CHANNELS
         meta = dict(metadata or {})
+        head: dict[str, Any] = {"lscem_recording": RECORDING_FORMAT}
+        if self.channels > 1:
+            head = {"lscem_recording": RECORDING_FORMAT_CHANNELS, "channels": self.channels}
         try:
             info = json.dumps(
-                {"lscem_recording": RECORDING_FORMAT, "lscem_version": __version__,
+                {**head, "lscem_version": __version__,
                  "spacing": list(self.spacing), "dtype": str(dt.newbyteorder("=")),
                  "slice_yx": list(shape), "metadata": meta},
                 allow_nan=False,  # ensure_ascii (the default): a TIFF ASCII value
@@ -264,6 +286,9 @@ class Recording:
         preamble += desc.ljust(DESCRIPTION_SIZE, b"\0")
         self._count_offset = _DESCRIPTION_OFFSET + desc.index(b"\n" + _COUNT_KEY.encode()) + 1 + len(_COUNT_KEY)
         assert self._count_offset + _COUNT_WIDTH <= _DESCRIPTION_OFFSET + DESCRIPTION_SIZE
+        if self.channels > 1:
+            self._tail_offset = _DESCRIPTION_OFFSET + desc.index(b"\n" + _TAIL_KEY.encode()) + 1
+            assert self._tail_offset + _TAIL_WIDTH <= _DESCRIPTION_OFFSET + DESCRIPTION_SIZE
         rec = info.encode("ascii") + b"\0"
         self._recording_value = (_RECORDING_OFFSET, len(rec))
         preamble += rec
@@ -281,11 +306,16 @@ class Recording:
         later = first + self._page0_bytes
         self._page_bytes = self._page_size(later, first=False)
         assert self._page_size(later + self._page_bytes, first=False) == self._page_bytes
-        if first + self._page0_bytes > MAX_FILE_SIZE:
+        # slice 0: page 0 and C - 1 pages; every later slice C pages of one size
+        nc = self.channels
+        block0 = self._page0_bytes + (nc - 1) * self._page_bytes
+        if first + block0 > MAX_FILE_SIZE:
+            what = f"{nc}-channel " if nc > 1 else ""
             raise RecordingError(
-                f"{src}: a single {h}x{w} {self.dtype} slice ({self._slice_bytes} bytes) does not fit "
-                f"into a TIFF recording (at most {MAX_FILE_SIZE} bytes: classic TIFF, as ImageJ needs)")
-        self.max_slices = 1 + (MAX_FILE_SIZE - first - self._page0_bytes) // self._page_bytes
+                f"{src}: a single {h}x{w} {self.dtype} {what}slice ({self._slice_bytes * nc} bytes) "
+                f"does not fit into a TIFF recording (at most {MAX_FILE_SIZE} bytes: classic TIFF, "
+                "as ImageJ needs)")
+        self.max_slices = 1 + (MAX_FILE_SIZE - first - block0) // (nc * self._page_bytes)
 
         self.count = 0
         self._end = first  # committed size of the file
@@ -325,11 +355,17 @@ class Recording:
     # -- layout ------------------------------------------------------------
     def _description_text(self, count: int) -> str:
         # the count last: patching it rewrites nothing else
+        if self.channels > 1:
+            # an ImageJ hyperstack (channels=C, slices=N, pages in czt order); the last
+            # lines, channels= and slices=, are one fixed-width field (_write_tail)
+            return (f"ImageJ={_IMAGEJ_VERSION}\nhyperstack=true\nmode=composite\nunit=micron\n"
+                    f"spacing={self.spacing[0]!r}\nloop=false\n"
+                    f"{_TAIL_KEY}{self.channels}\n{_COUNT_KEY}{count}\n")
         return (f"ImageJ={_IMAGEJ_VERSION}\nunit=micron\nspacing={self.spacing[0]!r}\nloop=false\n"
                 f"{_COUNT_KEY}{count}\n")
 
     def _data_offset(self, ifd_at: int, first: bool) -> int:
-        pos = ifd_at + _ifd_size(self._ntags0 if first else self._ntags) + SLICE_INFO_SIZE
+        pos = ifd_at + _ifd_size(self._ntags0 if first else self._ntags) + self._info_size
         if self._slice_bytes % 2:  # (uint8 only) start odd so that the next IFD starts even
             return pos + (1 - pos % 2)
         return pos + (-pos % self._align)
@@ -337,9 +373,11 @@ class Recording:
     def _page_size(self, ifd_at: int, first: bool) -> int:
         return self._data_offset(ifd_at, first) + self._slice_bytes - ifd_at
 
-    def _page(self, k: int, ifd_at: int, info: bytes, pixels: bytes) -> bytes:
-        """Page k at file offset ``ifd_at``: IFD (next-IFD offset 0), slice JSON, pixels."""
-        first = k == 0
+    def _page(self, k: int, ifd_at: int, info: bytes, pixels: bytes, *, first: bool | None = None,
+              next_ifd: int = 0) -> bytes:
+        """Page k at file offset ``ifd_at``: IFD (next-IFD offset ``next_ifd``, 0: none yet),
+        slice JSON, pixels.  ``first``: page 0 of the file (default: ``k == 0``)."""
+        first = k == 0 if first is None else first
         h, w = self.shape_yx
         ntags = self._ntags0 if first else self._ntags
         info_at = ifd_at + _ifd_size(ntags)
@@ -367,9 +405,9 @@ class Recording:
         ]
         if first:
             entries.append(_entry(RECORDING_TAG, _ASCII, self._recording_value[1], self._recording_value[0]))
-        entries.append(_entry(SLICE_TAG, _ASCII, SLICE_INFO_SIZE, info_at))
+        entries.append(_entry(SLICE_TAG, _ASCII, self._info_size, info_at))
         assert len(entries) == ntags
-        ifd = struct.pack("<H", ntags) + b"".join(entries) + struct.pack("<I", 0)
+        ifd = struct.pack("<H", ntags) + b"".join(entries) + struct.pack("<I", next_ifd)
         block = bytearray(ifd + info)
         block += b"\0" * (data_at - ifd_at - len(block))
         block += pixels
@@ -379,6 +417,11 @@ class Recording:
     def _write_count(self, n: int) -> None:
         # a fixed-width field at the end of the description: digits, newline, NULs
         self._write_at(self._count_offset, f"{n}\n".encode("ascii").ljust(_COUNT_WIDTH, b"\0"))
+
+    def _write_tail(self, channels: int, n: int) -> None:
+        # a multi-channel recording's last two lines, one fixed-width field in place
+        text = f"{_TAIL_KEY}{channels}\n{_COUNT_KEY}{n}\n".encode("ascii")
+        self._write_at(self._tail_offset, text.ljust(_TAIL_WIDTH, b"\0"))
 
     def _write_at(self, offset: int, data: bytes) -> None:
         f = self._file
@@ -398,7 +441,9 @@ class Recording:
         ----------
         slice2d : numpy.ndarray
             Array of shape ``shape_yx`` and the recording's dtype (byte order
-            may differ).
+            may differ); for a recording of C > 1 channels, ``(C, y, x)``: every
+            channel of the slice, written as C pages that become part of the file
+            together.
         depth_um : float
             Depth of the slice below the tissue surface, in micrometres.
         timestamp : float or datetime.datetime
@@ -430,8 +475,10 @@ class Recording:
         if self._broken:
             raise RecordingError(f"{src}: recording stopped after an earlier write error: {self._broken}")
         arr = np.asarray(slice2d)
-        if arr.shape != self.shape_yx:
-            raise RecordingError(f"{src}: slice has shape {arr.shape}, the recording needs {self.shape_yx}")
+        need = self.shape_yx if self.channels == 1 else (self.channels, *self.shape_yx)
+        if arr.shape != need:
+            what = f" ({self.channels} channels)" if self.channels > 1 else ""
+            raise RecordingError(f"{src}: slice has shape {arr.shape}, the recording needs {need}{what}")
         if arr.dtype.newbyteorder("=") != self.dtype:
             raise RecordingError(f"{src}: slice has dtype {arr.dtype}, the recording needs {self.dtype}")
         try:
@@ -452,6 +499,8 @@ class Recording:
                 f"(ImageJ's format) holds: {self.max_slices} slices of {h}x{w} {self.dtype} fit; "
                 "record the rest into a new file")
         fields = {"index": k, "depth_um": depth, "timestamp": ts}
+        if self.channels > 1:
+            fields = {"index": k, "channel": 0, "depth_um": depth, "timestamp": ts}
         clash = set(extra or {}) & set(fields)
         if clash:
             raise RecordingError(f"{src}: extra slice fields {sorted(clash)} would replace the standard ones")
@@ -461,9 +510,12 @@ class Recording:
             raise RecordingError(f"{src}: extra slice fields are not finite JSON: {exc}") from None
         # floats and an index this size never need more (a float's repr is at most 24
         # characters); extra fields must fit what is left
-        if len(info) >= SLICE_INFO_SIZE:
+        size = self._info_size
+        if len(info) >= size:
             raise RecordingError(f"{src}: the slice's JSON ({len(info)} bytes) does not fit its "
-                                 f"{SLICE_INFO_SIZE - 1}-byte description: {info[:60]!r}...")
+                                 f"{size - 1}-byte description: {info[:60]!r}...")
+        if self.channels > 1:
+            return self._append_channels(k, arr, {**fields, **(extra or {})})
         info = info.ljust(SLICE_INFO_SIZE - 1, b" ") + b"\0"
         pixels = np.ascontiguousarray(arr, dtype=self.dtype.newbyteorder("<")).tobytes()
         at = self._end
@@ -493,6 +545,57 @@ class Recording:
                 raise RecordingError(f"{src}: writing slice {k} failed: {exc}") from exc
             raise
         self._link_offset = at + _ifd_size(self._ntags0 if k == 0 else self._ntags) - 4
+        self._end = at + len(block)
+        self.count = k + 1
+        return self.count
+
+    def _append_channels(self, k: int, arr: np.ndarray, fields: dict) -> int:
+        """Slice k of a C-channel recording: C pages (channel 0 first) chained to each other
+        in one block, linked to the file by one 4-byte write (the steps of the module
+        docstring, with the tail ``channels=C, slices=N`` in place of the count)."""
+        src = str(self.path)
+        nc = self.channels
+        le = self.dtype.newbyteorder("<")
+        at = self._end
+        pos = at
+        block = bytearray()
+        last_ifd = at
+        for c in range(nc):
+            first = k == 0 and c == 0
+            size = self._page_size(pos, first)
+            info = json.dumps({**fields, "channel": c}, allow_nan=False).encode("ascii")
+            info = info.ljust(self._info_size - 1, b" ") + b"\0"
+            pixels = np.ascontiguousarray(arr[c], dtype=le).tobytes()
+            nxt = pos + size if c < nc - 1 else 0
+            page = self._page(k, pos, info, pixels, first=first, next_ifd=nxt)
+            assert len(page) == size
+            block += page
+            last_ifd = pos
+            pos += size
+        try:
+            # 1. the C pages past the end of the file, unreferenced (slice 0: the tail too)
+            self._write_at(at, bytes(block))
+            if k == 0:
+                self._write_tail(nc, 1)
+            self._sync()
+            # 2. (slice 1 on) channels=1, slices=1: "count the pages" (a plain stack) for
+            #    tifffile and ImageJ, true before the link and after it
+            if k >= 1:
+                self._write_tail(1, 1)
+                self._sync()
+            # 3. the link: the slice's pages now belong to the file
+            self._write_at(self._link_offset, struct.pack("<I", at))
+            self._sync()
+            # 4. the hyperstack's dimensions, in place
+            if k >= 1:
+                self._write_tail(nc, k + 1)
+                self._sync()
+        except BaseException as exc:
+            self._broken = f"{type(exc).__name__}: {exc}"
+            if isinstance(exc, (OSError, ValueError)):
+                raise RecordingError(f"{src}: writing slice {k} failed: {exc}") from exc
+            raise
+        self._link_offset = last_ifd + _ifd_size(self._ntags) - 4  # (never page 0: C > 1)
         self._end = at + len(block)
         self.count = k + 1
         return self.count
@@ -560,8 +663,15 @@ def _preamble_info(path: Path, src: str) -> tuple[dict[str, Any], int]:
         info = json.loads(raw[: raw.index(b"\0")].decode("ascii"))
     except (ValueError, UnicodeDecodeError) as exc:
         raise RecordingError(f"{src}: damaged recording: unreadable recording description: {exc}") from None
-    if not isinstance(info, dict) or info.get("lscem_recording") != RECORDING_FORMAT:
-        raise RecordingError(f"{src}: not an lscem recording of format {RECORDING_FORMAT}")
+    if not isinstance(info, dict) or info.get("lscem_recording") not in (RECORDING_FORMAT,
+                                                                         RECORDING_FORMAT_CHANNELS):
+        raise RecordingError(f"{src}: not an lscem recording of format {RECORDING_FORMAT} or "
+                             f"{RECORDING_FORMAT_CHANNELS}")
+    if info["lscem_recording"] == RECORDING_FORMAT_CHANNELS:
+        nc = info.get("channels")
+        if isinstance(nc, bool) or not isinstance(nc, int) or not 2 <= nc <= MAX_CHANNELS:
+            raise RecordingError(f"{src}: damaged recording: channel count {nc!r} (a recording of "
+                                 f"format {RECORDING_FORMAT_CHANNELS} has 2..{MAX_CHANNELS})")
     return info, first
 
 
@@ -602,7 +712,8 @@ def read_recording(
     Returns
     -------
     stack : numpy.ndarray
-        ``(z, y, x)`` array of every complete slice, in recording order.
+        ``(z, y, x)`` array of every complete slice, in recording order; for a
+        recording of C > 1 channels (:func:`recording_channels`), ``(c, z, y, x)``.
     spacing : tuple of float
         Voxel spacing ``(z, y, x)`` in micrometres.
     depths : list of float
@@ -622,11 +733,23 @@ def read_recording(
     Pages are read in IFD-chain order up to the first page that is
     incomplete (data or tags beyond the end of the file, unreadable tags, a
     slice description that is not this page's); that page and anything after
-    it are dropped, with a log message.  The count in page 0's ImageJ
-    description is not used: it may be one short after a crash.
+    it are dropped, with a log message (in a multi-channel recording, a slice
+    with fewer than C complete pages is dropped whole).  The count in page 0's
+    ImageJ description is not used: it may be one short after a crash.
     """
     stack, spacing, depths, stamps, _ = _read(path)
     return stack, spacing, depths, stamps
+
+
+def recording_channels(path: str | os.PathLike) -> int:
+    """Channels per slice of a recording (1 for formats 1 and 2), from its first bytes."""
+    p = Path(path)
+    if not is_recording(p):
+        if not p.is_file():
+            raise RecordingError(f"{path}: no such file")
+        return 1
+    info, _ = _preamble_info(p, str(path))
+    return int(info.get("channels", 1)) if info["lscem_recording"] == RECORDING_FORMAT_CHANNELS else 1
 
 
 def read_slice_info(path: str | os.PathLike) -> list[dict[str, Any]]:
@@ -646,8 +769,12 @@ def _read(path):
     size = p.stat().st_size
     fmt = RECORDING_FORMAT if is_recording(p) else 1
     rec: dict[str, Any] | None = None
+    nc = 1
     if fmt == RECORDING_FORMAT:
         rec, first = _preamble_info(p, src)
+        fmt = rec["lscem_recording"]
+        if fmt == RECORDING_FORMAT_CHANNELS:
+            nc = int(rec["channels"])
         if first == 0:
             raise RecordingError(
                 f"{src}: the recording holds no slice yet (it was created, but its first slice was "
@@ -678,7 +805,8 @@ def _read(path):
                     reason = f"page {k} has no valid slice description"
                     break
                 if (
-                    info.get("index") != k
+                    info.get("index") != k // nc
+                    or (nc > 1 and info.get("channel") != k % nc)
                     or (fmt == 1 and (info.get("slice_yx") != rec.get("slice_yx")
                                       or info.get("dtype") != rec.get("dtype")))
                     or list(page.shape) != list(rec.get("slice_yx", ()))
@@ -708,6 +836,11 @@ def _read(path):
         if not slices:
             raise RecordingError(f"{src}: no complete slice could be read: {exc}") from None
         reason = str(exc)
+    if nc > 1 and len(slices) % nc:
+        part = len(slices) % nc
+        reason = f"slice {len(slices) // nc} has {part} of its {nc} channel pages" + (
+            f" ({reason})" if reason else "")
+        del slices[-part:], depths[-part:], stamps[-part:], infos[-part:]
     if not slices:
         raise RecordingError(f"{src}: recording holds no complete slice" + (f" ({reason})" if reason else ""))
     assert rec is not None
@@ -716,8 +849,14 @@ def _read(path):
     except (KeyError, ValueError) as exc:
         raise RecordingError(f"{src}: invalid spacing in recording: {exc}") from None
     if reason:
-        _log.warning("%s: recovered %d complete slice(s); stopped at %s", src, len(slices), reason)
+        _log.warning("%s: recovered %d complete slice(s); stopped at %s", src, len(slices) // nc,
+                     reason)
     stack = np.stack(slices)
+    if nc > 1:
+        # pages in ImageJ's czt order: (z, c) -> (c, z, y, x)
+        stack = np.ascontiguousarray(stack.reshape(-1, nc, *stack.shape[1:]).transpose(1, 0, 2, 3))
+        depths, stamps = depths[::nc], stamps[::nc]
+        infos = [{k: v for k, v in i.items() if k != "channel"} for i in infos[::nc]]
     if not stack.dtype.isnative:
         stack = stack.astype(stack.dtype.newbyteorder("="))
     return stack, spacing, depths, stamps, infos
