@@ -65,12 +65,14 @@ def translate(label: str):
         raise
 
 
-def vendor_in(dev, label, request, length, w_value=0, w_index=0, timeout_ms=1000) -> bytes:
-    """Vendor IN request; return exactly `length` bytes or raise ProtocolError."""
+def vendor_in(dev, label, request, length, w_value=0, w_index=0, timeout_ms=1000, *,
+              exact: bool = True) -> bytes:
+    """Vendor IN request; return exactly `length` bytes (``exact=False``: at most `length`,
+    a device may answer short) or raise ProtocolError."""
     with translate(label):
         data = dev.ctrl_transfer(P.REQ_IN, int(request), w_value, w_index, length, timeout_ms)
     data = bytes(data)
-    if len(data) != length:
+    if len(data) > length or (exact and len(data) != length):
         raise ProtocolError(f"{label} answered request {int(request):#04x} with "
                             f"{len(data)} bytes, expected {length}")
     return data
@@ -83,15 +85,27 @@ def vendor_out(dev, label, request, w_value=0, w_index=0, data=b"", timeout_ms=1
 
 
 def read_info(dev, label, kind: P.DeviceKind, request) -> P.DeviceInfo:
-    """GET_INFO, checking magic, protocol version and device kind."""
-    info = P.DeviceInfo.unpack(vendor_in(dev, label, request, P.DeviceInfo.SIZE))
+    """GET_INFO, checking magic, protocol version (1 or 2), the answer's length for that
+    version and, for a protocol-2 imager, its channel count (1..4).
+
+    Asks for the protocol-2 length; a protocol-1 device answers 16 bytes."""
+    data = vendor_in(dev, label, request, P.DeviceInfo.SIZE_V2, exact=False)
+    info = P.DeviceInfo.unpack(data)
     if info.magic != P.INFO_MAGIC or info.kind != kind:
         raise ProtocolError(f"device {dev.idVendor:04x}:{dev.idProduct:04x} is not an LSCEM "
                             f"{label} (info magic {info.magic!r}, kind {info.kind}); the "
                             f"pid.codes test ids may be shared with another device")
-    if info.protocol_version != P.PROTOCOL_VERSION:
+    speaks = " and ".join(map(str, P.PROTOCOL_VERSIONS))
+    if info.protocol_version not in P.PROTOCOL_VERSIONS:
         raise ProtocolError(f"{label} speaks protocol {info.protocol_version}, this driver "
-                            f"speaks {P.PROTOCOL_VERSION}")
+                            f"speaks {speaks}")
+    want = P.DeviceInfo.SIZE if info.protocol_version == 1 else P.DeviceInfo.SIZE_V2
+    if len(data) != want:
+        raise ProtocolError(f"{label} says protocol {info.protocol_version} but answered GET_INFO "
+                            f"with {len(data)} bytes; protocol {info.protocol_version} has {want}")
+    if kind == P.DeviceKind.IMAGER and not 1 <= info.max_channels <= P.MAX_CHANNELS:
+        raise ProtocolError(f"{label} reports {info.max_channels} channels per slice; protocol "
+                            f"{info.protocol_version} allows 1..{P.MAX_CHANNELS}")
     return info
 
 

@@ -10,10 +10,11 @@ pyusb API runs against it unchanged::
 
 The bus holds two devices that follow :mod:`lscem.devices.protocol`:
 
-* an imager that replays `stack` (a 3-D ``zyx`` array, uint8 or uint16).  It
-  serves the slice at the relay's current depth, index
-  ``round(depth_nm / step_nm)`` (an all-zero slice outside the stack), and
-  captures at most one slice per `cadence_s` seconds;
+* an imager that replays `stack` (a 3-D ``zyx`` array, uint8 or uint16; or a 4-D
+  ``czyx`` one of 1-4 channels, served over protocol 2).  It serves the slice at
+  the relay's current depth, index ``round(depth_nm / step_nm)`` (an all-zero
+  slice outside the stack), and captures at most one slice per `cadence_s`
+  seconds;
 * a relay whose depth moves one interval after a STEP (or, in auto-step mode,
   after each completed capture), and on which the imager waits: no capture
   starts while the relay is moving.
@@ -30,6 +31,17 @@ its bulk transfer starts).  When it is full, the imager does not capture
 completed): nothing is dropped.  Each hold is counted in
 :attr:`ImagerStatus.holds` and the first frame captured after a hold carries
 :attr:`FrameFlag.AFTER_HOLD`.
+
+Protocol versions
+-----------------
+A 3-D stack is served over protocol 1 (one channel, the bytes of the original
+protocol), a 4-D ``(c, z, y, x)`` one over protocol 2 with ``max_channels = c``;
+``protocol_version=2`` serves a 3-D stack as a one-channel protocol-2 device.
+``misreport`` makes the imager lie on the wire, for the driver's tests: its keys
+``protocol_version``, ``max_channels`` and ``info_size`` change the GET_INFO answer,
+``header_version`` and ``header_channels`` every frame header, ``payload_planes``
+the planes sent (the header's payload length says as many, its channel count the
+configured one).
 
 Fault injection
 ---------------
@@ -48,6 +60,7 @@ import collections
 import errno
 import math
 import random
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -283,8 +296,10 @@ class EmulatedRelay(_EmulatedDevice):
     product_id = P.RELAY_PRODUCT_ID
     product_name = "LSCEM relay switchbox (emulated)"
 
-    def __init__(self, *, step_um: float, interval_ms: int, faults: Faults, log):
+    def __init__(self, *, step_um: float, interval_ms: int, faults: Faults, log,
+                 protocol_version: int = 1):
         super().__init__(address=2, serial="EMU-RELAY-0001")
+        self.protocol_version = int(protocol_version)
         self.step_nm = int(round(step_um * 1000))
         if self.step_nm <= 0:
             raise ValueError("step_um must be positive")
@@ -325,8 +340,8 @@ class EmulatedRelay(_EmulatedDevice):
         self.advance(now)
         if direction_in:
             if b_request == R.GET_INFO:
-                return P.DeviceInfo(P.INFO_MAGIC, P.PROTOCOL_VERSION, P.DeviceKind.RELAY,
-                                    0x0100, 0, 0, 0).pack()
+                return P.DeviceInfo(P.INFO_MAGIC, self.protocol_version, P.DeviceKind.RELAY,
+                                    0x0100, 0, 0, 0, 0).pack()
             if b_request == R.GET_STATUS:
                 flags = (P.RelayFlag.BUSY if self._moves else 0) | (
                     P.RelayFlag.AUTO_STEP if self.auto_step else 0)
@@ -408,7 +423,8 @@ class EmulatedImager(_EmulatedDevice):
     Parameters
     ----------
     stack : numpy.ndarray
-        ``(z, y, x)`` uint8 or uint16 samples.
+        ``(z, y, x)`` uint8 or uint16 samples, or ``(c, z, y, x)`` for c = 1..4
+        channels (protocol 2).
     relay : EmulatedRelay
         Gives the depth of each capture.
     cadence_s : float
@@ -421,6 +437,19 @@ class EmulatedImager(_EmulatedDevice):
         Shared fault configuration.
     log : callable
         ``log(kind, number)`` records an injected fault.
+    protocol_version : int, optional
+        1 or 2; default 1 for a 3-D stack, 2 for a 4-D one.
+    misreport : dict, optional
+        What to get wrong on the wire (module docstring).
+
+    Attributes
+    ----------
+    stacks : numpy.ndarray
+        ``(c, z, y, x)``: every channel.
+    stack : numpy.ndarray
+        ``(z, y, x)``: channel 0.
+    channels : int
+        Channels the imager offers (GET_INFO's ``max_channels``).
     """
 
     product_id = P.IMAGER_PRODUCT_ID
@@ -428,17 +457,38 @@ class EmulatedImager(_EmulatedDevice):
     endpoints = (P.BULK_IN_EP,)
 
     def __init__(self, stack, relay: EmulatedRelay, *, cadence_s: float, fifo_depth: int,
-                 resend_depth: int, faults: Faults, log):
+                 resend_depth: int, faults: Faults, log, protocol_version: int | None = None,
+                 misreport: dict | None = None):
         super().__init__(address=1, serial="EMU-IMAGER-0001")
         stack = np.asarray(stack)
-        if stack.ndim != 3 or stack.dtype not in (np.uint8, np.uint16) or 0 in stack.shape:
-            raise ValueError("stack must be a non-empty 3-D (z, y, x) uint8 or uint16 "
-                             f"array, got shape {stack.shape} dtype {stack.dtype}")
-        if stack.shape[1] > 0xFFFF or stack.shape[2] > 0xFFFF:
+        if stack.ndim not in (3, 4) or stack.dtype not in (np.uint8, np.uint16) or 0 in stack.shape:
+            raise ValueError("stack must be a non-empty 3-D (z, y, x) or 4-D (c, z, y, x) uint8 "
+                             f"or uint16 array, got shape {stack.shape} dtype {stack.dtype}")
+        stacks = stack if stack.ndim == 4 else stack[None]
+        if stacks.shape[0] > P.MAX_CHANNELS:
+            raise ValueError(f"the imager sends at most {P.MAX_CHANNELS} channels, the stack has "
+                             f"{stacks.shape[0]}")
+        if protocol_version is None:
+            protocol_version = 1 if stack.ndim == 3 else 2
+        if protocol_version not in P.PROTOCOL_VERSIONS:
+            raise ValueError(f"protocol_version must be one of {P.PROTOCOL_VERSIONS}, got "
+                             f"{protocol_version!r}")
+        if protocol_version == 1 and stacks.shape[0] > 1:
+            raise ValueError("protocol 1 carries one channel per slice; serve a multi-channel "
+                             "stack over protocol 2")
+        if stacks.shape[2] > 0xFFFF or stacks.shape[3] > 0xFFFF:
             raise ValueError("slices larger than 65535 pixels a side are not supported")
         if fifo_depth < 1 or resend_depth < 1:
             raise ValueError("fifo_depth and resend_depth must be >= 1")
-        self.stack = stack
+        unknown = set(misreport or {}) - {"protocol_version", "max_channels", "info_size",
+                                          "header_version", "header_channels", "payload_planes"}
+        if unknown:
+            raise ValueError(f"unknown misreport keys {sorted(unknown)}")
+        self.protocol_version = int(protocol_version)
+        self.misreport = dict(misreport or {})
+        self.stacks = stacks
+        self.channels = int(stacks.shape[0])
+        self.stack = stacks[0]
         self.relay = relay
         self.cadence_s = float(cadence_s)
         self.fifo_depth = int(fifo_depth)
@@ -505,12 +555,14 @@ class EmulatedImager(_EmulatedDevice):
         return math.inf
 
     def _slice(self, depth_nm: int) -> np.ndarray:
+        """The configured channels' planes at this depth, ``(c, height, width)``."""
         cfg = self.config
+        nc = int(self.misreport.get("payload_planes", cfg.channels))
         z = int(round(depth_nm / self.relay.step_nm))
         if 0 <= z < self.stack.shape[0]:
-            img = self.stack[z, :cfg.height, :cfg.width]
+            img = self.stacks[np.arange(nc) % self.channels, z, :cfg.height, :cfg.width]
         else:
-            img = np.zeros((cfg.height, cfg.width), self.stack.dtype)
+            img = np.zeros((nc, cfg.height, cfg.width), self.stack.dtype)
         if cfg.bits == 12:
             img = img & np.uint16(0x0FFF)
         return np.ascontiguousarray(img, dtype=P.dtype_for_bits(cfg.bits))
@@ -580,11 +632,25 @@ class EmulatedImager(_EmulatedDevice):
         if f.fires("duplicate", frame.seq, attempt):
             self._log("duplicate", frame.seq)
             self.fifo.appendleft((frame, resent))
+        lie = self.misreport
         header = P.FrameHeader(
             frame.seq, frame.flags | (P.FrameFlag.RESENT if resent else 0), cfg.width,
             cfg.height, cfg.bits, P.bytes_per_sample(cfg.bits), frame.depth_nm, claimed,
-            P.payload_crc(frame.payload), frame.timestamp_us).pack()
+            P.payload_crc(frame.payload), frame.timestamp_us,
+            channels=int(lie.get("header_channels", cfg.channels)),
+            version=self.protocol_version)
+        header = self._pack_header(header, int(lie.get("header_version", self.protocol_version)))
         return _Transfer(frame, [header, memoryview(payload)], stall)
+
+    @staticmethod
+    def _pack_header(h: P.FrameHeader, version: int) -> bytes:
+        """The header's wire bytes in `version` (a misreport may say what v1 cannot)."""
+        if version == 1 and h.channels != 1:
+            body = bytearray(h.pack(version=2))
+            struct.pack_into("<H", body, 4, 1)
+            struct.pack_into("<I", body, 60, P.payload_crc(bytes(body[:60])))
+            return bytes(body)
+        return h.pack(version=version)
 
     def read_into(self, buff: array.array) -> int | None:
         """Copy the next bytes of the current transfer into `buff`.
@@ -637,8 +703,20 @@ class EmulatedImager(_EmulatedDevice):
         if direction_in:
             if b_request == R.GET_INFO:
                 _, h, w = self.stack.shape
-                return P.DeviceInfo(P.INFO_MAGIC, P.PROTOCOL_VERSION, P.DeviceKind.IMAGER,
-                                    0x0100, w, h, self.fifo_depth).pack()
+                lie = self.misreport
+                info = P.DeviceInfo(P.INFO_MAGIC, int(lie.get("protocol_version",
+                                                              self.protocol_version)),
+                                    P.DeviceKind.IMAGER, 0x0100, w, h, self.fifo_depth,
+                                    int(lie.get("max_channels", self.channels)))
+                raw = info.pack() if self.protocol_version >= 2 else struct.pack(
+                    P.DeviceInfo.FORMAT, *(getattr(info, f) for f in (
+                        "magic", "protocol_version", "kind", "firmware_version", "max_width",
+                        "max_height", "fifo_depth")))
+                if "info_size" in lie:
+                    raw = struct.pack(P.DeviceInfo.FORMAT_V2, *(getattr(info, f) for f in (
+                        "magic", "protocol_version", "kind", "firmware_version", "max_width",
+                        "max_height", "fifo_depth", "max_channels")))[:int(lie["info_size"])]
+                return raw
             if b_request == R.GET_STATUS:
                 return self.status().pack()
             raise _stall(f"imager IN request {b_request:#04x}")
@@ -660,6 +738,10 @@ class EmulatedImager(_EmulatedDevice):
         if len(data) != P.ImagerConfig.SIZE:
             raise _stall("CONFIGURE needs 8 bytes")
         cfg = P.ImagerConfig.unpack(data)
+        if self.protocol_version == 1:
+            cfg = P.ImagerConfig(cfg.width, cfg.height, cfg.bits)   # byte 5 is reserved in v1
+        elif not 1 <= cfg.channels <= self.channels:
+            raise _stall(f"{cfg.channels} channels asked, the imager has {self.channels}")
         _, h, w = self.stack.shape
         try:
             container = P.dtype_for_bits(cfg.bits)
@@ -697,7 +779,8 @@ class EmulatedBackend(usb.backend.IBackend):
     Parameters
     ----------
     stack : array_like
-        ``(z, y, x)`` uint8 or uint16 stack the imager replays.
+        ``(z, y, x)`` uint8 or uint16 stack the imager replays (protocol 1), or
+        ``(c, z, y, x)``, c = 1..4 channels (protocol 2).
     cadence_s : float, optional
         Acquisition time per slice (0 allowed).
     step_um : float, optional
@@ -710,6 +793,10 @@ class EmulatedBackend(usb.backend.IBackend):
         Sent frames the imager keeps for RESEND (besides those not yet sent).
     faults : Faults, optional
         Faults to inject (none by default).
+    protocol_version : int, optional
+        1 or 2 (default: 1 for a 3-D stack, 2 for a 4-D one), both devices.
+    misreport : dict, optional
+        Wire lies of the imager, for tests (:class:`EmulatedImager`).
 
     Attributes
     ----------
@@ -721,16 +808,21 @@ class EmulatedBackend(usb.backend.IBackend):
 
     def __init__(self, stack, *, cadence_s: float = 0.0, step_um: float = 1.0,
                  relay_interval_ms: int = 0, fifo_depth: int = 4, resend_depth: int = 16,
-                 faults: Faults | None = None):
+                 faults: Faults | None = None, protocol_version: int | None = None,
+                 misreport: dict | None = None):
         super().__init__()
         self.faults = faults if faults is not None else Faults()
         self.injected: list[InjectedFault] = []
         self._cond = threading.Condition(threading.RLock())
+        if protocol_version is None:
+            protocol_version = 2 if np.ndim(stack) == 4 else 1
         self.relay = EmulatedRelay(step_um=step_um, interval_ms=relay_interval_ms,
-                                   faults=self.faults, log=self._log)
+                                   faults=self.faults, log=self._log,
+                                   protocol_version=protocol_version)
         self.imager = EmulatedImager(stack, self.relay, cadence_s=cadence_s,
                                      fifo_depth=fifo_depth, resend_depth=resend_depth,
-                                     faults=self.faults, log=self._log)
+                                     faults=self.faults, log=self._log,
+                                     protocol_version=protocol_version, misreport=misreport)
         self.devices = (self.imager, self.relay)
 
     def _log(self, kind: str, number: int) -> None:

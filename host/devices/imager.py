@@ -4,9 +4,9 @@
 in strict sequence order, or raises a :class:`~lscem.devices.errors.
 DeviceError`.  It never returns a missing or corrupted slice:
 
-* the header is checked (magic, version, size, header CRC, geometry) and the
-  payload length compared with ``width * height * bytes_per_sample`` *before*
-  any buffer is allocated;
+* the header is checked (magic, version, size, header CRC, geometry, channel
+  count) and the payload length compared with ``channels * width * height *
+  bytes_per_sample`` *before* any buffer is allocated;
 * the payload is checked against its CRC-32 (and, for 12-bit data, its range);
 * a timeout, stall (after ``clear_halt``), short payload, CRC error or bad
   header is answered by RESEND of the expected frame, at most `max_retries`
@@ -50,7 +50,8 @@ class Frame:
     timestamp : float
         Start of the capture, seconds since configure (device clock).
     data : numpy.ndarray
-        ``(height, width)`` uint8 (8-bit) or uint16 (12/16-bit) samples.
+        ``(height, width)`` uint8 (8-bit) or uint16 (12/16-bit) samples; with the
+        imager configured for C > 1 channels (protocol 2), ``(C, height, width)``.
     depth_nm : int
         The same depth in integer nm, as sent.
     flags : int
@@ -63,6 +64,11 @@ class Frame:
     data: np.ndarray
     depth_nm: int
     flags: int = 0
+
+    @property
+    def channels(self) -> int:
+        """Channels in :attr:`data` (1 for a 2-D slice)."""
+        return 1 if self.data.ndim == 2 else int(self.data.shape[0])
 
 
 class _BadFrame(Exception):
@@ -144,8 +150,13 @@ class Imager:
         """Sequence number the next :meth:`capture` returns."""
         return self._expected
 
-    def configure(self, width: int, height: int, bits: int = 12) -> None:
-        """Set the slice geometry; resets the sequence to 0.
+    @property
+    def max_channels(self) -> int:
+        """Channels per slice the imager can send (1 for a protocol-1 device)."""
+        return int(self.info.max_channels) if self.info.protocol_version >= 2 else 1
+
+    def configure(self, width: int, height: int, bits: int = 12, channels: int = 1) -> None:
+        """Set the slice geometry and channel count; resets the sequence to 0.
 
         Parameters
         ----------
@@ -153,6 +164,10 @@ class Imager:
             Slice size in pixels (at most ``info.max_width`` x ``max_height``).
         bits : int
             8, 12 or 16.
+        channels : int
+            Channels per slice, 1..:attr:`max_channels` (the device's first
+            ``channels`` detectors); more than 1 needs a protocol-2 imager.
+            :meth:`capture` then returns ``(channels, height, width)`` frames.
 
         Raises
         ------
@@ -161,17 +176,25 @@ class Imager:
         DeviceError
             The device refused the configuration.
         """
-        size = P.payload_size(width, height, bits)       # validates bits
+        if isinstance(channels, bool) or not isinstance(channels, (int, np.integer)) \
+                or not 1 <= channels <= P.MAX_CHANNELS:
+            raise ValueError(f"channels must be an integer 1..{P.MAX_CHANNELS}, got {channels!r}")
+        channels = int(channels)
+        if channels > self.max_channels:
+            raise ValueError(f"the imager (protocol {self.info.protocol_version}) sends "
+                             f"{self.max_channels} channel(s) per slice; {channels} asked for")
+        size = P.payload_size(width, height, bits, channels)       # validates bits
         if not (1 <= width <= self.info.max_width and 1 <= height <= self.info.max_height):
             raise ValueError(f"{width}x{height} outside the sensor's "
                              f"{self.info.max_width}x{self.info.max_height}")
         if size > self.max_payload_bytes:
             raise ValueError(f"{size}-byte slices exceed max_payload_bytes")
-        cfg = P.ImagerConfig(width, height, bits)
+        cfg = P.ImagerConfig(width, height, bits, channels)
         try:
             _usb.vendor_out(self.device, LABEL, P.ImagerRequest.CONFIGURE, data=cfg.pack())
         except usb.core.USBError as exc:
-            raise DeviceError(f"imager refused {width}x{height}x{bits}-bit: {exc}") from exc
+            what = f" x {channels} channels" if channels > 1 else ""
+            raise DeviceError(f"imager refused {width}x{height}x{bits}-bit{what}: {exc}") from exc
         self._config = cfg
         self._expected = 0
         self._armed = 0
@@ -364,22 +387,33 @@ class Imager:
             raise _BadFrame(FaultKind.CRC, f"payload CRC {crc:#010x} != header "
                                            f"{header.payload_crc:#010x}")
         cfg = self._config
-        data = payload.view(P.dtype_for_bits(cfg.bits)).reshape(cfg.height, cfg.width)
+        shape = (cfg.height, cfg.width) if cfg.channels == 1 else (cfg.channels, cfg.height, cfg.width)
+        data = payload.view(P.dtype_for_bits(cfg.bits)).reshape(shape)
         if cfg.bits == 12 and data.size and int(data.max()) > 0x0FFF:
             raise _BadFrame("bad_sample", "12-bit frame has samples above 4095")
         return Frame(header.sequence, header.depth_um, header.timestamp_us / 1e6, data,
                      header.depth_nm, header.flags)
 
     def _check_header(self, h: P.FrameHeader) -> int:
-        """Check geometry and payload length; return the expected length."""
+        """Check version, channel count, geometry and payload length; return the expected
+        length."""
         cfg = self._config
-        expected = P.payload_size(cfg.width, cfg.height, cfg.bits)
+        if h.version != self.info.protocol_version:
+            raise _BadFrame(FaultKind.BAD_HEADER,
+                            f"frame {h.sequence} has a version-{h.version} header; the imager "
+                            f"speaks protocol {self.info.protocol_version}")
+        if h.channels != cfg.channels:
+            raise _BadFrame(FaultKind.BAD_HEADER,
+                            f"frame {h.sequence} carries {h.channels} channel(s), configured "
+                            f"{cfg.channels}")
+        expected = P.payload_size(cfg.width, cfg.height, cfg.bits, cfg.channels)
         if h.payload_length != expected:
             kind = FaultKind.HUGE_PAYLOAD if h.payload_length > expected \
                 else FaultKind.BAD_HEADER
+            planes = f" x {cfg.channels} channel planes" if cfg.channels > 1 else ""
             raise _BadFrame(kind, f"header of frame {h.sequence} claims a "
                                   f"{h.payload_length}-byte payload, expected {expected} "
-                                  f"for {cfg.width}x{cfg.height}x{cfg.bits}-bit; not "
+                                  f"for {cfg.width}x{cfg.height}x{cfg.bits}-bit{planes}; not "
                                   f"allocated")
         if (h.width, h.height, h.bits) != (cfg.width, cfg.height, cfg.bits) or \
                 h.sample_bytes != P.bytes_per_sample(cfg.bits):

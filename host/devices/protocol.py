@@ -22,10 +22,20 @@ busy, sequence number not held) with a STALL on EP0, which pyusb raises as
 
 One slice is one *frame*, sent as two bulk transfers on ``0x81``: a
 :data:`HEADER_SIZE`-byte header (shorter than one packet, so it ends its
-transfer) and then the payload, ``width * height * bytes_per_sample`` bytes of
-row-major samples, ended by a short packet (a zero-length packet if the
-payload is a multiple of 512 bytes).  A read that returns fewer bytes than
-asked therefore means "end of this transfer".
+transfer) and then the payload, ``channels * width * height * bytes_per_sample``
+bytes of row-major samples (channel 0's plane first), ended by a short packet (a
+zero-length packet if the payload is a multiple of 512 bytes).  A read that
+returns fewer bytes than asked therefore means "end of this transfer".
+
+Versions
+--------
+Protocol 1 carries one channel per slice.  Protocol 2 (:data:`PROTOCOL_VERSION`)
+carries 1..:data:`MAX_CHANNELS` channels: GET_INFO grows by 4 bytes
+(``max_channels``), CONFIGURE's reserved byte 5 asks for a channel count (0 or 1:
+one channel, so a version-1 CONFIGURE is a valid version-2 one), and the frame
+header (version 2) says in its former reserved field at offset 22 how many
+channel planes the payload holds; the CRC covers them all.  The driver speaks both
+(:data:`PROTOCOL_VERSIONS`): a version-1 device is a one-channel device.
 """
 
 from __future__ import annotations
@@ -41,6 +51,7 @@ from .errors import WireFormatError
 
 __all__ = [
     "VENDOR_ID", "IMAGER_PRODUCT_ID", "RELAY_PRODUCT_ID", "PROTOCOL_VERSION",
+    "PROTOCOL_VERSIONS", "HEADER_VERSIONS", "MAX_CHANNELS",
     "BULK_IN_EP", "BULK_MAX_PACKET", "REQ_OUT", "REQ_IN",
     "DeviceKind", "ImagerRequest", "RelayRequest",
     "DeviceInfo", "ImagerConfig", "ImagerStatus", "RelayStatus", "FrameHeader",
@@ -60,8 +71,12 @@ VENDOR_ID = 0x1209
 IMAGER_PRODUCT_ID = 0x0001
 #: Relay switchbox (test PID).
 RELAY_PRODUCT_ID = 0x0002
-#: Reported by GET_INFO; a driver refuses a device with another value.
-PROTOCOL_VERSION = 1
+#: The newest protocol (GET_INFO's ``protocol_version``): 2, channels per slice.
+PROTOCOL_VERSION = 2
+#: Protocol versions this driver speaks; it refuses a device reporting another.
+PROTOCOL_VERSIONS = (1, 2)
+#: Most channels one slice carries (protocol 2).
+MAX_CHANNELS = 4
 
 #: Bulk IN endpoint of the imager.
 BULK_IN_EP = 0x81
@@ -84,7 +99,7 @@ class DeviceKind(enum.IntEnum):
 class ImagerRequest(enum.IntEnum):
     """``bRequest`` values understood by the imager."""
 
-    #: IN, 16 bytes: :class:`DeviceInfo`.
+    #: IN, 16 bytes (protocol 1) or 20 (protocol 2): :class:`DeviceInfo`.
     GET_INFO = 0x00
     #: OUT, 8 bytes: :class:`ImagerConfig`.  Resets the sequence to 0 and
     #: empties the frame FIFO and the resend ring.
@@ -157,7 +172,11 @@ INFO_MAGIC = b"LSCE"
 
 @dataclass(frozen=True)
 class DeviceInfo:
-    """GET_INFO answer of either device (16 bytes, ``<4sHHHHHH``).
+    """GET_INFO answer of either device: 16 bytes ``<4sHHHHHH`` (protocol 1), 20 bytes
+    ``<4sHHHHHHB3x`` (protocol 2: ``max_channels`` and 3 reserved bytes).
+
+    The host asks for :attr:`SIZE_V2` bytes; a protocol-1 device answers 16 (a short
+    control transfer), a protocol-2 device 20.
 
     Attributes
     ----------
@@ -173,6 +192,9 @@ class DeviceInfo:
         Largest slice the imager captures (0 for the relay).
     fifo_depth : int
         Frames the imager buffers before it holds capture (0 for the relay).
+    max_channels : int
+        Channels per slice the imager can send (protocol 2, 1..4; 0 for the relay).
+        A protocol-1 answer has no such field: 1.
     """
 
     magic: bytes
@@ -182,25 +204,37 @@ class DeviceInfo:
     max_width: int
     max_height: int
     fifo_depth: int
+    max_channels: int = 1
 
     FORMAT = "<4sHHHHHH"
     SIZE = struct.calcsize(FORMAT)
+    FORMAT_V2 = "<4sHHHHHHB3x"
+    SIZE_V2 = struct.calcsize(FORMAT_V2)
 
     def pack(self) -> bytes:
-        """Return the wire bytes."""
-        return struct.pack(self.FORMAT, self.magic, self.protocol_version, self.kind,
-                           self.firmware_version, self.max_width, self.max_height,
-                           self.fifo_depth)
+        """Return the wire bytes: :attr:`SIZE` of them for protocol 1, else :attr:`SIZE_V2`."""
+        fields = (self.magic, self.protocol_version, self.kind, self.firmware_version,
+                  self.max_width, self.max_height, self.fifo_depth)
+        if self.protocol_version < 2:
+            return struct.pack(self.FORMAT, *fields)
+        return struct.pack(self.FORMAT_V2, *fields, self.max_channels)
 
     @classmethod
     def unpack(cls, data: bytes) -> "DeviceInfo":
-        """Parse the wire bytes (exactly :attr:`SIZE` of them)."""
-        return cls(*_unpack_exact(cls, data))
+        """Parse the wire bytes: :attr:`SIZE` (protocol 1, ``max_channels`` 1) or
+        :attr:`SIZE_V2` of them; which version they claim is checked by the driver."""
+        raw = bytes(data)
+        if len(raw) == cls.SIZE:
+            return cls(*struct.unpack(cls.FORMAT, raw))
+        if len(raw) == cls.SIZE_V2:
+            return cls(*struct.unpack(cls.FORMAT_V2, raw))
+        raise WireFormatError(f"DeviceInfo is {cls.SIZE} bytes (protocol 1) or {cls.SIZE_V2} "
+                              f"(protocol 2) on the wire, got {len(raw)}")
 
 
 @dataclass(frozen=True)
 class ImagerConfig:
-    """CONFIGURE data stage (8 bytes, ``<HHB3x``).
+    """CONFIGURE data stage (8 bytes, ``<HHBB2x``).
 
     Attributes
     ----------
@@ -209,23 +243,30 @@ class ImagerConfig:
     bits : int
         Bits per sample: 8 (sent as uint8), 12 or 16 (sent as little-endian
         uint16; 12-bit data in the low bits).
+    channels : int
+        Channels per slice (protocol 2: 1..``max_channels``).  On the wire byte 5,
+        reserved (0) in protocol 1: 0 and 1 both mean one channel, and one channel is
+        sent as 0, so a one-channel configuration is the same 8 bytes in both versions.
     """
 
     width: int
     height: int
     bits: int
+    channels: int = 1
 
-    FORMAT = "<HHB3x"
+    FORMAT = "<HHBB2x"
     SIZE = struct.calcsize(FORMAT)
 
     def pack(self) -> bytes:
         """Return the wire bytes."""
-        return struct.pack(self.FORMAT, self.width, self.height, self.bits)
+        return struct.pack(self.FORMAT, self.width, self.height, self.bits,
+                           0 if self.channels == 1 else self.channels)
 
     @classmethod
     def unpack(cls, data: bytes) -> "ImagerConfig":
-        """Parse the wire bytes."""
-        return cls(*_unpack_exact(cls, data))
+        """Parse the wire bytes (channel count 0 reads as 1)."""
+        w, h, bits, nc = _unpack_exact(cls, data)
+        return cls(w, h, bits, nc or 1)
 
 
 class ImagerFlag(enum.IntFlag):
@@ -351,7 +392,10 @@ def _unpack_exact(cls, data) -> tuple:
 # Bulk frames
 # --------------------------------------------------------------------------
 FRAME_MAGIC = b"LSCF"
-HEADER_VERSION = 1
+#: The newest frame header version (2: the channel count at offset 22).
+HEADER_VERSION = 2
+#: Header versions the driver reads (1: one channel, offset 22 reserved).
+HEADER_VERSIONS = (1, 2)
 
 
 class FrameFlag(enum.IntFlag):
@@ -377,9 +421,10 @@ def dtype_for_bits(bits: int) -> np.dtype:
     return np.dtype("u1") if bytes_per_sample(bits) == 1 else np.dtype("<u2")
 
 
-def payload_size(width: int, height: int, bits: int) -> int:
-    """Return the payload length in bytes of one ``width`` x ``height`` slice."""
-    return width * height * bytes_per_sample(bits)
+def payload_size(width: int, height: int, bits: int, channels: int = 1) -> int:
+    """Return the payload length in bytes of one ``width`` x ``height`` slice of
+    ``channels`` planes."""
+    return channels * width * height * bytes_per_sample(bits)
 
 
 def payload_crc(payload) -> int:
@@ -393,9 +438,9 @@ class FrameHeader:
 
     Layout ``<4sHHIIHHBBHiIIQ16xI``: magic, header version, header size,
     sequence, flags, width, height, bits per sample, bytes per sample,
-    reserved, depth (nm, int32), payload length, payload CRC-32, timestamp
-    (µs since CONFIGURE, uint64), 16 reserved bytes, header CRC-32 (of the 60
-    bytes before it).
+    channels (version 2; reserved, 0, in version 1), depth (nm, int32), payload
+    length, payload CRC-32, timestamp (µs since CONFIGURE, uint64), 16 reserved
+    bytes, header CRC-32 (of the 60 bytes before it).
 
     Attributes
     ----------
@@ -413,6 +458,10 @@ class FrameHeader:
         CRC-32 of those bytes.
     timestamp_us : int
         Start of the capture, µs since CONFIGURE.
+    channels : int
+        Channel planes in the payload (version 2: 1..4; version 1: 1).
+    version : int
+        Header version: 1 (protocol 1) or 2 (protocol 2).
     """
 
     sequence: int
@@ -425,6 +474,8 @@ class FrameHeader:
     payload_length: int
     payload_crc: int
     timestamp_us: int
+    channels: int = 1
+    version: int = 1
 
     _BODY = "<4sHHIIHHBBHiIIQ16x"
     FORMAT = _BODY + "I"
@@ -436,15 +487,21 @@ class FrameHeader:
         """Depth in µm."""
         return self.depth_nm / 1000.0
 
-    def pack(self, *, magic: bytes = FRAME_MAGIC, version: int = HEADER_VERSION) -> bytes:
+    def pack(self, *, magic: bytes = FRAME_MAGIC, version: int | None = None) -> bytes:
         """Return the 64 wire bytes, header CRC included.
 
+        `version` defaults to :attr:`version`; version 1 writes 0 at offset 22 (and
+        cannot say more than one channel), any other version :attr:`channels`.
         `magic` and `version` exist so that tests and the emulator can build
         wrong headers.
         """
+        version = self.version if version is None else version
+        if version == 1 and self.channels != 1:
+            raise ValueError(f"a version-1 frame header carries one channel, not {self.channels}")
         body = struct.pack(self._BODY, magic, version, self.SIZE, self.sequence,
                            self.flags, self.width, self.height, self.bits,
-                           self.sample_bytes, 0, self.depth_nm, self.payload_length,
+                           self.sample_bytes, 0 if version == 1 else self.channels,
+                           self.depth_nm, self.payload_length,
                            self.payload_crc, self.timestamp_us)
         return body + struct.pack("<I", payload_crc(body))
 
@@ -455,25 +512,30 @@ class FrameHeader:
         Raises
         ------
         WireFormatError (a ValueError)
-            Wrong length, magic, version, header size or header CRC; the
-            message says which.
+            Wrong length, magic, version (not 1 or 2), header size, header CRC,
+            or (version 2) a channel count outside 1..4; the message says which.
         """
         data = bytes(data)
         if len(data) != cls.SIZE:
             raise WireFormatError(f"frame header is {len(data)} bytes, expected {cls.SIZE}")
-        (magic, version, size, seq, flags, width, height, bits, sbytes, _reserved,
+        (magic, version, size, seq, flags, width, height, bits, sbytes, nchan,
          depth, plen, pcrc, ts, hcrc) = struct.unpack(cls.FORMAT, data)
         if magic != FRAME_MAGIC:
             raise WireFormatError(f"bad frame magic {magic!r}, expected {FRAME_MAGIC!r}")
-        if version != HEADER_VERSION:
+        if version not in HEADER_VERSIONS:
             raise WireFormatError(f"frame header version {version}, this driver reads "
-                             f"{HEADER_VERSION}")
+                                  f"{' and '.join(map(str, HEADER_VERSIONS))}")
         if size != cls.SIZE:
             raise WireFormatError(f"frame header claims size {size}, expected {cls.SIZE}")
         actual = payload_crc(data[:cls._BODY_SIZE])
         if hcrc != actual:
             raise WireFormatError(f"frame header CRC {hcrc:#010x} != computed {actual:#010x}")
-        return cls(seq, flags, width, height, bits, sbytes, depth, plen, pcrc, ts)
+        if version == 1:
+            nchan = 1          # offset 22 is reserved in version 1
+        elif not 1 <= nchan <= MAX_CHANNELS:
+            raise WireFormatError(f"frame {seq} header claims {nchan} channels; a version-2 frame "
+                                  f"carries 1..{MAX_CHANNELS}")
+        return cls(seq, flags, width, height, bits, sbytes, depth, plen, pcrc, ts, nchan, version)
 
 
 
