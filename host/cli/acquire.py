@@ -275,6 +275,9 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
     if args.window is not None and args.mode == "alpha":
         raise _cli.CliError("--window sets the grey modes' display window; alpha's picture is "
                             "its own colours (set them with --tf)")
+    _cli.check_channel_args(args)
+    if args.channels is not None:
+        raise _cli.CliError(_cli.CHANNELS_NOT_WIRED)
     thresholds = _serve.quality_args(args)
     motion = None
     if args.inject_motion is not None:

@@ -19,7 +19,8 @@ from .. import params as _params
 __all__ = ["CliError", "DEFAULT_OUT", "add_view_args", "add_render_args", "add_input_args",
            "load_input", "view_from_args", "renderer_from_args", "param_overrides",
            "output_path", "mode_options", "parse_tf", "write_render_outputs", "mpi_timeout",
-           "idle_timeout"]
+           "idle_timeout", "check_channel_args", "channel_settings_from_args", "load_channels",
+           "CHANNELS_NOT_WIRED"]
 
 DEFAULT_OUT = Path("lscem-out")
 
@@ -53,6 +54,35 @@ def _window(text):
     if not hi > lo:
         raise argparse.ArgumentTypeError(f"--window needs LO < HI, got {text!r}")
     return lo, hi
+
+
+class _Repeatable(argparse.Action):
+    """An option that may be given once per channel: ``dest`` holds the last value (what a
+    one-channel command reads, as before), ``dest_all`` every value in order."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        every = list(getattr(namespace, self.dest + "_all", None) or [])
+        every.append(values)
+        setattr(namespace, self.dest + "_all", every)
+
+
+def _channels(text):
+    from ..channels import ChannelError, parse_channels
+
+    try:
+        return parse_channels(text)
+    except ChannelError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _colours(text):
+    from ..channels import ChannelError, parse_colours
+
+    try:
+        return parse_colours(text)
+    except ChannelError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _rotate(text):
@@ -191,18 +221,22 @@ def add_view_args(p: argparse.ArgumentParser, *, size_default=(512, 512)) -> Non
 def add_render_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("rendering")
     g.add_argument("--mode", choices=_params.MODES, default="mip", help="compositing mode (default mip)")
-    g.add_argument("--threshold", type=_finite, default=None,
+    g.add_argument("--threshold", type=_finite, default=None, action=_Repeatable,
                    help="nearest-point threshold in data units (--mode nearest only; default: "
-                        "Otsu's threshold)")
-    g.add_argument("--tf", default=None, metavar="LO,HI[,OPACITY]|FILE.json",
+                        "Otsu's threshold); with --channels once for all channels or once per "
+                        "channel, in --channels order")
+    g.add_argument("--tf", default=None, metavar="LO,HI[,OPACITY]|FILE.json", action=_Repeatable,
                    help="alpha's transfer function (--mode alpha only): a ramp from LO to HI in "
                         "data units, OPACITY per smallest voxel spacing (default 0.3), or a JSON "
                         'file {"unit_um": U, "points": [[value, r, g, b, a], ...]} (default: a '
-                        "ramp over the 50th..99.9th percentile)")
-    g.add_argument("--window", type=_window, default=None, metavar="LO,HI",
+                        "ramp over the 50th..99.9th percentile); with --channels once for all "
+                        "channels or once per channel, in --channels order (a ramp is then "
+                        "grey, shown in the channel's colour)")
+    g.add_argument("--window", type=_window, default=None, metavar="LO,HI", action=_Repeatable,
                    help="display window of the 8-bit pictures in data units (grey modes; "
                         "default: 0..full scale of the bit depth for integer data, else "
-                        "0..the 99.9th percentile of the volume)")
+                        "0..the 99.9th percentile of the volume); with --channels once for all "
+                        "channels or once per channel, in --channels order")
     g.add_argument("--variant", choices=("ndrange", "pipeline"), default=None,
                    help="kernel variant (default ndrange, or the --binary's); the pipeline runs "
                         "with emulated channels on PoCL and as concurrent tasks with real "
@@ -239,15 +273,135 @@ def add_input_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--spacing", type=_spacing, default=None, metavar="Z,Y,X",
                    help="voxel size in µm (overrides the file's; needed when it has none)")
     g.add_argument("--channel", type=int, default=None, help="channel of a multi-channel file (default 0)")
+    g.add_argument("--channels", type=_channels, default=None, metavar="C0,C1[,C2,C3]",
+                   help="render up to 4 channels together, each in its colour (e.g. 0,1; "
+                        "docs/channels.md)")
+    g.add_argument("--colors", "--colours", dest="colors", type=_colours, default=None,
+                   metavar="COLOUR,...",
+                   help="--channels: one colour per channel, in order: green, magenta, cyan, "
+                        "yellow, red, blue, grey/gray, white or #rrggbb (default "
+                        "green,magenta,cyan,yellow)")
     g.add_argument("--phantom-shape", type=_shape3, default=(40, 1024, 1024), metavar="ZxYxX",
                    help="shape of the built-in phantom when no STACK is given (default 40x1024x1024)")
     g.add_argument("--dtype", choices=("uint16", "uint8", "float32"), default="uint16",
                    help="dtype of the built-in phantom (default uint16, 12-bit)")
 
 
+#: What a command says for --channels until its multi-channel rendering is wired in.
+CHANNELS_NOT_WIRED = ("--channels: rendering several channels together is not available in this "
+                      "command yet (issue 13: the renderer's multi-channel support is being "
+                      "built); render one channel with --channel N")
+
+
+def check_channel_args(args) -> None:
+    """The channel options checked together, before any work (CliError, exit 2):
+    ``--channels`` not with ``--channel``; ``--colors`` only with ``--channels`` and one
+    colour per channel; ``--window``, ``--tf`` and ``--threshold`` given once, or (with
+    ``--channels``) once per channel."""
+    chans = getattr(args, "channels", None)
+    colours = getattr(args, "colors", None)
+    if chans is not None and getattr(args, "channel", None) is not None:
+        raise CliError("--channel picks one channel, --channels several: give one of them")
+    if colours is not None and chans is None:
+        raise CliError("--colors colours the channels of --channels; add --channels")
+    if chans is not None and colours is not None and len(colours) != len(chans):
+        raise CliError(f"--colors gives {len(colours)} colour(s) for {len(chans)} channel(s) "
+                       f"({','.join(map(str, chans))}); give one colour per channel, in "
+                       "--channels order")
+    for opt in ("window", "tf", "threshold"):
+        given = getattr(args, opt + "_all", None) or []
+        if len(given) <= 1:
+            continue
+        if chans is None:
+            raise CliError(f"--{opt} given {len(given)} times; one --{opt} per channel needs "
+                           "--channels (else give it once)")
+        if len(given) != len(chans):
+            raise CliError(f"--{opt} given {len(given)} times for {len(chans)} channel(s) "
+                           f"({','.join(map(str, chans))}): give it once for all channels or "
+                           "once per channel, in --channels order")
+
+
+def channel_settings_from_args(args, *, available: int | None = None, unit: float = 1.0,
+                               data=None, source: str | None = None):
+    """The :class:`lscem.channels.ChannelSettings` of ``--channels``, ``--colors``, and the
+    per-channel ``--window`` / ``--tf`` / ``--threshold`` (None without ``--channels``),
+    checked against ``--mode`` as :func:`mode_options` checks one channel.
+
+    ``available``: channels in the file (an index beyond is an error naming
+    ``source``); ``unit``: alpha's opacity unit (the smallest voxel spacing); ``data``:
+    the ``(c, z, y, x)`` channels read, for the default windows of the grey modes (each
+    channel's :func:`lscem.outputs.default_window`)."""
+    from ..channels import ChannelError, ChannelSettings
+
+    check_channel_args(args)
+    chans = getattr(args, "channels", None)
+    if chans is None:
+        return None
+    mode = args.mode
+    windows = getattr(args, "window_all", None) or ([args.window] if args.window else [])
+    tfs = getattr(args, "tf_all", None) or ([args.tf] if args.tf else [])
+    ths = getattr(args, "threshold_all", None) or (
+        [args.threshold] if args.threshold is not None else [])
+    if getattr(args, "tf_from", None) is not None:
+        raise CliError("--tf-from takes one channel's settings from a session report; it does "
+                       "not apply to --channels")
+    if ths and mode != "nearest":
+        raise CliError(f"--threshold is nearest's threshold; it does not apply to --mode {mode}")
+    if tfs and mode != "alpha":
+        raise CliError(f"--tf is alpha's transfer function; it does not apply to --mode {mode}")
+    if windows and mode == "alpha":
+        raise CliError("--window sets the grey modes' display windows; alpha's picture is "
+                       "its channels' colours (set them with --tf and --colors)")
+    parsed_tfs = [parse_tf(t, unit, colour="grey") for t in tfs]
+    if not windows and mode != "alpha" and data is not None:
+        from ..outputs import default_window as _default
+
+        windows = [_default(d) for d in data]
+    try:
+        return ChannelSettings.build(chans, colours=getattr(args, "colors", None),
+                                     windows=windows or None, tfs=parsed_tfs or None,
+                                     thresholds=ths or None, available=available,
+                                     source=source)
+    except ChannelError as e:
+        raise CliError(str(e)) from None
+
+
+def load_channels(args):
+    """(ChannelStack, ChannelSettings) of ``--channels`` from STACK (every check: the
+    options together, the file, its channel count): what a command renders in colour.
+    The built-in phantom has one channel."""
+    from ..io import read_channels
+
+    check_channel_args(args)
+    if args.stack is None:
+        if tuple(args.channels) != (0,):
+            raise CliError(f"--channels {','.join(map(str, args.channels))}: the built-in "
+                           "phantom has one channel (0); give a multi-channel STACK")
+        from ..io import ChannelStack
+        from ..phantom import PHANTOM_SPACING, phantom
+
+        data = phantom(tuple(args.phantom_shape), dtype=np.dtype(args.dtype))
+        cs = ChannelStack(data[None], (0,), tuple(args.spacing or PHANTOM_SPACING), "phantom",
+                          {"channels": 1})
+    else:
+        cs = read_channels(args.stack, args.channels, spacing=args.spacing)
+    if cs.spacing is None:
+        raise CliError(f"{args.stack}: the file records no (complete) voxel size; give "
+                       f"--spacing Z,Y,X in µm (known: {cs.metadata.get('partial_spacing')})")
+    settings = channel_settings_from_args(args, available=cs.metadata.get("channels"),
+                                          unit=min(cs.spacing), data=cs.data,
+                                          source=str(args.stack or "phantom"))
+    return cs, settings
+
+
 def load_input(args):
     """(Volume, description dict) from STACK or the built-in phantom."""
     from ..volume import Volume
+
+    check_channel_args(args)
+    if getattr(args, "channels", None) is not None:
+        load_channels(args)          # every check of the channels, then:
+        raise CliError(CHANNELS_NOT_WIRED)
 
     if args.stack is None:
         from ..phantom import PHANTOM_SPACING, phantom
@@ -323,8 +477,9 @@ def mode_options(args, vol, *, default_window: bool = True) -> dict:
             "shading": shading_from_args(args)}
 
 
-def parse_tf(spec: str, unit: float):
-    """``--tf LO,HI[,OPACITY]`` or ``--tf FILE.json`` as a TransferFunction."""
+def parse_tf(spec: str, unit: float, *, colour: str = "hot"):
+    """``--tf LO,HI[,OPACITY]`` or ``--tf FILE.json`` as a TransferFunction (a ramp's
+    colours: ``hot``, or ``grey`` for a channel shown in its own colour)."""
     import json as _json
 
     from ..render import DEFAULT_TF_OPACITY
@@ -354,7 +509,7 @@ def parse_tf(spec: str, unit: float):
         raise CliError(f"--tf needs LO < HI, got {spec!r}")
     if not 0 < opacity <= 1:
         raise CliError(f"--tf OPACITY must be in (0, 1], got {opacity:g}")
-    return TransferFunction.ramp(lo, hi, opacity=opacity, unit=unit)
+    return TransferFunction.ramp(lo, hi, opacity=opacity, unit=unit, colour=colour)
 
 
 def load_report_options(path) -> dict:

@@ -125,6 +125,11 @@ def _run(comm, args, state) -> int:
     rank, size = comm.Get_rank(), comm.Get_size()
     if args.repeat < 1:
         raise CliError("--repeat must be at least 1")
+    from .common import CHANNELS_NOT_WIRED, check_channel_args
+
+    check_channel_args(args)
+    if getattr(args, "channels", None) is not None:
+        raise CliError(CHANNELS_NOT_WIRED)
     if getattr(args, "attenuation", "off") != "off":
         # the whole-stack fit would need every rank's slice levels on one rank first
         raise CliError("--attenuation is not supported with render --mpi yet: compensate "
@@ -207,6 +212,12 @@ def _run(comm, args, state) -> int:
     return 0
 def acquire_mpi(args) -> int:
     """Entry point of ``lscem acquire --mpi`` (under mpiexec); returns the exit status."""
+    from .common import CHANNELS_NOT_WIRED, check_channel_args
+
+    # every rank alike, before any work
+    check_channel_args(args)
+    if getattr(args, "channels", None) is not None:
+        raise CliError(CHANNELS_NOT_WIRED)
     from mpi4py import MPI
 
     from ..cluster.compositing import abort_on_error
