@@ -3,8 +3,9 @@
 :func:`read_stack` reads TIFF (plain, ImageJ hyperstack, OME-TIFF, Zeiss LSM)
 and NumPy ``.npy`` files into a :class:`Stack`: a 3-D ``(z, y, x)`` array in
 native byte order plus its voxel spacing ``(z, y, x)`` in micrometres when the
-file records it.  Every problem with a file is reported as a
-:class:`StackError` that names the file.
+file records it; :func:`read_channels` reads up to four channels of it together
+into a :class:`ChannelStack` ``(c, z, y, x)`` (docs/channels.md).  Every problem
+with a file is reported as a :class:`StackError` that names the file.
 
 TIFF parsing is left to :mod:`tifffile`; this module only picks the series
 and channel, finds the voxel size in the format's metadata, and checks the
