@@ -1,4 +1,19 @@
-"""Volume layouts on the host: the plain linear stack and the cubic-bricked buffer.
+"""Volume layouts on the host: the plain linear stack, the slice-pair buffer and the
+cubic-bricked buffer.
+
+Slice-pair layout
+-----------------
+Entry ``(k, j, i)`` holds the voxel ``v[k, j, i]`` and the one below it, ``v[k+1, j,
+i]``: a 2-vector of the voxel type (uchar2, ushort2, float2 on the device), in an array
+of ``(nz-1) x ny x nx`` entries, entry layer ``k`` being the cell layer between slices
+``k`` and ``k+1``.  The array on the host is ``(nz_max-1, ny, nx, 2)``.  A trilinear
+sample in cell ``(i, j, k)`` reads entries ``(k, j, i)`` and ``(k, j, i+1)``, adjacent,
+with one read (four corners: both slices, both x), and entries ``(k, j+1, i..i+1)`` with
+a second: two reads of two entries per sample, against eight narrow reads (linear) or
+one of eight voxels (cubic).  Memory: 2x the raw volume, no padding.  Like the cubic
+layout it is built vectorised (:func:`pair_from_stack`) or slice by slice
+(:meth:`SlicePair.append`: slice ``k`` completes entry layer ``k-1``; the first slice
+writes a provisional layer 0 with both planes slice 0).
 
 Cubic-bricked layout
 --------------------
@@ -12,7 +27,7 @@ The array on the host is ``(NBz, NBy, NBx, B, B, B, 8)`` with ``NB = ceil((n-1)/
 
 Memory: 8 values per cell, so about 8x the raw volume, plus padding up to whole bricks
 (for 1024x1024x40 uint16 with B=8: 80 MiB raw, 650 MiB cubic).  The linear layout costs
-1x and needs eight reads per sample.
+1x and needs eight reads per sample, the slice-pair layout 2x (156 MiB) and two reads.
 
 Building is vectorised and works slice by slice: cell layer ``k`` (between slices ``k``
 and ``k+1``) depends on those two slices only, so appending slice ``k`` writes exactly
@@ -26,7 +41,8 @@ import math
 
 import numpy as np
 
-__all__ = ["CubicBricked", "cubic_from_stack", "cubic_to_stack", "LayoutError"]
+__all__ = ["CubicBricked", "cubic_from_stack", "cubic_to_stack", "SlicePair",
+           "pair_from_stack", "pair_to_stack", "LayoutError"]
 
 
 class LayoutError(ValueError):
@@ -166,4 +182,103 @@ def cubic_to_stack(cb: CubicBricked) -> np.ndarray:
     out[-1, :-1, -1] = c[-1, :, -1, 5]
     out[-1, -1, :-1] = c[-1, -1, :, 6]
     out[-1, -1, -1] = c[-1, -1, -1, 7]
+    return out
+
+
+class SlicePair:
+    """A slice-pair volume buffer, built whole or slice by slice.
+
+    Parameters
+    ----------
+    shape_yx : (int, int)
+        Slice shape; both at least 2.
+    nz_max : int
+        Slices the buffer can hold (at least 2): ``nz_max - 1`` entry layers.
+    dtype : numpy dtype
+        uint8, uint16 or float32.
+    """
+
+    def __init__(self, shape_yx, nz_max: int, dtype):
+        ny, nx = (int(s) for s in shape_yx)
+        if ny < 2 or nx < 2 or nz_max < 2:
+            raise LayoutError(f"pair layout needs at least 2 voxels per axis, "
+                              f"got (z, y, x) = ({nz_max}, {ny}, {nx})")
+        self.ny, self.nx, self.nz_max = ny, nx, int(nz_max)
+        self.dtype = np.dtype(dtype)
+        self.entries = np.zeros((self.nz_max - 1, ny, nx, 2), dtype=self.dtype)
+        self.nz = 0
+        self._last: np.ndarray | None = None
+
+    @property
+    def nbytes(self) -> int:
+        return self.entries.nbytes
+
+    @staticmethod
+    def nbytes_for(shape_zyx, dtype) -> int:
+        """Bytes a slice-pair buffer of this shape takes, without allocating it."""
+        nz, ny, nx = (int(n) for n in shape_zyx)
+        return max(nz - 1, 1) * ny * nx * 2 * np.dtype(dtype).itemsize
+
+    def _write_layer(self, k: int, s0: np.ndarray, s1: np.ndarray) -> None:
+        self.entries[k, ..., 0] = s0
+        self.entries[k, ..., 1] = s1
+
+    def append(self, slice_yx: np.ndarray) -> int:
+        """Append the next slice; return the entry layer written.
+
+        Slice k (k >= 1) completes entry layer k-1.  The first slice writes a provisional
+        entry layer 0 whose two planes are both slice 0 (as :meth:`CubicBricked.append`)."""
+        s = np.asarray(slice_yx)
+        if s.shape != (self.ny, self.nx):
+            raise LayoutError(f"slice shape {s.shape} does not match the volume's "
+                              f"(y, x) = ({self.ny}, {self.nx})")
+        if s.dtype != self.dtype:
+            raise LayoutError(f"slice dtype {s.dtype} does not match the volume's {self.dtype}")
+        if self.nz >= self.nz_max:
+            raise LayoutError(f"volume is full: it holds {self.nz_max} slices")
+        if self._last is None:
+            # Provisional entry layer 0 with both planes = slice 0, so that the plane
+            # z = 0 can be sampled before slice 1 arrives; slice 1 overwrites it.
+            written = 0
+            self._write_layer(0, s, s)
+        else:
+            written = self.nz - 1
+            self._write_layer(written, self._last, s)
+        self._last = s.copy()
+        self.nz += 1
+        return written
+
+    def layer_range(self, k: int) -> tuple[int, int]:
+        """Element range (in entries) of entry layer k: what to upload."""
+        per_layer = self.ny * self.nx
+        return k * per_layer, (k + 1) * per_layer
+
+    def flat(self) -> np.ndarray:
+        """The buffer as (entries, 2), the order the kernels read."""
+        return self.entries.reshape(-1, 2)
+
+
+def pair_from_stack(stack: np.ndarray) -> SlicePair:
+    """Build the slice-pair buffer of a whole (z, y, x) stack in one vectorised pass."""
+    stack = np.asarray(stack)
+    if stack.ndim != 3:
+        raise LayoutError(f"stack must be 3-D (z, y, x), got shape {stack.shape}")
+    nz, ny, nx = stack.shape
+    sp = SlicePair((ny, nx), nz, stack.dtype)
+    sp.entries[..., 0] = stack[:-1]
+    sp.entries[..., 1] = stack[1:]
+    sp.nz = nz
+    sp._last = stack[-1].copy()
+    return sp
+
+
+def pair_to_stack(sp: SlicePair) -> np.ndarray:
+    """Recover the (z, y, x) voxels from a slice-pair buffer (upper planes, then the last
+    layer's lower one)."""
+    nz = sp.nz
+    out = np.empty((nz, sp.ny, sp.nx), dtype=sp.dtype)
+    if nz == 0:
+        return out
+    out[:nz - 1] = sp.entries[:nz - 1, ..., 0]
+    out[nz - 1] = sp.entries[max(nz - 2, 0), ..., 1 if nz >= 2 else 0]
     return out

@@ -53,7 +53,7 @@ VOXEL_TYPES = {"uint8": 1, "uint16": 2, "float32": 4}
 MODES = ("mip", "minip", "average", "nearest", "alpha")
 
 #: Volume layouts.
-LAYOUTS = ("linear", "cubic")
+LAYOUTS = ("linear", "pair", "cubic")
 
 #: Ray march arithmetic.
 MARCHES = ("float", "fixed")
@@ -93,9 +93,11 @@ PARAMS: dict[str, Param] = {
         ),
         Param(
             "LAYOUT", "cubic",
-            "Volume layout: `linear` (plain z,y,x array, eight reads per sample) or "
-            "`cubic` (cubic-bricked: each cell stores its 2x2x2 neighbourhood, one wide "
-            "read per sample).",
+            "Volume layout: `linear` (plain z,y,x array, eight reads per sample; 1x the "
+            "raw volume), `pair` (slice pairs: each entry a voxel and the one below it, "
+            "two reads of two adjacent entries per sample; 2x) or `cubic` "
+            "(cubic-bricked: each cell stores its 2x2x2 neighbourhood, one wide read per "
+            "sample; about 8x).",
             lambda v: v in LAYOUTS, "one of " + ", ".join(LAYOUTS),
             choices=LAYOUTS,
         ),

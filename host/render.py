@@ -2,7 +2,7 @@
 
 >>> import lscem
 >>> vol = lscem.Volume(lscem.phantom((40, 256, 256)), spacing=(3.0, 0.5, 0.5))
->>> r = lscem.Renderer()                           # PoCL CPU device, NDRange, cubic
+>>> r = lscem.Renderer()                           # PoCL CPU device, NDRange, linear
 >>> frame = r.render(vol, lscem.View(rotate=(30, 20, 0), size=(256, 256)), mode="mip")
 >>> frame.image.shape
 (256, 256)
@@ -25,7 +25,7 @@ from . import binary as _binary
 from . import frame as _frame
 from . import launch as _launch
 from . import params as _params
-from .layout import CubicBricked, cubic_from_stack
+from .layout import CubicBricked, SlicePair, cubic_from_stack, pair_from_stack
 from .runtime import Runtime
 from .transfer import TransferFunction
 from .view import RayGeometry, View, ray_geometry
@@ -137,10 +137,21 @@ def default_tf_from(params: dict) -> TransferFunction:
 
 
 #: The kernels' index widths (kernels/include/sample.h): the linear layout addresses
-#: voxels with 32-bit signed offsets, the cubic layout its cells with 32-bit unsigned
-#: indices.  A volume past them is refused before anything is allocated.
+#: voxels with 32-bit signed offsets, the slice-pair layout its entries and the cubic
+#: layout its cells with 32-bit unsigned indices.  A volume past them is refused before
+#: anything is allocated.
 LINEAR_MAX_VOXELS = 2 ** 31 - 1
+PAIR_MAX_ENTRIES = 2 ** 32 - 1
 CUBIC_MAX_CELLS = 2 ** 32 - 1
+
+#: What each layout indexes (the unit of its index width) and how.
+_INDEX_UNITS = {"linear": ("voxels", "signed"), "pair": ("entries", "unsigned"),
+                "cubic": ("cells", "unsigned")}
+
+#: The layouts in the order a refusal names the one that fits: fewest volume reads per
+#: sample first (cubic one, pair two, linear eight), what a layout other than linear is
+#: asked for.
+_PREFERENCE = ("cubic", "pair", "linear")
 
 
 def layout_needs(shape_zyx, dtype, layout: str, brick: int) -> tuple[int, int, int]:
@@ -150,6 +161,9 @@ def layout_needs(shape_zyx, dtype, layout: str, brick: int) -> tuple[int, int, i
     if layout == "cubic":
         nbytes = CubicBricked.nbytes_for((nz, ny, nx), dtype, brick)
         return nbytes, nbytes // (8 * item), CUBIC_MAX_CELLS
+    if layout == "pair":
+        nbytes = SlicePair.nbytes_for((nz, ny, nx), dtype)
+        return nbytes, nbytes // (2 * item), PAIR_MAX_ENTRIES
     return nz * ny * nx * item, nz * ny * nx, LINEAR_MAX_VOXELS
 
 
@@ -159,35 +173,35 @@ def _size(nbytes: int) -> str:
 
 def check_layout_fits(rt: Runtime, shape_zyx, dtype, layout: str, brick: int) -> int:
     """The device bytes of the volume in ``layout``; RenderError (index widths) or
-    MemoryError (device memory) naming what was wrong and the layout, if any, that fits."""
+    MemoryError (device memory) naming what was wrong and the layout, if any, that fits
+    (of the others, the one with the fewest reads per sample: cubic, pair, linear)."""
     nz, ny, nx = (int(s) for s in shape_zyx)
     what = f"{nz}x{ny}x{nx} {np.dtype(dtype)}"
     nbytes, count, limit = layout_needs(shape_zyx, dtype, layout, brick)
-    other = "linear" if layout == "cubic" else "cubic"
-    o_bytes, o_count, o_limit = layout_needs(shape_zyx, dtype, other, brick)
     d = rt.device
     room = min(d.max_mem_alloc_size, d.global_mem_size)
     # a CPU device's buffers are host memory, beside the host's own copy of the cubic
-    # cells: both must fit what the machine has free
+    # cells or slice-pair entries: both must fit what the machine has free
     free = _host_available() if _is_cpu(d) else None
 
     def host_need(layout_, nbytes_):
-        return nbytes_ * (2 if layout_ == "cubic" else 1)
-
-    o_fits = o_count <= o_limit and o_bytes <= room and (
-        free is None or host_need(other, o_bytes) <= free)
+        return nbytes_ * (1 if layout_ == "linear" else 2)
 
     def alternative() -> str:
-        if o_fits:
-            return (f"the {other} layout fits ({_size(o_bytes)}, "
-                    f"{'cells' if other == 'cubic' else 'voxels'} within its index range): "
-                    f"layout={other!r} / --layout {other}")
+        for other in _PREFERENCE:
+            if other == layout:
+                continue
+            o_bytes, o_count, o_limit = layout_needs(shape_zyx, dtype, other, brick)
+            if o_count <= o_limit and o_bytes <= room and (
+                    free is None or host_need(other, o_bytes) <= free):
+                return (f"the {other} layout fits ({_size(o_bytes)}, "
+                        f"{_INDEX_UNITS[other][0]} within its index range): "
+                        f"layout={other!r} / --layout {other}")
         return ("no layout fits it on this device: split it over MPI ranks (render --mpi: "
                 "each rank holds and indexes only its slab) or render a smaller stack")
 
     if count > limit:
-        unit = "cells" if layout == "cubic" else "voxels"
-        bits = "unsigned" if layout == "cubic" else "signed"
+        unit, bits = _INDEX_UNITS[layout]
         raise RenderError(f"a {what} volume has {count} {unit} in the {layout} layout, more "
                           f"than the kernels' 32-bit {bits} indices address ({limit}); "
                           + alternative())
@@ -196,8 +210,9 @@ def check_layout_fits(rt: Runtime, shape_zyx, dtype, layout: str, brick: int) ->
                           f"than the device {d.name!r} allows ({_size(d.max_mem_alloc_size)} "
                           f"per buffer, {_size(d.global_mem_size)} in all); " + alternative())
     if free is not None and host_need(layout, nbytes) > free:
+        host_copy = {"cubic": "the host cells and ", "pair": "the host entries and "}.get(layout, "")
         raise MemoryError(f"the {layout} volume of {what} needs {_size(host_need(layout, nbytes))} "
-                          f"of this machine's memory ({'the host cells and ' if layout == 'cubic' else ''}"
+                          f"of this machine's memory ({host_copy}"
                           f"the CPU device's buffer), more than the {_size(free)} available; "
                           + alternative())
     return nbytes
@@ -232,7 +247,7 @@ class _DeviceVolume:
         nbytes = check_layout_fits(rt, (cap, ny, nx), vol.dtype, layout, brick)
         self.buffer = cl.Buffer(rt.context, cl.mem_flags.READ_ONLY, size=max(nbytes, 16))
         self.nbytes = nbytes
-        self.host: CubicBricked | None = None
+        self.host: CubicBricked | SlicePair | None = None
         self.nz = 0
         self.version = -1
         self.update(rt, vol)
@@ -252,6 +267,16 @@ class _DeviceVolume:
                         self._append(rt, data[:nz])
                 else:
                     self._append(rt, data[self.nz:nz])
+            elif self.layout == "pair":
+                if self.host is None or nz < self.nz:
+                    if nz >= 2 and vol.capacity == nz:
+                        self.host = pair_from_stack(data)
+                        cl.enqueue_copy(rt.queue, self.buffer, self.host.entries)
+                    else:
+                        self.host = SlicePair(data.shape[1:], vol.capacity, vol.dtype)
+                        self._append(rt, data[:nz])
+                else:
+                    self._append(rt, data[self.nz:nz])
             else:
                 row = data.shape[1] * data.shape[2] * data.itemsize
                 lo = 0 if nz < self.nz else self.nz
@@ -265,6 +290,14 @@ class _DeviceVolume:
         touched = []
         for s in slices:
             touched.append(self.host.append(s))
+        if self.layout == "pair":
+            # only the entry layers written: slice k completes layer k-1
+            item = 2 * self.host.dtype.itemsize
+            flat = self.host.flat()
+            for k in sorted(set(touched)):
+                a, b = self.host.layer_range(k)
+                cl.enqueue_copy(rt.queue, self.buffer, flat[a:b], dst_offset=a * item)
+            return
         item = 8 * self.host.dtype.itemsize
         flat = self.host.flat()
         for bz in sorted({k // self.brick for k in touched}):
@@ -309,10 +342,14 @@ class Renderer:
         (:mod:`lscem.launch`): with emulated channels on PoCL and other plain devices,
         as concurrent tasks joined by real channels where the kernels build for
         INTEL_FPGA (Intel's FPGA emulator, a board).
-    layout : {"auto", "cubic", "linear"}
-        Volume layout on the device.  ``auto``: linear on CPU devices (measured about
-        2x faster on PoCL: the cubic buffer is 8x larger and defeats the caches), cubic
-        elsewhere (one wide read per sample: what cache-less FPGA memory wants).
+    layout : {"auto", "linear", "pair", "cubic"}
+        Volume layout on the device (kernels/include/sample.h).  ``linear``: the plain
+        stack, eight reads per sample; ``pair``: slice pairs (each entry a voxel and the
+        one below it), two reads of two entries per sample, 2x the memory; ``cubic``:
+        cubic-bricked, one wide read per sample, about 8x.  ``auto``: linear on CPU
+        devices (measured about 2x faster on PoCL than cubic: the cubic buffer is 8x
+        larger and defeats the caches), cubic elsewhere (one wide read per sample: what
+        cache-less FPGA memory wants).
     preset : str, optional
         Build-parameter preset (:data:`lscem.params.PRESETS`); default
         :func:`default_preset` for the device.

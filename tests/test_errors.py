@@ -84,12 +84,13 @@ def test_volume_larger_than_device_memory_is_refused_before_allocating(runtime, 
 
     monkeypatch.setattr(r.rt, "device", Tiny(r.rt.device))
     vol = lscem.Volume(np.zeros((20, 64, 64), np.uint16))     # cubic: ~1.3 MiB > 1 MiB
+    # of the layouts that fit, the one with the fewest reads per sample is named: pair
     with pytest.raises(MemoryError, match=r"cubic volume buffer .* needs 1\.\d MiB, more than "
-                       r"the device .* the linear layout fits \(0\.2 MiB"):
+                       r"the device .* the pair layout fits \(0\.3 MiB"):
         r.render(vol, lscem.View(size=(8, 8)))
-    big = lscem.Volume(np.zeros((80, 64, 64), np.uint16))     # linear 0.6 MiB, cubic 5 MiB
+    big = lscem.Volume(np.zeros((80, 64, 64), np.uint16))     # linear 0.6, pair 1.2, cubic 5 MiB
     limit = 1 << 19
-    for layout in ("linear", "cubic"):
+    for layout in ("linear", "pair", "cubic"):
         with pytest.raises(MemoryError, match=r"no layout fits it on this device: split it over "
                                               r"MPI ranks"):
             Renderer(runtime=r.rt, layout=layout).render(big, lscem.View(size=(8, 8)))
@@ -130,8 +131,16 @@ def test_index_widths_are_checked_before_allocating(runtime, monkeypatch):
     monkeypatch.setattr(render_mod, "CUBIC_MAX_CELLS", cells - 1)
     monkeypatch.setattr(render_mod, "LINEAR_MAX_VOXELS", 2 ** 40)
     with pytest.raises(lscem.RenderError, match=r"cells in the cubic layout, more than the "
-                       r"kernels' 32-bit unsigned indices .* the linear layout fits"):
+                       r"kernels' 32-bit unsigned indices .* the pair layout fits \(4\.00 GiB, "
+                       r"entries within its index range\)"):
         Renderer(runtime=r.rt, layout="cubic").render(vol, lscem.View(size=(8, 8)))
+    # the slice-pair layout's limit likewise: (2049 - 1) entry layers of 1024^2 entries
+    nbytes, entries, limit = render_mod.layout_needs((2049, 1024, 1024), np.uint8, "pair", 8)
+    assert entries == 2048 * 1024 * 1024 and limit == 2 ** 32 - 1 and nbytes == 2 * entries
+    monkeypatch.setattr(render_mod, "PAIR_MAX_ENTRIES", entries - 1)
+    with pytest.raises(lscem.RenderError, match=r"2147483648 entries in the pair layout, more "
+                       r"than the kernels' 32-bit unsigned indices .* the linear layout fits"):
+        Renderer(runtime=r.rt, layout="pair").render(vol, lscem.View(size=(8, 8)))
 
 
 def test_no_opencl_platform_says_how_to_get_pocl(monkeypatch):
@@ -155,11 +164,16 @@ def test_cpu_device_needs_the_host_memory_too(runtime, monkeypatch):
 
     if not render_mod._is_cpu(runtime.device):
         pytest.skip("the host-memory rule is for CPU devices")
-    vol = lscem.Volume(np.zeros((40, 64, 64), np.uint16))   # linear 320 KiB, cubic 2.5 MiB x 2
-    monkeypatch.setattr(render_mod, "_host_available", lambda: 2 << 20)
+    vol = lscem.Volume(np.zeros((40, 64, 64), np.uint16))   # linear 320 KiB, pair 624 KiB x 2,
+    monkeypatch.setattr(render_mod, "_host_available", lambda: 2 << 20)   # cubic 2.5 MiB x 2
     with pytest.raises(MemoryError, match=r"cubic volume of .* needs 5\.\d MiB of this "
                        r"machine's memory \(the host cells and the CPU device's buffer\), "
-                       r"more than the 2\.0 MiB available; the linear layout fits"):
+                       r"more than the 2\.0 MiB available; the pair layout fits"):
         Renderer(runtime=runtime, layout="cubic").render(vol, lscem.View(size=(8, 8)))
+    monkeypatch.setattr(render_mod, "_host_available", lambda: 1 << 20)
+    with pytest.raises(MemoryError, match=r"pair volume of .* needs 1\.2 MiB of this "
+                       r"machine's memory \(the host entries and the CPU device's buffer\), "
+                       r"more than the 1\.0 MiB available; the linear layout fits"):
+        Renderer(runtime=runtime, layout="pair").render(vol, lscem.View(size=(8, 8)))
     img = Renderer(runtime=runtime, layout="linear").render(vol, lscem.View(size=(8, 8))).image
     assert img.shape == (8, 8)

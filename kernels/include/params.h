@@ -15,8 +15,8 @@
 #endif
 
 /* LAYOUT */
-#if defined(LAYOUT_LINEAR) + defined(LAYOUT_CUBIC) != 1
-#error "exactly one of -DLAYOUT_LINEAR, -DLAYOUT_CUBIC is required"
+#if defined(LAYOUT_LINEAR) + defined(LAYOUT_PAIR) + defined(LAYOUT_CUBIC) != 1
+#error "exactly one of -DLAYOUT_LINEAR, -DLAYOUT_PAIR, -DLAYOUT_CUBIC is required"
 #endif
 
 /* MARCH */

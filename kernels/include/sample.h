@@ -1,12 +1,26 @@
 /*
  * sample.h -- trilinear sample fetch, shared by every kernel variant.
  *
- * Two layouts (-DLAYOUT_LINEAR or -DLAYOUT_CUBIC) of one volume of voxel_t
- * (-DVOXEL_TYPE_UINT8 / _UINT16 / _FLOAT32):
+ * Three layouts (-DLAYOUT_LINEAR, -DLAYOUT_PAIR or -DLAYOUT_CUBIC) of one volume of
+ * voxel_t (-DVOXEL_TYPE_UINT8 / _UINT16 / _FLOAT32):
  *
  *   linear   vol[(k * ny + j) * nx + i]: the plain z, y, x array.  A sample reads the
  *            eight corners of its cell with eight narrow loads from four rows in two
- *            slices: on an FPGA, eight bursts to DDR.
+ *            slices: on an FPGA, eight bursts to DDR.  Offsets are 32-bit signed: up to
+ *            2^31 - 1 voxels.
+ *   pair     slice pairs: entry (k, j, i) = (v[k, j, i], v[k+1, j, i]), a voxel and the
+ *            one below it, as a voxel2_t (uchar2: 2 bytes, ushort2: 4, float2: 8), in an
+ *            (nz-1) x ny x nx array, entry layer k being the cell layer between slices
+ *            k and k+1.  Entries (k, j, i) and (k, j, i+1) are adjacent, so one read of
+ *            two entries (voxel4_t: .s0 = v[k,j,i], .s1 = v[k+1,j,i], .s2 = v[k,j,i+1],
+ *            .s3 = v[k+1,j,i+1]) yields four corners of the cell, row j of both
+ *            slices; a second read at entry + nx yields row j+1: two reads of two
+ *            entries (8 words) per sample, two bursts on an FPGA, at 2x the raw volume's
+ *            memory.  The read is aligned to one entry, not two, so CPU builds read it
+ *            through a voxel4_t typedef aligned like a voxel2_t (pair4_t: declared, not
+ *            misaligned; one unaligned vector load on x86) and FPGA builds with vload4,
+ *            a vector load of voxel_t alignment.  Entry indices are 32-bit unsigned: up
+ *            to 2^32 - 1 entries.
  *   cubic    one cell per voxel of the (nz-1)(ny-1)(nx-1) cell grid, holding the cell's
  *            2x2x2 corner neighbourhood contiguously (corner c = dz*4 + dy*2 + dx), so one
  *            wide load (uchar8: 8 bytes, ushort8: 16 bytes, float8: 32 bytes) yields all
@@ -15,11 +29,14 @@
  *            arithmetically, with BRICK a power of two so that / and % are shifts and
  *            masks: cheaper in logic than the thesis renderer's three per-axis lookup
  *            tables, which cost block RAM and three extra reads per sample.  The price is
- *            memory: about 8x the raw volume (plus padding to whole bricks).
+ *            memory: about 8x the raw volume (plus padding to whole bricks).  Cell
+ *            indices are 32-bit unsigned: up to 2^32 - 1 cells.
  *
  * A packet of LANES samples is fetched at once: the address arithmetic and the
  * interpolation are lane-wise (SIMD on a CPU), the loads are one per lane and corner
- * (linear) or one wide load per lane (cubic).
+ * (linear), two per lane (pair) or one wide load per lane (cubic).  Every layout hands
+ * the same eight corners to the same interpolation, in the same order, so all three
+ * give bit-identical images.
  *
  * Positions are clamped to the box of the buffer, so rounding in the march can never
  * read outside it; the cell index is clamped to n-2 so the upper face interpolates with
@@ -34,20 +51,28 @@
 
 #if defined(VOXEL_TYPE_UINT8)
 typedef uchar voxel_t;
+typedef uchar2 voxel2_t;
+typedef uchar4 voxel4_t;
 typedef uchar8 voxel8_t;
 typedef intL gatherL;            /* lanes gathered as integers, converted once */
 #elif defined(VOXEL_TYPE_UINT16)
 typedef ushort voxel_t;
+typedef ushort2 voxel2_t;
+typedef ushort4 voxel4_t;
 typedef ushort8 voxel8_t;
 typedef intL gatherL;
 #else
 typedef float voxel_t;
+typedef float2 voxel2_t;
+typedef float4 voxel4_t;
 typedef float8 voxel8_t;
 typedef floatL gatherL;
 #endif
 
 #if defined(LAYOUT_CUBIC)
 #define VOLUME_ARG __global const voxel8_t* restrict vol
+#elif defined(LAYOUT_PAIR)
+#define VOLUME_ARG __global const voxel2_t* restrict vol
 #else
 #define VOLUME_ARG __global const voxel_t* restrict vol
 #endif
@@ -68,6 +93,9 @@ static inline uintL cubic_cell_index(uintL i, uintL j, uintL k, uint nbx, uint n
 #if defined(LAYOUT_CUBIC)
 #define WORDS_PER_SAMPLE 8   /* one wide read of eight voxel_t */
 #define READS_PER_SAMPLE 1
+#elif defined(LAYOUT_PAIR)
+#define WORDS_PER_SAMPLE 8   /* two reads of two entries (four voxel_t) */
+#define READS_PER_SAMPLE 2
 #elif PAIR_READS && !defined(VOXEL_TYPE_FLOAT32)
 #define WORDS_PER_SAMPLE 8   /* four reads of two voxel_t */
 #define READS_PER_SAMPLE 4
@@ -135,6 +163,25 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
         PUT(g0, w.s0); PUT(g1, w.s1); PUT(g2, w.s2); PUT(g3, w.s3);
         PUT(g4, w.s4); PUT(g5, w.s5); PUT(g6, w.s6); PUT(g7, w.s7);
     }
+#elif defined(LAYOUT_PAIR)
+    /* Two entries per read, aligned to one entry (see the header): row j of slices k and
+     * k+1 from entry e, row j+1 from entry e + nx; the components go to the corners
+     * dz*4 + dy*2 + dx that the linear and cubic layouts fill. */
+#if defined(INTEL_FPGA) || defined(XILINX_FPGA)
+#define PAIR_ROW(e) vload4(0, (__global const voxel_t*)(vol + (e)))
+#else
+    typedef voxel4_t __attribute__((aligned(2 * sizeof(voxel_t)))) pair4_t;
+#define PAIR_ROW(e) (*(__global const pair4_t*)(vol + (e)))
+#endif
+    const uint sy = (uint)f->nx;
+    uintL e = (cvt_uintL(c.k) * (uint)f->ny + cvt_uintL(c.j)) * sy + cvt_uintL(c.i);
+    UNROLL
+    for (int l = 0; l < LANES; l++) {
+        voxel4_t a = PAIR_ROW(LU(e, l)), b = PAIR_ROW(LU(e, l) + sy);
+        PUT(g0, a.s0); PUT(g4, a.s1); PUT(g1, a.s2); PUT(g5, a.s3);
+        PUT(g2, b.s0); PUT(g6, b.s1); PUT(g3, b.s2); PUT(g7, b.s3);
+    }
+#undef PAIR_ROW
 #elif PAIR_READS && !defined(VOXEL_TYPE_FLOAT32)
     /* PAIR_READS (CPU builds): the two x-neighbours of a row are adjacent, so one read
      * of twice the voxel width gets both, packed (first voxel in the low bits on a
