@@ -381,7 +381,26 @@ class RenderBench(Benchmark):
         entry["model"] = _model.predict_all(samples=int(f.samples), rays=entry["rays"],
                                             mode=self.mode, layout=self.layout,
                                             dtype=self.dtype, counted_bytes=counted)
+        entry["volume_layout"] = layout_summary(self.r, self.vol, f)
         return entry
+
+
+def layout_summary(r, vol, f) -> dict:
+    """What the frame's layout costs: device bytes of the volume buffer and per voxel
+    (and against the raw volume), and the volume reads and words one sample makes (the
+    kernel's loop table, kernels/raycast_pipeline.loops.json; the instrumented build
+    counts them: the access rows)."""
+    layout = f.layout
+    nbytes = int(r.device_volume(vol).nbytes)
+    voxels = int(vol.capacity) * int(vol.shape[1]) * int(vol.shape[2])
+    reads, per_read = _model.volume_reads(layout)
+    if layout == "linear" and f.params.get("PAIR_READS") == 1 and vol.dtype != np.float32:
+        reads, per_read = reads // 2, per_read * 2     # sample.h: CPU builds' paired reads
+    fetches = 7 if f.shading is not None else 1
+    return {"layout": layout, "device_bytes": nbytes,
+            "bytes_per_voxel": nbytes / voxels if voxels else None,
+            "memory_vs_raw": nbytes / (voxels * vol.dtype.itemsize) if voxels else None,
+            "reads_per_sample": reads * fetches, "words_per_sample": reads * per_read * fetches}
 
 
 class NativeBench(Benchmark):
@@ -494,6 +513,12 @@ class TransferBench(Benchmark):
                 t = time.perf_counter()
                 self.host = cubic_from_stack(ds.stack, PRESETS["pocl"]["BRICK"]).cells
                 self.layout_ms = (time.perf_counter() - t) * 1e3
+            elif self.what == "pair":
+                from lscem.layout import pair_from_stack
+
+                t = time.perf_counter()
+                self.host = pair_from_stack(ds.stack).entries
+                self.layout_ms = (time.perf_counter() - t) * 1e3
             else:
                 self.host = np.ascontiguousarray(ds.stack)
                 self.layout_ms = None
@@ -535,7 +560,10 @@ class TransferBench(Benchmark):
             med = entry["median"]
             entry["gb_per_s"] = self.host.nbytes / (med * 1e6) if med else None
             if self.layout_ms is not None:
-                entry["cubic_layout_build_ms"] = self.layout_ms
+                entry[f"{self.what}_layout_build_ms"] = self.layout_ms
+            if self.direction == "upload":
+                voxels = int(np.prod(self.shape))
+                entry["bytes_per_voxel"] = self.host.nbytes / voxels
         return entry
 
 

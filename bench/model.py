@@ -15,8 +15,9 @@ memory ports, the float latencies that a named II stands for.  For a frame of
                      / (lanes * cu)
     memory words   = samples * words_per_sample
         words_per_sample = volume reads per lane * ceil(voxels per read * itemsize * 8
-                           / bus_bits)   (cubic: one read of 8 voxels; linear: eight
-                           narrow reads, one bus word each: no coalescing, no cache)
+                           / bus_bits)   (cubic: one read of 8 voxels; pair: two reads
+                           of 4 voxels, two entries each; linear: eight narrow reads, one
+                           bus word each: no coalescing, no cache)
     memory seconds = memory words * bus_bytes / (ports * port_GB/s * efficiency)
     frame seconds  = max(compute cycles / clock, memory seconds)
 
@@ -40,7 +41,7 @@ import json
 import math
 
 __all__ = ["Target", "TARGETS", "predict", "predict_all", "assumptions_table", "MODEL_LABEL",
-           "loops", "loop_ii", "frame_ii", "words_per_sample", "loops_table"]
+           "loops", "loop_ii", "frame_ii", "words_per_sample", "volume_reads", "loops_table"]
 
 MODEL_LABEL = "FPGA model (prediction, not a measurement)"
 
@@ -141,6 +142,13 @@ def frame_ii(target: Target, mode: str, march: str | None = None) -> int:
     march = march or target.march()
     return max(int(loop_ii(lb, mode=mode, march=march, target=target))
                for lb in loops()["per_sample_loops"])
+
+
+def volume_reads(layout: str) -> tuple[int, int]:
+    """(reads, voxels per read) one lane-sample makes in ``layout`` (the MARCH loop's
+    memory row): cubic (1, 8), pair (2, 4), linear (8, 1)."""
+    mem = _loop("MARCH")["memory"]
+    return int(mem["volume_reads_per_lane"][layout]), int(mem["voxels_per_read"][layout])
 
 
 def words_per_sample(layout: str, dtype: str, bus_bits: int) -> int:

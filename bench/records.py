@@ -213,8 +213,9 @@ def markdown_table(records: Iterable[dict], *, groups: Iterable[str] | None = No
                    "PoCL times are CPU emulation, model columns a prediction (see the model's assumptions).")
         out.append("")
         out.append("| benchmark | label | median ms [min–max] | Msamples/s | vs native C | "
+                   "volume B/voxel, reads/words per sample | "
                    "validation err | S10 model fps | U280 model fps | status |")
-        out.append("|---|---|---|---|---|---|---|---|---|")
+        out.append("|---|---|---|---|---|---|---|---|---|---|")
         for e in res:
             med = e.get("median")
             ms = f"{_fmt(med)} [{_fmt(e.get('min'))}–{_fmt(e.get('max'))}]" if med else "–"
@@ -235,14 +236,31 @@ def markdown_table(records: Iterable[dict], *, groups: Iterable[str] | None = No
             s10 = _fmt(m.get("stratix10", {}).get("fps")) if m else "–"
             u280 = _fmt(m.get("alveo-u280", {}).get("fps")) if m else "–"
             out.append(f"| {e.get('name')} | {e.get('label', '')} | {ms} | {_fmt(thr)} | {ratio} | "
-                       f"{err} | {s10} | {u280} | {e.get('status')} |")
+                       f"{_layout_cell(e)} | {err} | {s10} | {u280} | {e.get('status')} |")
         for s in rec.get("skipped", []):
-            out.append(f"| {s.get('name')} | skipped | – | – | – | – | – | – | {s.get('reason')} |")
+            out.append(f"| {s.get('name')} | skipped | – | – | – | – | – | – | – | {s.get('reason')} |")
         out.append("")
         out.append("'vs native C': native vectorised C time / this time for the same mode, "
                    "dtype, volume, image and view (>1: faster than native C).")
         out.append("")
     return "\n".join(out)
+
+
+def _layout_cell(e: dict) -> str:
+    """A render row's volume layout: device bytes per voxel, the reads and words one
+    sample makes by the kernel's table, and (instrumented rows) as counted."""
+    lay = e.get("volume_layout")
+    if not lay:
+        return "–"
+    cell = (f"{lay['layout']}: {_fmt(lay.get('bytes_per_voxel'))} B, "
+            f"{lay.get('reads_per_sample')} / {lay.get('words_per_sample')}")
+    acc = e.get("access") or {}
+    if "volume_reads_per_sample" in acc:
+        words = acc.get("volume_bytes_per_sample")
+        item = {"uint8": 1, "uint16": 2, "float32": 4}.get(e.get("params", {}).get("dtype"), 0)
+        cell += f" (counted {_fmt(acc['volume_reads_per_sample'])}"
+        cell += f" / {_fmt(words / item)})" if words is not None and item else ")"
+    return cell
 
 
 # ------------------------------------------------------------------- plots

@@ -13,7 +13,8 @@ own thread), depth 1 on a small frame, and the NDRange kernel on the same device
 emulator timings say what the emulator costs, not what a board would do.
 
 Both contain: the matrix variant (ndrange, pipeline) x layout (cubic, linear) x mode x
-view (axis-aligned, 30/20 degrees oblique) [x dtype in the full suite], a dtype sweep,
+view (axis-aligned, 30/20 degrees oblique) [x dtype in the full suite] and the
+slice-pair layout's MIP and alpha oblique rows beside it, a dtype sweep,
 the native C baseline (vectorised and scalar, MIP and alpha with and without early
 termination), empty-space skipping and access counts where the renderer has them,
 scaling with image size, brick size, compute units, threads (PoCL in subprocesses with
@@ -160,6 +161,10 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
                     for layout in ("cubic", "linear"):
                         add(RenderBench, variant=variant, layout=layout, mode=mode, dtype=dtype,
                             shape=S, size=W, rotate=rot)
+                    # the slice-pair layout where it is compared: MIP and alpha, oblique
+                    if rot == OBLIQUE and mode in ("mip", "alpha"):
+                        add(RenderBench, variant=variant, layout="pair", mode=mode, dtype=dtype,
+                            shape=S, size=W, rotate=rot)
     # -- dtypes (quick: a sweep on MIP and alpha)
     if len(cfg.dtypes_matrix) == 1:
         for dtype in ("uint8", "float32"):
@@ -198,12 +203,14 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
         else:
             items.append(Item(name, make=lambda: PairedBench(a, b, name)))
 
-    for layout in ("cubic", "linear"):
+    # the slice-pair layout's goal rows in the full suite (the quick one stays short)
+    goal_layouts = ("cubic", "linear") + (("pair",) if cfg.name == "full" else ())
+    for layout in goal_layouts:
         pair(f"goal/ndrange-{layout}-mip-oblique-vs-native-vector",
              RenderBench(ctx, variant="ndrange", layout=layout, mode="mip", shape=S, size=W),
              NativeBench(ctx, mode="mip", shape=S, size=W))
     skip_ok = not features.get("skip")
-    for layout in ("cubic", "linear"):
+    for layout in goal_layouts:
         for ert_native, tag in ((2.0, "brute-force"), (None, "native-ert")):
             pair(f"goal/ndrange-{layout}-alpha{'-skip' if skip_ok else ''}-ert-vs-native-vector-{tag}",
                  RenderBench(ctx, variant="ndrange", layout=layout, mode="alpha", shape=S,
@@ -222,7 +229,7 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
                     items.append(Item(b.name, skip=features["skip"]))
                 else:
                     items.append(Item(b.name, make=lambda b=b: b))
-    for layout in ("cubic", "linear"):
+    for layout in ("cubic", "pair", "linear"):
         for mode in ("mip", "alpha"):
             for skip in (False, True):
                 b = RenderBench(ctx, variant="ndrange", layout=layout, mode=mode, shape=S, size=W,
@@ -289,7 +296,7 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
         else:
             items.append(Item(b.name, make=lambda b=b: b))
     # -- overheads
-    for what in ("linear", "cubic"):
+    for what in ("linear", "pair", "cubic"):
         add(TransferBench, direction="upload", what=what, shape=S)
     add(TransferBench, direction="download", what="image", size=W)
     if cfg.big_shape:

@@ -220,6 +220,8 @@ def tiny_record(ctx, tmp_path_factory):
     from lscem.bench.suites import run_suite
 
     rec = run_suite("tiny", ctx=ctx, only=["ndrange/cubic/mip/uint16/6x24x20/16x12/oblique",
+                                           "ndrange/linear/mip/uint16/6x24x20/16x12/oblique",
+                                           "ndrange/pair/mip/uint16/6x24x20/16x12/oblique",
                                            "native-vector/linear/mip/uint16/6x24x20/16x12/oblique",
                                            "scaling", "transfer/", "empty-kernel", "goal/ndrange-cubic-mip",
                                            "build/warm/raycast_ndrange", "skip", "accumulate"])
@@ -250,6 +252,37 @@ def test_record_has_required_fields(tiny_record):
     for s in loaded["skipped"]:
         assert s["reason"]
     json.dumps(loaded)
+
+
+def test_record_rows_carry_each_layouts_memory_and_reads(tiny_record):
+    """Render rows say what their layout costs: device bytes per voxel (linear 1x the raw
+    volume, pair 2x less one slice, cubic about 8x), reads and words per sample by the
+    kernel's table (the pocl preset's linear build pairs its reads: PAIR_READS=1), and
+    the instrumented rows count at least as many (lanes march the union of their ranges)."""
+    rec, _ = tiny_record
+    rows = {e["name"]: e for e in rec["results"]}
+    base = "ndrange/{}/mip/uint16/6x24x20/16x12/oblique"
+    want = {"linear": (4, 8), "pair": (2, 8), "cubic": (1, 8)}    # linear: PAIR_READS=1
+    ratio = {}
+    for layout, (reads, words) in want.items():
+        lay = rows[base.format(layout)]["volume_layout"]
+        assert lay["layout"] == layout
+        assert (lay["reads_per_sample"], lay["words_per_sample"]) == (reads, words)
+        assert lay["bytes_per_voxel"] == lay["device_bytes"] / (6 * 24 * 20)
+        ratio[layout] = lay["memory_vs_raw"]
+        counted = rows[base.format(layout) + "/COUNT_ACCESS=1"]["access"]
+        assert counted["volume_reads_per_sample"] >= reads
+        assert counted["volume_bytes_per_sample"] >= 2 * words
+        assert counted["volume_bytes_per_sample"] == \
+            pytest.approx(2 * words / reads * counted["volume_reads_per_sample"])
+    assert ratio["linear"] == 1.0 and ratio["pair"] == pytest.approx(2 * 5 / 6)
+    assert ratio["cubic"] > 7
+    for what, bpv in (("linear", 2.0), ("pair", 4 * 5 / 6)):
+        e = rows[f"transfer/upload/{what}/6x24x20/uint16"]
+        assert e["bytes_per_voxel"] == pytest.approx(bpv)
+    assert rows["transfer/upload/pair/6x24x20/uint16"]["pair_layout_build_ms"] >= 0
+    text = records.markdown_table([rec])
+    assert "| pair: 3.3 B, 2 / 8 (counted" in text
 
 
 def test_table_and_plots(tiny_record, tmp_path):
