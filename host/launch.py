@@ -217,7 +217,8 @@ class EmulatedPipeline(Strategy):
     def _channels_for(self, values, tile: int, steps: int) -> dict[str, EmulatedChannel]:
         num_cu = values["NUM_CU"]
         per_cu = -(-tile // num_cu)
-        key = (num_cu, values["LANES"], per_cu, steps)
+        # the element sizes too: a shaded frame's samples are three times as wide
+        key = (num_cu, values["LANES"], values.get("SHADE", 0), per_cu, steps)
         ch = self._channels.get(key)
         if ch is None:
             for k in [k for k in self._channels if k[0] != "sizes"]:

@@ -58,11 +58,32 @@ def test_pipeline_and_ndrange_are_bit_identical(runtime, mode, skip):
         stack[:, :, :12] = 0
     vol = lscem.Volume(stack, (1.7, 0.6, 0.5))
     view = lscem.View(rotate=(25, -30, 15), size=(37, 27))
-    for layout in ("cubic", "linear"):
+    for layout in params.LAYOUTS:
         a = lscem.Renderer(runtime=runtime, layout=layout, skip=skip).render(vol, view, mode, **_kw(mode))
         b = lscem.Renderer(runtime=runtime, layout=layout, skip=skip, variant="pipeline").render(
             vol, view, mode, **_kw(mode))
         np.testing.assert_array_equal(a.partial, b.partial)
+
+
+def test_emulated_channels_follow_the_element_size(runtime):
+    """A shaded frame's samples (value, N.L, |g|) are three times as wide as an unshaded
+    one's: a renderer that draws both at the same view and tile must not reuse the
+    narrower channel buffers (it did: the kernel then wrote past them, corrupting the
+    host heap)."""
+    vol = lscem.Volume(smooth_volume((16, 24, 32), np.uint16), (1.0, 1.0, 1.0))
+    view = lscem.View(size=(32, 24), rotate=(20, 10, 0))
+    kw = {"tf": lscem.TransferFunction.ramp(800, 3500, opacity=0.2), "ert": 2.0}
+    r = lscem.Renderer(runtime=runtime, variant="pipeline", LANES=1)
+    r.render(vol, view, "alpha", **kw)
+    got = r.render(vol, view, "alpha", shading=lscem.Shading(), **kw)
+    sizes = r.strategy._channel_sizes(got.params)
+    # the one set of channels the strategy keeps is the one the shaded frame ran on
+    (used,) = [ch for k, ch in r.strategy._channels.items() if k[0] != "sizes"]
+    for ch in used.values():
+        assert ch.data.size >= sizes[ch.name] * ch.capacity * ch.num_cu, ch.name
+    fresh = lscem.Renderer(runtime=runtime, variant="pipeline", LANES=1)
+    np.testing.assert_array_equal(got.partial,
+                                  fresh.render(vol, view, "alpha", shading=lscem.Shading(), **kw).partial)
 
 
 def test_host_and_kernel_argument_lists_must_agree(runtime, monkeypatch):
