@@ -121,6 +121,28 @@ def test_linear_layout(emu, runtime, vol, mode):
     _assert_same(got, _reference(runtime, vol, view, mode, layout="linear"), vol)
 
 
+@pytest.mark.parametrize("mode", ["mip", "alpha", "nearest"])
+def test_pair_layout(emu, runtime, vol, mode):
+    """The slice-pair layout's FPGA read (vload4 of two adjacent entries) in the device
+    pipeline: PoCL's pair image, which is the linear layout's bit for bit."""
+    view = lscem.View(rotate=(-25.0, 40.0, 10.0), size=SIZE)
+    got = _emu_renderer(emu, layout="pair").render(vol, view, mode, **_kw(mode))
+    assert got.layout == "pair" and got.params["LAYOUT"] == "pair"
+    ref = _reference(runtime, vol, view, mode, layout="pair")
+    _assert_same(got, ref, vol)
+    np.testing.assert_array_equal(
+        ref.partial, _reference(runtime, vol, view, mode, layout="linear").partial)
+
+
+def test_pair_layout_ndrange_on_the_emulator(emu, runtime, vol):
+    """The NDRange kernel of the -DINTEL_FPGA build reads the pair layout alike."""
+    view = lscem.View(rotate=OBLIQUE, size=SIZE)
+    got = lscem.Renderer(runtime=emu, variant="ndrange", layout="pair").render(vol, view, "alpha",
+                                                                               tf=_tf())
+    assert "-DINTEL_FPGA" in emu.options(got.params)
+    _assert_same(got, _reference(runtime, vol, view, "alpha", layout="pair"), vol)
+
+
 @pytest.mark.parametrize("mode", ["alpha", "nearest", "mip"])
 def test_skipping_on(emu, runtime, mode):
     data = smooth_volume(SHAPE, np.uint16, seed=5)
@@ -152,9 +174,10 @@ def test_channel_depth_extremes(emu, runtime, depth):
     _assert_same(got, _reference(runtime, v, view, "alpha"), v)
 
 
-@pytest.mark.parametrize("mode,rotate", [("mip", (20.0, 30.0, 0.0)),        # slab behind
-                                         ("alpha", (160.0, 20.0, 0.0))])    # slab in front
-def test_accumulation_through_the_device_pipeline(emu, runtime, mode, rotate):
+@pytest.mark.parametrize("mode,rotate,layout", [("mip", (20.0, 30.0, 0.0), "cubic"),   # behind
+                                                ("alpha", (160.0, 20.0, 0.0), "cubic"),  # in front
+                                                ("mip", (20.0, 30.0, 0.0), "pair")])
+def test_accumulation_through_the_device_pipeline(emu, runtime, mode, rotate, layout):
     """After every slice the accumulated image equals PoCL's full render of the slices
     so far (behind: rays continue from the image; in front: the slab goes over it;
     tolerances as tests/test_accumulate.py: the march starts at P + n0*D rather than
@@ -164,7 +187,7 @@ def test_accumulation_through_the_device_pipeline(emu, runtime, mode, rotate):
     below = lscem.ray_geometry(view, stack.shape, SPACING).dstep[2] < 0
     assert below == (mode == "alpha")
     kw = {"tf": _tf(), "ert": 2.0} if mode == "alpha" else {}
-    r = _emu_renderer(emu)
+    r = _emu_renderer(emu, layout=layout)
     live = lscem.Volume.growing(stack.shape[1:], len(stack), stack.dtype, SPACING)
     acc = Accumulator(r, live, view, mode, **kw)
     ref_r = lscem.Renderer(runtime=runtime, variant="ndrange", layout=r.layout, MARCH="fixed")

@@ -54,6 +54,9 @@ def test_vendor_paths_parse(name, target):
     _check(name, target, params.resolve(preset, LAYOUT="linear", VOXEL_TYPE="uint8",
                                         COUNT_ACCESS=1, MARCH="float"))
     _check(name, target, params.resolve(preset, NUM_CU=1, LANES=1, MODE="alpha"))
+    for vt in params.VOXEL_TYPES:          # the slice-pair layout's read of two entries
+        _check(name, target, params.resolve(preset, LAYOUT="pair", VOXEL_TYPE=vt,
+                                            COUNT_ACCESS=1, SHADE=1, MODE="alpha"))
 
 
 @pytest.mark.parametrize("depth,ok", [(8, False), (16, True), (32768, True)])

@@ -23,7 +23,7 @@ from conftest import smooth_volume, value_range
 SPACING = (2.0, 0.7, 0.5)
 VIEWS = [(0, 0, 0), (30, 20, 0), (-50, 10, 70), (180, 0, 0), (90, 0, 0), (0, -90, 0)]
 VARIANTS = [("ndrange", "cubic"), ("pipeline", "cubic"), ("ndrange", "linear"),
-            ("pipeline", "linear")]
+            ("pipeline", "linear"), ("ndrange", "pair"), ("pipeline", "pair")]
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +157,7 @@ def _check_extremum_depth(f, ref, info, stack, tol):
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
 @pytest.mark.parametrize("mode", ["mip", "average", "nearest", "alpha"])
 def test_all_variants_agree(renderers, runtime, dtype, mode):
-    """Pipeline and NDRange, cubic and linear, every brick preset: the same image."""
+    """Pipeline and NDRange, every layout, every brick preset: the same image."""
     stack = smooth_volume((18, 31, 26), dtype, seed=3)
     vol = lscem.Volume(stack, spacing=(1.5, 0.6, 0.6))
     view = lscem.View(rotate=(35, -25, 10), size=(29, 23), zoom=0.9)

@@ -88,7 +88,8 @@ def test_shading_changes_the_picture(runtime):
 
 
 @pytest.mark.parametrize("variant,layout", [("ndrange", "linear"), ("pipeline", "cubic"),
-                                            ("pipeline", "linear")])
+                                            ("pipeline", "linear"), ("ndrange", "pair"),
+                                            ("pipeline", "pair")])
 @pytest.mark.parametrize("mode", ["nearest", "alpha"])
 def test_shaded_variants_agree(runtime, variant, layout, mode):
     stack = smooth_volume((18, 31, 26), np.uint16, seed=3)
@@ -131,7 +132,7 @@ def test_shading_reads_seven_samples_per_sample(runtime):
     stack = smooth_volume((12, 20, 24), np.uint16)
     vol = lscem.Volume(stack, SPACING)
     view = lscem.View(rotate=(20, 10, 0), size=(24, 20))
-    for layout in ("cubic", "linear"):
+    for layout in ("cubic", "pair", "linear"):
         r = Renderer(runtime=runtime, layout=layout, COUNT_ACCESS=1)
         r.render(vol, view, "alpha", ert=2.0, tf=_kw("alpha")["tf"])
         a0 = r.last_access

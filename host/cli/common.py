@@ -208,7 +208,9 @@ def add_render_args(p: argparse.ArgumentParser) -> None:
                         "with emulated channels on PoCL and as concurrent tasks with real "
                         "channels on Intel's FPGA emulator")
     g.add_argument("--layout", choices=("auto",) + _params.LAYOUTS, default=None,
-                   help="volume layout (default auto: linear on CPUs, cubic-bricked elsewhere)")
+                   help="volume layout: linear (1x the memory, eight reads per sample), pair "
+                        "(slice pairs, 2x, two reads), cubic (cubic-bricked, about 8x, one read); "
+                        "default auto: linear on CPUs, cubic elsewhere")
     g.add_argument("--skip", action="store_true", help="empty-space skipping (same image, less work on sparse data)")
     g.add_argument("--preset", choices=sorted(_params.PRESETS), default=None,
                    help="build-parameter preset (default: pocl, or intel-fpga-emu on Intel's FPGA "

@@ -183,7 +183,8 @@ def add_parsers(sub) -> None:
     b.add_argument("--variant", choices=("ndrange", "pipeline"), default=None,
                    help="kernel variant (default pipeline)")
     b.add_argument("--layout", choices=("auto",) + _params.LAYOUTS, default=None,
-                   help="volume layout (default auto: linear on CPUs, cubic elsewhere)")
+                   help="volume layout: linear, pair or cubic (default auto: linear on CPUs, "
+                        "cubic elsewhere)")
     b.add_argument("--preset", choices=sorted(_params.PRESETS), default=None,
                    help="build-parameter preset (default: the device's)")
     b.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
@@ -205,7 +206,8 @@ def add_parsers(sub) -> None:
     e.add_argument("--dtype", choices=tuple(_params.VOXEL_TYPES), default="uint16",
                    help="voxel type (default uint16)")
     e.add_argument("--layout", choices=_params.LAYOUTS, default="cubic",
-                   help="volume layout (default cubic: one wide read per sample)")
+                   help="volume layout (default cubic: one wide read per sample; pair: two "
+                        "reads of two entries at 2x the memory; linear: eight reads)")
     e.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="override one build parameter (repeatable), e.g. NUM_CU=2")
     e.add_argument("-o", "--output", required=True, metavar="DIR", help="folder to write")

@@ -45,9 +45,9 @@ SPACING = (2.0, 1.0, 0.9)
 TOL = 1e-5                   # of the value range (alpha: absolute), as the other tiers
 
 
-def volume(seed=0, empty_half=False):
+def volume(seed=0, empty_half=False, dtype="uint16"):
     rng = np.random.default_rng(seed)
-    a = (rng.random(SHAPE) * 4000).astype(np.uint16)
+    a = (rng.random(SHAPE) * (250 if dtype == "uint8" else 4000)).astype(dtype)
     if empty_half:
         a[:, :, : SHAPE[2] // 2] = 0
     return a
@@ -72,8 +72,16 @@ def main(which: str) -> int:
     if which in ("render", "all"):
         for mode in lscem.MODES:
             for variant in ("ndrange", "pipeline"):
-                for layout in ("linear", "cubic"):
+                for layout in ("linear", "pair", "cubic"):
                     cases.append(("render", mode, variant, layout, False, (30.0, 20.0, 0.0)))
+        # the slice-pair layout's read of two entries aligned to one, per voxel width (its
+        # uint16 cases are above), and with the six shading neighbours clamped at the box
+        for dtype in ("uint8", "float32"):
+            for variant in ("ndrange", "pipeline"):
+                cases.append(("render", "mip", variant, "pair", False, (30.0, 20.0, 0.0),
+                              {}, "float", None, dtype))
+        cases.append(("render", "alpha", "pipeline", "pair", True, (-25.0, 35.0, 10.0),
+                      {}, "fixed", lscem.Shading(gradient_opacity=500.0)))
         for mode in ("mip", "alpha", "nearest"):
             for variant in ("ndrange", "pipeline"):
                 cases.append(("render", mode, variant, "cubic", True, (-25.0, 35.0, 10.0)))
@@ -94,12 +102,12 @@ def main(which: str) -> int:
         for mode, rot in (("mip", (20.0, 30.0, 0.0)), ("alpha", (160.0, 20.0, 0.0)),
                           ("nearest", (20.0, 30.0, 0.0)), ("average", (150.0, 30.0, 10.0))):
             for variant in ("ndrange", "pipeline"):
-                for layout in ("linear", "cubic"):
+                for layout in ("linear", "pair", "cubic"):
                     cases.append(("accumulate", mode, variant, layout, False, rot))
     for kind, mode, variant, layout, skip, rot, *extra in cases:
-        defaults = [{}, "float", None]
-        view_kw, march, shading = list(extra) + defaults[len(extra):]
-        stack = volume(1, empty_half=skip)
+        defaults = [{}, "float", None, "uint16"]
+        view_kw, march, shading, dtype = list(extra) + defaults[len(extra):]
+        stack = volume(1, empty_half=skip, dtype=dtype)
         view = lscem.View(rotate=rot, size=SIZE, **view_kw)
         r_og = lscem.Renderer(runtime=og, variant=variant, layout=layout, skip=skip, MARCH=march)
         r_pc = lscem.Renderer(runtime=pocl, variant="ndrange", layout=layout, MARCH=march)
@@ -117,7 +125,7 @@ def main(which: str) -> int:
             b = r_pc.render(lscem.Volume(stack, SPACING), view, mode, **kw(mode)).image
         err = compare(a, b, mode)
         print(json.dumps({"kind": kind, "mode": mode, "variant": variant, "layout": layout,
-                          "skip": skip, "rotate": rot, "err": err,
+                          "skip": skip, "rotate": rot, "dtype": dtype, "err": err,
                           "strategy": r_og.strategy.name}), flush=True)
         sys.stderr.flush()
     return 0
