@@ -29,7 +29,7 @@
  * COUNT_ACCESS, SKIP, SKIP_BLOCK (and, checked but unused here, NUM_CU, CHANNEL_DEPTH).
  *
  * Arguments:
- *   vol                     the volume buffer (sample.h: linear or cubic layout)
+ *   vol                     the volume buffer (sample.h: linear, pair or cubic layout)
  *   frame                   geometry and compositing parameters (frame.h)
  *   tf                      alpha's transfer function (composite.h)
  *   keys                    SKIP=1: the block table (skip.h)

@@ -11,8 +11,8 @@
  *
  *   ray_setup --rays--> sample_fetch --meta----> composite --pixels--> write_out
  *   (packet_setup:      (MARCH: one wide --samples-->  (COMPOSITE:      (store the
- *    entry/exit,         cubic read per sample)        march_takes,      pixels)
- *    one per packet)                                   comp_step)
+ *    entry/exit,         cubic read, or two            march_takes,      pixels)
+ *    one per packet)     pair reads, per sample)       comp_step)
  *
  * The march is march.h's, shared with raycast_ndrange.cl: the two variants differ only
  * in schedule, and give identical images.

@@ -15,8 +15,9 @@
  * Memory: seven samples per sample.  The cubic layout reads each neighbour's cell with
  * one wide read, as the centre's: seven wide reads per sample (the neighbours at +-1
  * lie in the six face-adjacent cells of the centre's cell, so a brick-local cache would
- * serve most of them on an FPGA; not done here).  The linear layout makes 7 x 8 narrow
- * reads.  The instrumented build counts them (COUNT_ACCESS=1).
+ * serve most of them on an FPGA; not done here).  The slice-pair layout makes 7 x 2 reads
+ * of two entries, the linear layout 7 x 8 narrow reads.  The instrumented build counts
+ * them (COUNT_ACCESS=1).
  *
  * Compositing (composite.h): alpha's colour c becomes c (ka + kd ndl) + ks ndl^n and, if
  * the frame's gradient-opacity scale gs > 0, its opacity a becomes a min(1, gs |g|); the
