@@ -80,9 +80,10 @@ def test_bad_requests_are_named(tmp_path):
 
 @pytest.mark.skipif(CLANG is None, reason="clang not installed (apt-get install clang)")
 @pytest.mark.parametrize("target,define", [("intel", "INTEL_FPGA"), ("xilinx", "XILINX_FPGA")])
-@pytest.mark.parametrize("mode", ["mip", "alpha"])
-def test_emitted_sources_parse_with_clang(tmp_path, target, define, mode):
-    emit_mod.emit(target, tmp_path, mode=mode)
+@pytest.mark.parametrize("mode,layout", [("mip", "cubic"), ("alpha", "cubic"), ("mip", "pair")])
+def test_emitted_sources_parse_with_clang(tmp_path, target, define, mode, layout):
+    emit_mod.emit(target, tmp_path, mode=mode, layout=layout)
+    assert f"#define LAYOUT_{layout.upper()}" in (tmp_path / "raycast_pipeline.cl").read_text()
     cmd = [CLANG, "-cl-std=CL2.0", "-Xclang", "-finclude-default-header", "-fsyntax-only",
            # the headers' helpers now stand in the main file, where clang reports the
            # ones this mode does not use
