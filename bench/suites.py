@@ -229,7 +229,8 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
                     items.append(Item(b.name, skip=features["skip"]))
                 else:
                     items.append(Item(b.name, make=lambda b=b: b))
-    for layout in ("cubic", "pair", "linear"):
+    # (the slice-pair layout's counts in the full suite and the tests' tiny one)
+    for layout in ("cubic", "linear") + (("pair",) if cfg.name != "quick" else ()):
         for mode in ("mip", "alpha"):
             for skip in (False, True):
                 b = RenderBench(ctx, variant="ndrange", layout=layout, mode=mode, shape=S, size=W,
@@ -385,6 +386,14 @@ def worker(spec_json: str) -> int:
     return 0
 
 
+def _selects(pattern: str, name: str) -> bool:
+    """--only: the name contains the pattern; a trailing ``$`` anchors it at the end (so
+    ``ndrange/pair/mip/.../oblique$`` leaves out the /COUNT_ACCESS=1, /skip ... rows)."""
+    if pattern.endswith("$"):
+        return name.endswith(pattern[:-1]) if pattern[:-1] else True
+    return pattern in name
+
+
 def run_suite(suite: str = "quick", *, device: str | None = None, only: list[str] | None = None,
               reps: int | None = None, warmup: int | None = None, progress=None,
               ctx: Context | None = None, native: bool = True) -> dict:
@@ -409,7 +418,7 @@ def run_suite(suite: str = "quick", *, device: str | None = None, only: list[str
             features["native"] = "disabled (--no-native)"
         items = build_suite(ctx, cfg, features)
     if only:
-        items = [it for it in items if any(o in it.name for o in only)]
+        items = [it for it in items if any(_selects(o, it.name) for o in only)]
     rec = records.new_record(suite, device=records.device_info(ctx.rt),
                              native=ctx.native_description() if native else {"unavailable": "disabled"},
                              settings={"reps": reps, "warmup": warmup,

@@ -285,6 +285,18 @@ def test_record_rows_carry_each_layouts_memory_and_reads(tiny_record):
     assert "| pair: 3.3 B, 2 / 8 (counted" in text
 
 
+def test_only_patterns_anchor_with_a_dollar(ctx):
+    from lscem.bench.suites import SUITES, _selects, build_suite, feature_support
+
+    base = "ndrange/pair/mip/uint16/6x24x20/16x12/oblique"
+    names = [it.name for it in build_suite(ctx, SUITES["tiny"], feature_support(ctx))]
+    assert {n for n in names if _selects(base + "$", n)} == {base}
+    assert {base, base + "/COUNT_ACCESS=1"} <= {n for n in names if _selects(base, n)}
+    quick = [it.name for it in build_suite(ctx, SUITES["quick"], {"native": "off"})]
+    assert any("/pair/" in n for n in quick) and not any("/pair/" in n and "COUNT_ACCESS" in n
+                                                         for n in quick)
+
+
 def test_table_and_plots(tiny_record, tmp_path):
     rec, path = tiny_record
     text = records.markdown_table([rec, rec])

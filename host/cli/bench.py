@@ -30,7 +30,8 @@ def _add_args(p: argparse.ArgumentParser) -> None:
                    help="run the emulator suite: the INTEL_FPGA device pipeline on Intel's FPGA "
                         "emulator (lscem[intel]), NUM_CU x CHANNEL_DEPTH")
     p.add_argument("--only", nargs="+", metavar="TEXT", default=None,
-                   help="run only benchmarks whose name contains one of these")
+                   help="run only benchmarks whose name contains one of these (a trailing $ "
+                        "anchors one at the end of the name)")
     p.add_argument("--reps", type=int, default=None, help="timed repetitions (default: suite's)")
     p.add_argument("--warmup", type=int, default=None, help="untimed runs after validation")
     p.add_argument("-o", "--output", default=None,
