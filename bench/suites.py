@@ -13,7 +13,8 @@ own thread), depth 1 on a small frame, and the NDRange kernel on the same device
 emulator timings say what the emulator costs, not what a board would do.
 
 Both contain: the matrix variant (ndrange, pipeline) x layout (cubic, linear) x mode x
-view (axis-aligned, 30/20 degrees oblique) [x dtype in the full suite], a dtype sweep,
+view (axis-aligned, 30/20 degrees oblique) [x dtype in the full suite] and the
+slice-pair layout's MIP and alpha oblique rows beside it, a dtype sweep,
 the native C baseline (vectorised and scalar, MIP and alpha with and without early
 termination), empty-space skipping and access counts where the renderer has them,
 scaling with image size, brick size, compute units, threads (PoCL in subprocesses with
@@ -161,6 +162,10 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
                     for layout in ("cubic", "linear"):
                         add(RenderBench, variant=variant, layout=layout, mode=mode, dtype=dtype,
                             shape=S, size=W, rotate=rot)
+                    # the slice-pair layout where it is compared: MIP and alpha, oblique
+                    if rot == OBLIQUE and mode in ("mip", "alpha"):
+                        add(RenderBench, variant=variant, layout="pair", mode=mode, dtype=dtype,
+                            shape=S, size=W, rotate=rot)
     # -- dtypes (quick: a sweep on MIP and alpha)
     if len(cfg.dtypes_matrix) == 1:
         for dtype in ("uint8", "float32"):
@@ -199,12 +204,14 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
         else:
             items.append(Item(name, make=lambda: PairedBench(a, b, name)))
 
-    for layout in ("cubic", "linear"):
+    # the slice-pair layout's goal rows in the full suite (the quick one stays short)
+    goal_layouts = ("cubic", "linear") + (("pair",) if cfg.name == "full" else ())
+    for layout in goal_layouts:
         pair(f"goal/ndrange-{layout}-mip-oblique-vs-native-vector",
              RenderBench(ctx, variant="ndrange", layout=layout, mode="mip", shape=S, size=W),
              NativeBench(ctx, mode="mip", shape=S, size=W))
     skip_ok = not features.get("skip")
-    for layout in ("cubic", "linear"):
+    for layout in goal_layouts:
         for ert_native, tag in ((2.0, "brute-force"), (None, "native-ert")):
             pair(f"goal/ndrange-{layout}-alpha{'-skip' if skip_ok else ''}-ert-vs-native-vector-{tag}",
                  RenderBench(ctx, variant="ndrange", layout=layout, mode="alpha", shape=S,
@@ -223,7 +230,8 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
                     items.append(Item(b.name, skip=features["skip"]))
                 else:
                     items.append(Item(b.name, make=lambda b=b: b))
-    for layout in ("cubic", "linear"):
+    # (the slice-pair layout's counts in the full suite and the tests' tiny one)
+    for layout in ("cubic", "linear") + (("pair",) if cfg.name != "quick" else ()):
         for mode in ("mip", "alpha"):
             for skip in (False, True):
                 b = RenderBench(ctx, variant="ndrange", layout=layout, mode=mode, shape=S, size=W,
@@ -298,7 +306,7 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
         else:
             items.append(Item(b.name, make=lambda b=b: b))
     # -- overheads
-    for what in ("linear", "cubic"):
+    for what in ("linear", "pair", "cubic"):
         add(TransferBench, direction="upload", what=what, shape=S)
     add(TransferBench, direction="download", what="image", size=W)
     if cfg.big_shape:
@@ -387,6 +395,14 @@ def worker(spec_json: str) -> int:
     return 0
 
 
+def _selects(pattern: str, name: str) -> bool:
+    """--only: the name contains the pattern; a trailing ``$`` anchors it at the end (so
+    ``ndrange/pair/mip/.../oblique$`` leaves out the /COUNT_ACCESS=1, /skip ... rows)."""
+    if pattern.endswith("$"):
+        return name.endswith(pattern[:-1]) if pattern[:-1] else True
+    return pattern in name
+
+
 def run_suite(suite: str = "quick", *, device: str | None = None, only: list[str] | None = None,
               reps: int | None = None, warmup: int | None = None, progress=None,
               ctx: Context | None = None, native: bool = True) -> dict:
@@ -411,7 +427,7 @@ def run_suite(suite: str = "quick", *, device: str | None = None, only: list[str
             features["native"] = "disabled (--no-native)"
         items = build_suite(ctx, cfg, features)
     if only:
-        items = [it for it in items if any(o in it.name for o in only)]
+        items = [it for it in items if any(_selects(o, it.name) for o in only)]
     rec = records.new_record(suite, device=records.device_info(ctx.rt),
                              native=ctx.native_description() if native else {"unavailable": "disabled"},
                              settings={"reps": reps, "warmup": warmup,
