@@ -1,0 +1,438 @@
+"""Rendering 2-4 channels together in the grey modes: one render per channel, blended.
+
+In ``mip``, ``minip``, ``average`` and ``nearest`` the channels are independent along a
+ray (each has its own extremum, average or first hit), so a multi-channel render is C
+single-channel renders -- exactly today's renderer, one channel at a time -- finished as
+today and blended additively by :func:`lscem.colour.composite` (the rule is in
+:mod:`lscem.colour`: each channel through its window, times its colour, the products
+added and clipped).  This module does that for a still render (:func:`render_channels`)
+and for the online accumulation (:class:`ChannelAccumulator`: one
+:class:`lscem.accumulate.Accumulator` per channel over one growing Volume per channel).
+
+``alpha`` with several channels merges the channels *per sample* before compositing
+(:func:`lscem.colour.composite_rays`); per-channel alpha images cannot be merged
+afterwards.  That needs the kernels' multi-channel build (issue 13's kernel part), so
+here it is a :class:`lscem.render.RenderError` that says so.  With one channel, alpha
+is today's render and its picture the premultiplied colour over black.
+
+One channel (C = 1) gives exactly today's single-channel results: its Frame (and each
+AccumUpdate) is what :meth:`lscem.Renderer.render` (and :class:`Accumulator`) return
+for that volume; only the picture is coloured (grey for a grey channel).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from .channels import ChannelSettings, ChannelSpec
+from .colour import GREY_MODES, composite
+from .render import ERT_DEFAULT, Frame, RenderError
+from .view import View
+from .volume import Volume
+
+__all__ = ["ChannelFrame", "ChannelUpdate", "ChannelAccumulator", "render_channels",
+           "channel_volumes", "resolve_settings", "check_mode", "replay_channels",
+           "ALPHA_NEEDS_KERNELS"]
+
+#: What alpha with several channels says until the kernels merge channels per sample.
+ALPHA_NEEDS_KERNELS = (
+    "mode alpha with {n} channels: the per-sample merge across channels (docs/channels.md, "
+    "lscem.colour) needs the kernels' multi-channel build (issue 13's kernel part), which is "
+    "not available yet; use a grey mode (mip, minip, average, nearest) or render one channel")
+
+
+def check_mode(mode: str, n_channels: int) -> None:
+    """RenderError for a mode that cannot render ``n_channels`` channels here."""
+    if mode == "alpha" and n_channels > 1:
+        raise RenderError(ALPHA_NEEDS_KERNELS.format(n=n_channels))
+    if mode != "alpha" and mode not in GREY_MODES:
+        raise RenderError(f"unknown mode {mode!r}")
+
+
+def channel_volumes(source, spacing=None) -> list[Volume]:
+    """One Volume per channel from a :class:`lscem.io.ChannelStack`, a ``(c, z, y, x)``
+    array (with ``spacing``) or a sequence of Volumes (returned as a list)."""
+    from .io import ChannelStack
+
+    if isinstance(source, ChannelStack):
+        if source.spacing is None:
+            raise RenderError(f"{source.source}: no voxel size; give spacing")
+        return [Volume(source.data[k], source.spacing) for k in range(source.n_channels)]
+    if isinstance(source, Volume):
+        return [source]
+    if isinstance(source, np.ndarray):
+        if source.ndim != 4:
+            raise RenderError(f"a multi-channel array is (c, z, y, x), got {source.shape}")
+        if spacing is None:
+            raise RenderError("a (c, z, y, x) array needs spacing=(z, y, x) in µm")
+        return [Volume(source[k], spacing) for k in range(source.shape[0])]
+    vols = list(source)
+    if not vols or not all(isinstance(v, Volume) for v in vols):
+        raise RenderError("render_channels takes a ChannelStack, a (c, z, y, x) array or a "
+                          "sequence of lscem.Volume, one per channel")
+    shapes = {v.global_shape for v in vols}
+    if len(shapes) != 1 or len({tuple(v.spacing) for v in vols}) != 1:
+        raise RenderError(f"the channels' volumes differ in shape or spacing: "
+                          f"{[v.global_shape for v in vols]}")
+    return vols
+
+
+def _default_window(vol: Volume) -> tuple[float, float]:
+    from .outputs import default_window
+
+    return default_window(vol.data if vol.nz else np.zeros((1, 1, 1), vol.dtype))
+
+
+def resolve_settings(settings: ChannelSettings | None, volumes: Sequence[Volume], mode: str,
+                     thresholds: Sequence[float | None] | None = None) -> ChannelSettings:
+    """``settings`` (default: channels 0..C-1 in the default colours) with every grey
+    window filled in (each channel's :func:`lscem.outputs.default_window`) and, given
+    ``thresholds``, those in place of unset ones."""
+    n = len(volumes)
+    if settings is None:
+        settings = ChannelSettings.build(range(n))
+    if not isinstance(settings, ChannelSettings):
+        raise RenderError("settings must be a lscem.channels.ChannelSettings")
+    if len(settings) != n:
+        raise RenderError(f"{len(settings)} channel setting(s) for {n} channel volume(s)")
+    specs = []
+    for k, (s, vol) in enumerate(zip(settings, volumes)):
+        win = s.window
+        if win is None and mode != "alpha":
+            win = _default_window(vol)
+        th = s.threshold
+        if th is None and thresholds is not None and thresholds[k] is not None:
+            th = float(thresholds[k])
+        specs.append(ChannelSpec(s.index, s.colour, win, s.tf, th))
+    return ChannelSettings(tuple(specs))
+
+
+@dataclasses.dataclass
+class ChannelFrame:
+    """A multi-channel render: one :class:`lscem.Frame` per channel and their blend."""
+
+    mode: str
+    frames: list              #: one Frame per channel, in settings order
+    settings: ChannelSettings  #: with the windows (and nearest's thresholds) used
+    rgb: np.ndarray           #: (H, W, 3) float32 in [0, 1], colour.composite's
+    rgb8: np.ndarray          #: (H, W, 3) uint8, the picture
+
+    @property
+    def images(self) -> np.ndarray:
+        """``(C, H, W)`` float32 finished images in data units (grey modes)."""
+        return np.stack([f.image for f in self.frames])
+
+    @property
+    def partials(self) -> np.ndarray:
+        """``(C, H, W, 4)`` partial images."""
+        return np.stack([f.partial for f in self.frames])
+
+    @property
+    def depths(self) -> list:
+        return [f.depth for f in self.frames]
+
+    @property
+    def image(self) -> np.ndarray:
+        """The colour picture as floats (what a session shows): :attr:`rgb`."""
+        return self.rgb
+
+    #: a blend has no one depth map (each channel's is in :attr:`depths`)
+    depth = None
+
+    @property
+    def geometry(self):
+        return self.frames[0].geometry
+
+    @property
+    def view(self) -> View:
+        return self.frames[0].view
+
+    @property
+    def kernel_ms(self) -> float:
+        """Device time of all channels' renders."""
+        return float(sum(f.kernel_ms for f in self.frames))
+
+    @property
+    def channel_ms(self) -> list[float]:
+        return [float(f.kernel_ms) for f in self.frames]
+
+    @property
+    def samples(self) -> int:
+        return int(sum(f.samples for f in self.frames))
+
+    @property
+    def thresholds(self) -> list:
+        return [f.threshold for f in self.frames]
+
+    @property
+    def msamples_per_s(self) -> float:
+        ms = self.kernel_ms
+        return self.samples / (ms * 1e3) if ms > 0 else float("inf")
+
+    def channel_dicts(self) -> list[dict]:
+        """Per-channel figures for ``--json`` and reports."""
+        out = []
+        for s, f in zip(self.settings, self.frames):
+            d = s.as_dict()
+            d.update({"kernel_ms": float(f.kernel_ms), "samples": int(f.samples),
+                      "msamples_per_s": f.msamples_per_s
+                      if np.isfinite(f.msamples_per_s) else None})
+            if f.threshold is not None:
+                d["threshold"] = float(f.threshold)
+            out.append(d)
+        return out
+
+
+def _blend(mode: str, images, settings: ChannelSettings):
+    if mode == "alpha":
+        return composite("alpha", images[0], settings)
+    return composite(mode, np.stack(images), settings)
+
+
+def render_channels(renderer, cstack_or_volumes, view: View, mode: str = "mip",
+                    settings: ChannelSettings | None = None, *, spacing=None,
+                    ert: float = ERT_DEFAULT, shading=None, z_range=None) -> ChannelFrame:
+    """Render C channels and blend them (module docstring).
+
+    Parameters
+    ----------
+    renderer : lscem.Renderer
+    cstack_or_volumes : ChannelStack, (c, z, y, x) array, or sequence of Volume
+        The channels, in ``settings`` order.
+    view : lscem.View
+    mode : str
+        ``mip``, ``minip``, ``average``, ``nearest``; ``alpha`` with one channel only.
+    settings : lscem.channels.ChannelSettings, optional
+        Colours, windows (default: each channel's default window), nearest's thresholds
+        (default: each channel's Otsu threshold), alpha's transfer function (one
+        channel; default the renderer's).  Default: channels 0..C-1 in green, magenta,
+        cyan, yellow.
+    spacing : (z, y, x), optional
+        For a bare array.
+    ert, shading, z_range
+        As :meth:`lscem.Renderer.render`, for every channel.
+
+    Returns
+    -------
+    ChannelFrame
+        Every channel's Frame (exactly ``renderer.render`` of that channel's volume with
+        its threshold / transfer function) and the blend.
+    """
+    vols = channel_volumes(cstack_or_volumes, spacing)
+    check_mode(mode, len(vols))
+    settings = resolve_settings(settings, vols, mode)
+    frames: list[Frame] = []
+    for s, vol in zip(settings, vols):
+        kw: dict = {"ert": ert, "shading": shading, "z_range": z_range}
+        if mode == "nearest":
+            kw["threshold"] = s.threshold
+        if mode == "alpha":
+            kw["tf"] = s.tf
+        frames.append(renderer.render(vol, view, mode, **kw))
+    if mode == "nearest":
+        settings = resolve_settings(settings, vols, mode, [f.threshold for f in frames])
+    rgb, rgb8 = _blend(mode, [f.image for f in frames], settings)
+    return ChannelFrame(mode=mode, frames=frames, settings=settings, rgb=rgb, rgb8=rgb8)
+
+
+@dataclasses.dataclass
+class ChannelUpdate:
+    """What one :meth:`ChannelAccumulator.update` (or ``set_view``) did: every channel's
+    :class:`lscem.accumulate.AccumUpdate` and the blended picture."""
+
+    updates: list             #: one AccumUpdate per channel
+    image: np.ndarray | None  #: (H, W, 3) float32 blend (None: update(read=False))
+    rgb8: np.ndarray | None   #: its 8-bit picture
+    slices: list              #: slice indices absorbed (every channel's are the same)
+    kernel_ms: float          #: all channels' device time
+    nz: int                   #: slices in the image (the fewest of any channel)
+    full_render: bool
+    depth: None = None        #: a blend has no one depth map (see :attr:`depths`)
+
+    @property
+    def images(self) -> np.ndarray | None:
+        if any(u.image is None for u in self.updates):
+            return None
+        return np.stack([u.image for u in self.updates])
+
+    @property
+    def depths(self) -> list:
+        return [u.depth for u in self.updates]
+
+    @property
+    def partial(self) -> np.ndarray | None:
+        if any(u.partial is None for u in self.updates):
+            return None
+        return np.stack([u.partial for u in self.updates])
+
+
+class ChannelAccumulator:
+    """Online compositing of C channels: one :class:`lscem.accumulate.Accumulator` per
+    channel over one growing :class:`lscem.Volume` per channel, blended after each update.
+
+    The interface is the one a :class:`lscem.session.Session` uses of an Accumulator:
+    :meth:`update`, :meth:`set_view`, :meth:`display`, :meth:`close`,
+    :attr:`device_bytes`, :attr:`peak_device_bytes`, :attr:`exact`, :attr:`view`.
+    Append each slice to *every* channel's volume before the next update.
+
+    Parameters
+    ----------
+    renderer : lscem.Renderer
+    volumes : sequence of Volume
+        One per channel, in ``settings`` order, same shape and spacing.
+    view : lscem.View
+    mode : str
+        A grey mode; alpha with one channel only.
+    settings : ChannelSettings, optional
+        Colours, windows (unset: each channel's default window, from its slices at the
+        first update), thresholds (unset: each channel's Otsu threshold from its slices
+        at the first update, then kept), alpha's transfer function (one channel).
+    ert, shading, device, z_limits
+        As :class:`Accumulator`, for every channel.
+    """
+
+    def __init__(self, renderer, volumes: Sequence[Volume], view: View, mode: str = "mip",
+                 settings: ChannelSettings | None = None, *, ert: float = ERT_DEFAULT,
+                 shading=None, device: str = "ring", z_limits=None):
+        from .accumulate import Accumulator
+
+        vols = channel_volumes(volumes)
+        check_mode(mode, len(vols))
+        if settings is None:
+            settings = ChannelSettings.build(range(len(vols)))
+        if len(settings) != len(vols):
+            raise RenderError(f"{len(settings)} channel setting(s) for {len(vols)} volume(s)")
+        self.renderer, self.volumes, self.mode = renderer, vols, mode
+        self._settings = settings
+        self._resolved: ChannelSettings | None = None
+        self.accumulators = []
+        try:
+            for s, vol in zip(settings, vols):
+                kw: dict = {"ert": ert, "shading": shading, "device": device,
+                            "z_limits": z_limits}
+                if mode == "nearest":
+                    kw["threshold"] = s.threshold
+                if mode == "alpha":
+                    kw["tf"] = s.tf
+                self.accumulators.append(Accumulator(renderer, vol, view, mode, **kw))
+        except BaseException:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ state
+    @property
+    def n_channels(self) -> int:
+        return len(self.volumes)
+
+    @property
+    def volume(self) -> Volume:
+        """The first channel's volume (what quality and the side view use)."""
+        return self.volumes[0]
+
+    @property
+    def view(self) -> View:
+        return self.accumulators[0].view
+
+    @property
+    def exact(self) -> bool:
+        return all(a.exact for a in self.accumulators)
+
+    @property
+    def has_image(self) -> bool:
+        return all(a.has_image for a in self.accumulators)
+
+    @property
+    def nz_done(self) -> int:
+        return min(a.nz_done for a in self.accumulators)
+
+    @property
+    def updates(self) -> int:
+        return sum(a.updates for a in self.accumulators)
+
+    @property
+    def device_bytes(self) -> int:
+        """What the live image holds on the device, all channels together."""
+        return int(sum(a.device_bytes for a in self.accumulators))
+
+    @property
+    def peak_device_bytes(self) -> int:
+        return int(sum(a.peak_device_bytes for a in self.accumulators))
+
+    @property
+    def settings(self) -> ChannelSettings:
+        """The settings in use: windows filled in, nearest's thresholds once resolved."""
+        return self._resolved if self._resolved is not None else self._settings
+
+    def _resolve(self) -> ChannelSettings:
+        if self._resolved is None:
+            if any(v.nz == 0 for v in self.volumes) and any(
+                    s.window is None for s in self._settings) and self.mode != "alpha":
+                return resolve_settings(self._settings, self.volumes, self.mode)
+            ths = [a._kw.get("threshold") for a in self.accumulators] \
+                if self.mode == "nearest" else None
+            if ths is not None and any(t is None for t in ths):
+                return resolve_settings(self._settings, self.volumes, self.mode)
+            self._resolved = resolve_settings(self._settings, self.volumes, self.mode, ths)
+        return self._resolved
+
+    def _blend(self, images):
+        return _blend(self.mode, list(images), self._resolve())
+
+    def _combine(self, ups, read: bool) -> ChannelUpdate:
+        slices = sorted(set().union(*[set(int(s) for s in u.slices) for u in ups]))
+        rgb = rgb8 = None
+        if read:
+            rgb, rgb8 = self._blend([u.image for u in ups])
+        return ChannelUpdate(updates=list(ups), image=rgb, rgb8=rgb8, slices=slices,
+                             kernel_ms=float(sum(u.kernel_ms for u in ups)),
+                             nz=min(u.nz for u in ups),
+                             full_render=any(u.full_render for u in ups))
+
+    # ------------------------------------------------------------------ work
+    def update(self, read: bool = True) -> ChannelUpdate:
+        """Every channel's :meth:`Accumulator.update`, then the blend (``read=False``: no
+        read-back and no blend; :meth:`display` blends the channels' display images)."""
+        ups = [a.update(read=read) for a in self.accumulators]
+        return self._combine(ups, read)
+
+    def set_view(self, view: View) -> ChannelUpdate:
+        ups = [a.set_view(view) for a in self.accumulators]
+        return self._combine(ups, True)
+
+    def display(self) -> tuple[np.ndarray, int]:
+        """The latest completed blend and its slice count (the fewest of any channel's
+        display); never waits."""
+        shown = [a.display() for a in self.accumulators]
+        rgb, _ = self._blend([im for im, _ in shown])
+        return rgb, min(nz for _, nz in shown)
+
+    def close(self) -> None:
+        for a in self.accumulators:
+            a.close()
+
+
+def replay_channels(renderer, data, spacing, capacity: int, view: View, mode: str, counts,
+                    settings: ChannelSettings | None = None, **kw) -> dict:
+    """The blended live image after each of ``counts`` slices, by replaying ``data``
+    ``(c, z, y, x)`` into fresh growing volumes (as
+    :func:`lscem.session.replay_accumulation` does for one channel)."""
+    data = np.asarray(data)
+    vols = [Volume.growing(data.shape[2:], max(2, int(capacity)), data.dtype, spacing)
+            for _ in range(data.shape[0])]
+    acc = ChannelAccumulator(renderer, vols, view, mode, settings, **kw)
+    out: dict[int, np.ndarray] = {}
+    try:
+        for n in sorted(set(int(c) for c in counts)):
+            if not 1 <= n <= data.shape[1]:
+                raise ValueError(f"slice count {n} outside 1..{data.shape[1]}")
+            while vols[0].nz < n:
+                k = vols[0].nz
+                for c, v in enumerate(vols):
+                    v.append(data[c, k])
+            out[n] = np.array(acc.update().image, copy=True)
+    finally:
+        acc.close()
+    return out
