@@ -41,7 +41,7 @@ import numpy as np
 
 __all__ = ["OutputError", "IMAGE_EXTENSIONS", "check_output", "default_window", "bits_for",
            "bits_of", "float_window", "check_window", "check_writable_dir",
-           "display_u8", "write_image", "write_png_u8", "atomic_write"]
+           "display_u8", "write_image", "write_png_u8", "atomic_write", "write_channel_image"]
 
 #: extension -> what it holds
 IMAGE_EXTENSIONS = {".png": "8-bit display image", ".tif": "float32 image (ImageJ)",
@@ -244,6 +244,41 @@ def write_image(path, mode: str, image: np.ndarray, depth: np.ndarray | None = N
                                     {"mode": mode, "depth_um_window": list(dwin), **(meta or {})}))
         return out
     arr, axes = _float_planes(mode, image, depth, tiff=ext != ".npy")
+    if ext == ".npy":
+        def _npy(tmp):
+            with open(tmp, "wb") as fh:
+                np.save(fh, arr)
+        return [atomic_write(p, _npy)]
+    import tifffile
+
+    def _tif(tmp):
+        tifffile.imwrite(tmp, arr, imagej=True, metadata={"axes": axes})
+    return [atomic_write(p, _tif)]
+
+
+def write_channel_image(path, mode: str, images: np.ndarray, rgb8: np.ndarray,
+                        depths=None, *, meta: dict | None = None) -> list[Path]:
+    """Write a multi-channel render (:class:`lscem.multichannel.ChannelFrame`) as its
+    extension says; returns the files written (none for /dev/null).
+
+    ``.png``: the blended 8-bit RGB picture ``rgb8`` (its ``lscem`` text chunk: mode,
+    channels, colours, windows, ``meta``).  ``.tif`` / ``.npy``: the float32 outputs per
+    channel -- ``(C, H, W)`` finished images in data units (ImageJ: ``CYX``); nearest
+    ``(2, C, H, W)``, plane 0 the values and plane 1 the hit depths in µm along the ray
+    (NaN: no hit; ImageJ: ``ZCYX``, two "slices" of C channels)."""
+    p = check_output(path)
+    if p is None:
+        return []
+    ext = p.suffix.lower()
+    if ext == ".png":
+        return [write_png_u8(p, np.ascontiguousarray(rgb8), {"mode": mode, **(meta or {})})]
+    img = np.asarray(images, np.float32)
+    axes = "CYX"
+    arr = img
+    if mode == "nearest":
+        dep = np.stack([np.asarray(d, np.float32) if d is not None else np.full_like(i, np.nan)
+                        for d, i in zip(depths or [None] * len(img), img)])
+        arr, axes = np.stack([img, dep]), "ZCYX"
     if ext == ".npy":
         def _npy(tmp):
             with open(tmp, "wb") as fh:

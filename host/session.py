@@ -137,6 +137,14 @@ class SessionConfig:
         registered slices).  The shift is estimated on the capture thread before the
         slice is recorded; the recording keeps the raw slice and stores the shift in
         its slice JSON (``shift_px``, :func:`lscem.recording.read_slice_info`).
+    channels : lscem.channels.ChannelSettings or None
+        Several channels per slice (issue 13; :mod:`lscem.multichannel`): the imager is
+        configured for ``len(channels)`` channels (its first C detectors, which must be
+        within its ``max_channels``), the recording holds C pages per slice, there is one
+        growing volume per channel (:attr:`Session.volumes`), the live image and the
+        overview are the channels blended in colour (grey modes only: alpha needs one
+        channel), and quality and motion are measured on the first channel in
+        ``channels`` order.  None (default): one channel, as before.
     """
 
     slices: int = 40
@@ -160,6 +168,7 @@ class SessionConfig:
     quality: bool = True
     quality_thresholds: Any = None
     motion_correct: bool = False
+    channels: Any = None
 
     def check(self) -> None:
         from . import params as _params
@@ -195,6 +204,17 @@ class SessionConfig:
         unknown = set(self.mode_kw) - {"threshold", "tf", "ert", "shading"}
         if unknown:
             raise ValueError(f"unknown mode parameters {sorted(unknown)}")
+        if self.channels is not None:
+            from .channels import ChannelSettings
+
+            if not isinstance(self.channels, ChannelSettings):
+                raise ValueError("channels must be a lscem.channels.ChannelSettings")
+            if len(self.channels) > 1:
+                for m in (self.mode, self.overview_mode or self.mode):
+                    if m == "alpha":
+                        from .multichannel import ALPHA_NEEDS_KERNELS
+
+                        raise ValueError(ALPHA_NEEDS_KERNELS.format(n=len(self.channels)))
         if not isinstance(self.view, View) or not (
                 self.overview_view is None or isinstance(self.overview_view, View)):
             raise ValueError("view and overview_view must be lscem.View objects")
@@ -218,6 +238,7 @@ class SessionConfig:
             "overview_every_s": self.overview_period_s,
             "attenuation": self.attenuation,
             "quality": bool(self.quality), "motion_correct": bool(self.motion_correct),
+            "channels": None if self.channels is None else self.channels.as_dict()["channels"],
         }
 
 
@@ -502,6 +523,9 @@ class Session:
         #: set while the render thread waits for work (a viewer may render then)
         self.render_idle = threading.Event()
         self.volume: Volume | None = None
+        #: one growing volume per channel (``[volume]`` for one channel); ``volume`` is
+        #: the first (quality, motion, the side view)
+        self.volumes: list[Volume] = []
         self.recording = None
         self.accumulator = None
         self.records: list[SliceRecord] = []
@@ -546,6 +570,21 @@ class Session:
         return self._renderer
 
     @property
+    def n_channels(self) -> int:
+        """Channels per slice (1 without ``config.channels``)."""
+        return 1 if self.config.channels is None else len(self.config.channels)
+
+    @property
+    def channel_settings(self):
+        """The channels' settings in use (windows and nearest's thresholds resolved once
+        the first update ran); None for a one-channel session without ``channels``."""
+        if self.config.channels is None:
+            return None
+        acc = self.accumulator
+        return acc.settings if acc is not None and hasattr(acc, "settings") \
+            else self.config.channels
+
+    @property
     def running(self) -> bool:
         """True until capture has ended and every slice is rendered."""
         return self._started and not (self._capture_done and self._render_done)
@@ -576,7 +615,15 @@ class Session:
             width, height = im.info.max_width, im.info.max_height
         else:
             width, height = (int(s) for s in cfg.size)
-        im.configure(width, height, cfg.bits)
+        nch = self.n_channels
+        if nch > 1:
+            have = int(getattr(im, "max_channels", 1))
+            if nch > have:
+                raise ValueError(f"the imager sends {have} channel(s) per slice; {nch} channels "
+                                 f"were asked for ({','.join(map(str, cfg.channels.indices))})")
+            im.configure(width, height, cfg.bits, channels=nch)
+        else:
+            im.configure(width, height, cfg.bits)
         self._t_configured = time.time()
         before = rl.status()
         if cfg.settle_ms is not None:
@@ -588,11 +635,14 @@ class Session:
         dtype = np.uint8 if cfg.bits == 8 else np.uint16
         spacing = (float(cfg.step_um), float(cfg.pixel_um[0]), float(cfg.pixel_um[1]))
         self.spacing = spacing
-        self.volume = Volume.growing((height, width), max(2, int(cfg.slices)), dtype, spacing)
+        self.volumes = [Volume.growing((height, width), max(2, int(cfg.slices)), dtype, spacing)
+                        for _ in range(nch)]
+        self.volume = self.volumes[0]
         r = self.renderer
         self.devices = {
             "imager": {"info": _info_dict(im.info), "usb": _usb_strings(im.device),
-                       "config": {"width": width, "height": height, "bits": cfg.bits}},
+                       "config": {"width": width, "height": height, "bits": cfg.bits,
+                                  "channels": nch}},
             "relay": {"info": _info_dict(rl.info), "usb": _usb_strings(rl.device),
                       "status_before": _info_dict(before)},
             "render": _render_info(r),
@@ -612,7 +662,7 @@ class Session:
                 "devices": self.devices, **cfg.metadata}
         self.recording = Recording(self.recording_path, shape_yx=(height, width), dtype=dtype,
                                    spacing=spacing, metadata=_json_safe(meta),
-                                   overwrite=self.overwrite)
+                                   overwrite=self.overwrite, channels=nch)
         self._t0 = time.perf_counter()
         self._t0_wall = time.time()
         self._started = True
@@ -734,7 +784,20 @@ class Session:
         """A full render of the volume so far (default: the overview view and mode)."""
         v = view or self.config.overview_view or self.config.view
         m = mode or self.config.overview_mode or self.config.mode
-        return self.renderer.render(self.volume, v, m, **self._kw_for(m))
+        return self._full_render(v, m)
+
+    def _full_render(self, view: View, mode: str):
+        """A Frame of the volume so far; with channels a
+        :class:`lscem.multichannel.ChannelFrame` (every channel rendered, blended)."""
+        if self.config.channels is None:
+            return self.renderer.render(self.volume, view, mode, **self._kw_for(mode))
+        from .multichannel import render_channels
+
+        kw = self._kw_for(mode)
+        kw.pop("threshold", None)
+        kw.pop("tf", None)
+        return render_channels(self.renderer, self.volumes, view, mode,
+                               self.channel_settings, **kw)
 
     def render_kw(self, mode: str | None = None) -> dict:
         """The mode parameters this session renders `mode` with (resolved defaults
@@ -818,8 +881,9 @@ class Session:
                 with self._cond:
                     self.records.append(rec)
                     self.faults.extend(rec.faults)
-                extra = self._motion_step(rec, frame.data, previous)
-                previous = frame.data
+                first = self._first_channel(frame.data)
+                extra = self._motion_step(rec, first, previous)
+                previous = first
                 try:
                     # room for the slice and, after it, the report (lscem.session_outputs)
                     self._check_room(frame.data.nbytes)
@@ -835,7 +899,7 @@ class Session:
                         self._cond.notify_all()
                 k += 1
                 if self.quality_monitor is not None:
-                    self.quality_monitor.submit(rec.index, rec.depth_um, frame.data,
+                    self.quality_monitor.submit(rec.index, rec.depth_um, first,
                                                 known_shift=rec.step_shift_px)
                 if self.on_slice is not None:
                     self._call(self.on_slice, rec)
@@ -875,6 +939,11 @@ class Session:
                 self._capture_done = True
                 self._t_capture_end = self._now()
                 self._cond.notify_all()
+
+    def _first_channel(self, data):
+        """The plane quality and motion are measured on: the first channel's."""
+        data = np.asarray(data)
+        return data[0] if data.ndim == 3 else data
 
     def _motion_step(self, rec, data, previous) -> dict | None:
         """Motion correction: the slice's shift against the previous one and against
@@ -917,10 +986,21 @@ class Session:
         kw = dict(self.mode_kw)
         # resolve data-dependent defaults once, from the slices present now, and keep
         # them (the overview, later renders and the report use the same)
-        if cfg.mode == "nearest" and kw.get("threshold") is None:
+        if cfg.mode == "nearest" and kw.get("threshold") is None and cfg.channels is None:
             kw["threshold"] = float(r.default_threshold(self.volume))
-        if cfg.mode == "alpha" and kw.get("tf") is None:
+        if cfg.mode == "alpha" and kw.get("tf") is None and cfg.channels is None:
             kw["tf"] = r.default_tf(self.volume)
+        if cfg.channels is not None:
+            from .multichannel import ChannelAccumulator
+
+            kw.pop("threshold", None)
+            kw.pop("tf", None)
+            self.mode_kw = kw
+            if self._factory is not None:
+                raise ValueError("accumulator_factory does not take several channels")
+            mkw = self._kw_for(cfg.mode)
+            return ChannelAccumulator(r, self.volumes, cfg.view, cfg.mode, cfg.channels,
+                                      **{k: v for k, v in mkw.items() if k != "threshold"})
         self.mode_kw = kw
         factory = self._factory
         if factory is None:
@@ -990,14 +1070,20 @@ class Session:
 
     def _ingest(self, inbox) -> None:
         for rec, data in inbox:
+            planes = np.asarray(data)
+            planes = list(planes) if planes.ndim == 3 else [planes]
             if rec.shift_px is not None and any(rec.shift_px):
                 from .quality import apply_shift
 
-                # register onto slice 0: undo the displacement accumulated so far
-                data = apply_shift(data, (-rec.shift_px[0], -rec.shift_px[1]))
-            # depth-attenuation gain, fixed once given; the recording holds the raw slice
-            rec.gain = self.compensator.gain_for(rec.index, rec.depth_um, data)
-            self.volume.append(self.compensator.apply(data, rec.gain))
+                # register onto slice 0: undo the displacement accumulated so far (every
+                # channel by the first channel's shift)
+                planes = [apply_shift(p, (-rec.shift_px[0], -rec.shift_px[1])) for p in planes]
+            # depth-attenuation gain (of the first channel, for all), fixed once given; the
+            # recording holds the raw slice
+            rec.gain = self.compensator.gain_for(rec.index, rec.depth_um, planes[0])
+            # the other channels first: the render thread sees volume (the first) grow last
+            for vol, p in list(zip(self.volumes, planes))[::-1]:
+                vol.append(self.compensator.apply(p, rec.gain))
             rec.t_appended = self._now()
 
     def _update(self) -> None:
@@ -1042,7 +1128,7 @@ class Session:
         if self.accumulator is None and self.volume.nz:
             self.accumulator = self._make_accumulator()     # resolves mode_kw
         nz = self.volume.nz
-        frame = self.renderer.render(self.volume, cfg.overview_view, mode, **self._kw_for(mode))
+        frame = self._full_render(cfg.overview_view, mode)
         with self._cond:
             self.overview_frame, self.overview_nz = frame, nz
             self.overviews += 1
@@ -1136,6 +1222,10 @@ class Session:
             "stop_requested_at": self._stop_requested_at,
             "callback_errors": getattr(self, "callback_errors", []),
             "attenuation": self.compensator.as_dict(),
+            "channels": None if cfg.channels is None else {
+                **self.channel_settings.as_dict(), "count": self.n_channels,
+                "quality_channel": self.channel_settings.indices[0],
+                "blend": "additive (lscem.colour)"},
             "quality": self._quality_report(),
             "motion": {"corrected": self._motion is not None,
                        "shifts_px": [r["shift_px"] for r in recs],

@@ -280,18 +280,18 @@ def test_cli_file_dependent_channel_errors(tmp_path, cli):
     for args, match in [
         ([str(path), "--channels", "0,2"], r"two\.tif: channel 2 out of range: the file has 2"),
         ([str(mono), "--channels", "0,1"], r"mono\.tif: has no channel axis"),
-        ([str(path), "--channels", "0,1", "--mode", "alpha", "--window", "0,9"],
+        ([str(path), "--channels", "0", "--mode", "alpha", "--window", "0,9"],
          r"--window sets the grey modes' display windows"),
+        ([str(path), "--channels", "0,1", "--mode", "alpha"],
+         r"mode alpha with 2 channels: the per-sample merge .* kernels' multi-channel build"),
         ([str(path), "--channels", "0,1", "--tf", "0,9"], r"--tf is alpha's transfer function"),
-        ([str(path), "--channels", "1,0"], r"--channels: rendering several channels together is "
-                                           r"not available"),
     ]:
         r = cli("render", *args, "-o", str(tmp_path / "o.png"))
         assert r.returncode == 2 and re.search(match, r.stderr), (args, r.stderr)
     r = cli("acquire", "--channels", "0,0", "--out", str(tmp_path / "acq"))
     assert r.returncode == 2 and "given twice" in r.stderr
     r = cli("acquire", "--channels", "0,1", "--out", str(tmp_path / "acq"))
-    assert r.returncode == 2 and "not available" in r.stderr
+    assert r.returncode == 2 and "built-in phantom has one channel" in r.stderr, r.stderr
     assert not (tmp_path / "acq" / "recording.tif").exists()
 
 

@@ -287,10 +287,11 @@ def add_input_args(p: argparse.ArgumentParser) -> None:
                    help="dtype of the built-in phantom (default uint16, 12-bit)")
 
 
-#: What a command says for --channels until its multi-channel rendering is wired in.
+#: What a command says for --channels where its multi-channel rendering is not wired in
+#: (``lscem acquire --mpi``): render, view and acquire take --channels in the grey modes.
 CHANNELS_NOT_WIRED = ("--channels: rendering several channels together is not available in this "
-                      "command yet (issue 13: the renderer's multi-channel support is being "
-                      "built); render one channel with --channel N")
+                      "command yet (issue 13); render one channel with --channel N, or run "
+                      "it without --mpi")
 
 
 def check_channel_args(args) -> None:
@@ -371,8 +372,10 @@ def load_channels(args):
     options together, the file, its channel count): what a command renders in colour.
     The built-in phantom has one channel."""
     from ..io import read_channels
+    from .channels import check_channels_mode
 
     check_channel_args(args)
+    check_channels_mode(args)
     if args.stack is None:
         if tuple(args.channels) != (0,):
             raise CliError(f"--channels {','.join(map(str, args.channels))}: the built-in "
@@ -401,7 +404,7 @@ def load_input(args):
     check_channel_args(args)
     if getattr(args, "channels", None) is not None:
         load_channels(args)          # every check of the channels, then:
-        raise CliError(CHANNELS_NOT_WIRED)
+        raise CliError(CHANNELS_NOT_WIRED)   # a command that renders them does not get here
 
     if args.stack is None:
         from ..phantom import PHANTOM_SPACING, phantom

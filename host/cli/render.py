@@ -42,6 +42,10 @@ def cmd_render(args) -> int:
     if args.repeat < 1:
         raise CliError("--repeat must be at least 1")
     out = output_path(args)                      # before any work
+    if getattr(args, "channels", None) is not None:
+        from .channels import render_channels_cmd
+
+        return render_channels_cmd(args, out)
     vol, desc = load_input(args)
     attenuation = None
     if getattr(args, "attenuation", "off") != "off":
