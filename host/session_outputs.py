@@ -223,8 +223,9 @@ class SessionOutputs:
             self._raw_flush()
 
     def _planes(self, image: np.ndarray) -> list[np.ndarray]:
-        """A live image as float32 pages: one (grey), or R, G, B, A (alpha)."""
-        return [image] if image.ndim == 2 else [image[..., c] for c in range(4)]
+        """A live image as float32 pages: one (grey), R, G, B, A (alpha), or R, G, B (the
+        blend of several channels)."""
+        return [image] if image.ndim == 2 else [image[..., c] for c in range(image.shape[-1])]
 
     def _raw_flush(self) -> None:
         from .recording import Recording, RecordingError
@@ -243,7 +244,7 @@ class SessionOutputs:
                         overwrite=overwrite,
                         metadata={"lscem_live": 1, "mode": self.mode,
                                   "planes_per_image": len(planes),
-                                  "planes": ["value"] if len(planes) == 1 else ["R", "G", "B", "A"],
+                                  "planes": ["value"] if len(planes) == 1 else ["R", "G", "B", "A"][:len(planes)],
                                   "page": "plane p of the live image after slice k is page "
                                           "(k - 1) * planes_per_image + p"})
                 for p in planes:

@@ -189,17 +189,32 @@ def _load_source(args):
                   flush=True)
         data = phantom(shape, dtype=np.dtype(args.dtype), spacing=sp)
         return data, sp, {"source": "phantom", "shape": list(shape), "dtype": args.dtype}
-    from ..io import read_stack
+    from ..io import read_channels, read_stack
 
-    st = read_stack(src, channel=args.channel, spacing=args.spacing)
+    chans = getattr(args, "channels", None)
+    if chans is not None:
+        # (c, z, y, x) in --channels order: the emulated imager's detector k is channel
+        # chans[k] of the file
+        st = read_channels(src, chans, spacing=args.spacing)
+        args._channels_available = st.metadata.get("channels")
+    else:
+        st = read_stack(src, channel=args.channel, spacing=args.spacing)
     data = st.data
     notes = list(st.metadata.get("notes", []))
     if data.dtype == np.float32:
-        lo, hi = float(data.min()), float(data.max())
-        data = np.rint((data - lo) / ((hi - lo) or 1.0) * 4095.0).astype(np.uint16)
-        notes.append(f"float32 data {lo:g}..{hi:g} scaled to 12-bit counts for the emulator")
-    if data.shape[1] < 2 or data.shape[2] < 2:
-        raise _cli.CliError(f"{src}: slices of {data.shape[2]}x{data.shape[1]} pixels are too "
+        planes = data if data.ndim == 4 else data[None]
+        scaled = []
+        for k, d in enumerate(planes):
+            lo, hi = float(d.min()), float(d.max())
+            scaled.append(np.rint((d - lo) / ((hi - lo) or 1.0) * 4095.0).astype(np.uint16))
+            notes.append(f"float32 data {lo:g}..{hi:g}"
+                         f"{f' (channel {chans[k]})' if chans else ''} scaled to 12-bit counts "
+                         "for the emulator")
+        data = np.stack(scaled) if data.ndim == 4 else scaled[0]
+    if data.ndim == 4 and data.shape[0] == 1:
+        data = data[0]                     # one channel: protocol 1, as before
+    if data.shape[-2] < 2 or data.shape[-1] < 2:
+        raise _cli.CliError(f"{src}: slices of {data.shape[-1]}x{data.shape[-2]} pixels are too "
                             f"small to render")
     sp = st.spacing
     if sp is None:
@@ -277,7 +292,20 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
                             "its own colours (set them with --tf)")
     _cli.check_channel_args(args)
     if args.channels is not None:
-        raise _cli.CliError(_cli.CHANNELS_NOT_WIRED)
+        from .channels import check_channels_mode
+
+        check_channels_mode(args)
+        chans = tuple(args.channels)
+        if args.source == "phantom" and chans != (0,):
+            raise _cli.CliError(f"--channels {','.join(map(str, chans))}: the built-in phantom "
+                                "has one channel (0); give a multi-channel --source STACK")
+        if usb and chans != tuple(range(len(chans))):
+            raise _cli.CliError(f"--channels {','.join(map(str, chans))}: the imager sends its "
+                                f"first C detectors in order; with --source usb give "
+                                f"--channels {','.join(map(str, range(len(chans))))}")
+        if args.inject_motion is not None:
+            raise _cli.CliError("--inject-motion moves one channel's slices; it does not "
+                                "apply to --channels yet")
     thresholds = _serve.quality_args(args)
     motion = None
     if args.inject_motion is not None:
@@ -331,9 +359,10 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
                                    "seed": args.motion_seed,
                                    "truth_px": np.asarray(truth).round(4).tolist()}
     z_step = args.z_step or float(spacing[0])
-    n = args.slices or (40 if stack is None else int(stack.shape[0]))
-    if stack is not None and n > stack.shape[0]:
-        raise _cli.CliError(f"--slices {n}: the source holds {stack.shape[0]} slice(s); the "
+    nstack = None if stack is None else int(stack.shape[-3])
+    n = args.slices or (40 if stack is None else nstack)
+    if stack is not None and n > nstack:
+        raise _cli.CliError(f"--slices {n}: the source holds {nstack} slice(s); the "
                             f"emulator replays recorded slices and never invents more")
     _check_faults_fit(args, n)
     bits = args.bits or (12 if stack is None else _cli.bits_for(stack))
@@ -342,15 +371,25 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
         raise _cli.CliError(f"--bits {bits} does not fit the source's {stack.dtype} samples")
     view = _cli.view_from_args(args)
     mode_kw: dict = {}
-    if args.threshold is not None:
+    channels = None
+    if args.channels is not None:
+        full = (0.0, float((1 << bits) - 1))
+        channels = _cli.channel_settings_from_args(
+            args, available=getattr(args, "_channels_available", None), unit=min(spacing),
+            source=str(args.source))
+        if args.mode != "alpha" and any(w is None for w in channels.windows):
+            channels = channels.with_windows([w or full for w in channels.windows])
+    if args.threshold is not None and channels is None:
         mode_kw["threshold"] = float(args.threshold)
-    if args.tf is not None:
+    if args.tf is not None and channels is None:
         mode_kw["tf"] = _cli.parse_tf(args.tf, min(spacing))
     shading = _cli.shading_from_args(args)
     if shading is not None:
         mode_kw["shading"] = shading
     window = None if args.mode == "alpha" else (
         tuple(args.window) if args.window is not None else (0.0, float((1 << bits) - 1)))
+    if channels is not None and window is not None:
+        window = tuple(channels.windows[0])      # the first channel's: newest, side view
     cfg = SessionConfig(
         slices=n, interval_s=float(args.interval), step_um=z_step,
         pixel_um=(float(spacing[1]), float(spacing[2])), bits=bits, pacing=args.pacing,
@@ -360,7 +399,7 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
             rotate=args.overview_rotate, size=tuple(args.overview_size)),
         metadata={"source": desc}, attenuation=args.attenuation,
         quality=not args.no_quality, quality_thresholds=thresholds,
-        motion_correct=args.motion_correct)
+        motion_correct=args.motion_correct, channels=channels)
     try:
         cfg.check()
     except ValueError as exc:
@@ -392,13 +431,15 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
                       on_quality=lambda row: events.put(("quality", row)))
     w, h = view.size
     itemsize = 1 if bits == 8 else 2
+    nch = 1 if channels is None else len(channels)
     if stack is not None:
-        sh, sw = stack.shape[1:]
+        sh, sw = stack.shape[-2:]
     else:
         sh, sw = (cfg.size[1], cfg.size[0]) if cfg.size else (1024, 1024)
     outs = SessionOutputs(out, window=window, mode=cfg.mode, frame_ms=args.frame_ms,
-                          image_shape=(h, w, 4) if cfg.mode == "alpha" else (h, w), slices=n,
-                          slice_bytes=sh * sw * itemsize, overwrite=args.overwrite,
+                          image_shape=(h, w, 3) if channels is not None else
+                          (h, w, 4) if cfg.mode == "alpha" else (h, w), slices=n,
+                          slice_bytes=sh * sw * itemsize * nch, overwrite=args.overwrite,
                           recorded=lambda: session.recording.count if session.recording else 0,
                           raw=args.raw, spacing=spacing, step_um=z_step,
                           data_window=(0.0, float((1 << bits) - 1)))
@@ -482,7 +523,17 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
                 page_progress()
             data = session.volume.data
             if 0 < ev.nz <= len(data):
-                outs.newest(data[ev.nz - 1], ev.nz - 1)
+                if channels is not None:
+                    # the newest slice of every channel, blended as the live image is
+                    from ..colour import blend_additive
+
+                    cs = session.channel_settings
+                    newest = np.stack([v.data[ev.nz - 1] for v in session.volumes]) \
+                        if cfg.mode != "alpha" else None
+                    outs.newest(blend_additive(newest, cs.colours, cs.windows)
+                                if newest is not None else data[ev.nz - 1], ev.nz - 1)
+                else:
+                    outs.newest(data[ev.nz - 1], ev.nz - 1)
                 outs.side(data, ev.nz)
             for k in ev.slices:
                 if k not in printed and k < len(session.records):
@@ -497,6 +548,9 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
 
     src_name = desc["source"] if desc["source"] in ("phantom", "usb") else Path(desc["source"]).name
     win = f", window {window[0]:g}..{window[1]:g}" if window else ""
+    if channels is not None:
+        win = (f", channels {','.join(map(str, channels.indices))} ("
+               + ",".join(d["colour"] for d in channels.as_dict()["channels"]) + ")")
     say(f"lscem acquire: {rig.source} ({src_name}), {n} slices every {cfg.interval_s:g} s, "
         f"step {z_step:g} µm, {cfg.pacing} pacing, {cfg.mode}{win} "
         f"{view.size[0]}x{view.size[1]} on {renderer.device_info.device} -> {out}/")
@@ -513,6 +567,7 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
                       "device": renderer.device_info.device, "out": str(out),
                       "modes": ["mip", "minip", "average", "nearest", "alpha"],
                       "motion_correct": bool(cfg.motion_correct),
+                      "channels": None if channels is None else channels.as_dict()["channels"],
                       # as lscem.quality.Thresholds names them (the page reads them)
                       "thresholds": (cfg.quality_thresholds or Thresholds()).as_dict()
                       if cfg.quality else None})
@@ -522,7 +577,15 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
         except DeviceError as exc:
             print(f"lscem: error: {str(exc).splitlines()[0]}", file=sys.stderr)
             return 1
-        if hub is not None:
+        if hub is not None and channels is not None:
+            viewer_box["viewer"] = _serve.ChannelOverviewViewer(
+                lambda: _cli.renderer_from_args(args), session.volumes,
+                cfg.overview_view or View(rotate=args.overview_rotate,
+                                          size=tuple(args.overview_size)),
+                cfg.overview_mode or cfg.mode, session.render_kw,
+                lambda: session.channel_settings, z_range_um=outs.z_range,
+                idle=session.render_idle)
+        elif hub is not None:
             viewer_box["viewer"] = _serve.OverviewViewer(
                 lambda: _cli.renderer_from_args(args), session.volume,
                 cfg.overview_view or View(rotate=args.overview_rotate,
@@ -568,9 +631,19 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
         if nz and not aborted:
             missing = [c for c in range(1, nz + 1) if c not in outs.frames]
             if missing and not args.no_backfill and session.render_error is None:
-                imgs = replay_accumulation(renderer, vol.data, vol.spacing, vol.capacity,
-                                           cfg.view, cfg.mode, missing, mode_kw=session.render_kw(),
-                                           with_depth=True)
+                if channels is not None:
+                    from ..multichannel import replay_channels
+
+                    mkw = {k: v for k, v in session.render_kw().items()
+                           if k in ("ert", "shading")}
+                    imgs = {c: (im, None) for c, im in replay_channels(
+                        renderer, np.stack([v.data for v in session.volumes]), vol.spacing,
+                        vol.capacity, cfg.view, cfg.mode, missing,
+                        session.channel_settings, **mkw).items()}
+                else:
+                    imgs = replay_accumulation(renderer, vol.data, vol.spacing, vol.capacity,
+                                               cfg.view, cfg.mode, missing,
+                                               mode_kw=session.render_kw(), with_depth=True)
                 for c, (im, dep) in imgs.items():
                     if dep is not None:
                         live_geometry()

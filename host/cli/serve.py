@@ -219,6 +219,64 @@ class OverviewViewer:
                                 "window": None if window is None else list(window)}
 
 
+class ChannelOverviewViewer(OverviewViewer):
+    """:class:`OverviewViewer` of several channels (lscem.multichannel): ``sources`` one
+    (growing) volume per channel, ``settings`` their ChannelSettings (or a callable that
+    returns the settings in use); every render is every channel's, blended in colour (a
+    grey mode; alpha with one channel).  The page's ``window`` does not apply (each
+    channel has its own)."""
+
+    def __init__(self, make_renderer, sources, base_view, mode: str, kw_for, settings, **kw):
+        super().__init__(make_renderer, sources[0], base_view, mode, kw_for, None, **kw)
+        self.sources = list(sources)
+        self.settings = settings
+        self._vols = None
+
+    def _volumes(self):
+        from ..volume import Volume
+
+        srcs = self.sources
+        if self._vols is None:
+            self._vols = [Volume.growing(s.shape[1:], max(2, s.capacity), s.dtype, s.spacing)
+                          for s in srcs]
+        nz = min(s.nz for s in srcs)           # a slice counts once every channel has it
+        for src, vol in zip(srcs, self._vols):
+            with src.lock:
+                for k in range(vol.nz, nz):
+                    vol.append(src.data[k])
+        return self._vols
+
+    def pictures(self, request: dict):
+        from ..live import png_bytes
+        from ..multichannel import render_channels
+
+        if self.idle is not None:
+            self.idle.wait(self.max_wait_s)
+        vols = self._volumes()
+        if vols[0].nz < 1:
+            raise ValueError("no slice acquired yet")
+        if self._renderer is None:
+            self._renderer = self.make_renderer()
+        mode = request.get("mode") or self.mode
+        if mode == "alpha" and len(vols) > 1:
+            raise ValueError(f"alpha with {len(vols)} channels needs the kernels' "
+                             f"multi-channel build (issue 13); choose a grey mode")
+        view = dataclasses.replace(
+            self.base_view,
+            rotate=tuple(float(a) for a in (request.get("rotate") or self.base_view.rotate)),
+            zoom=float(request.get("zoom") or self.base_view.zoom))
+        kw = {k: v for k, v in self.kw_for(mode).items() if k in ("ert", "shading")}
+        settings = self.settings() if callable(self.settings) else self.settings
+        t = time.perf_counter()
+        cf = render_channels(self._renderer, vols, view, mode, settings, **kw)
+        ms = 1e3 * (time.perf_counter() - t)
+        self.renders += 1
+        return png_bytes(cf.rgb8), None, {
+            "nz": int(vols[0].nz), "mode": mode, "kernel_ms": float(cf.kernel_ms),
+            "render_ms": ms, "rotate": list(view.rotate), "zoom": view.zoom, "window": None,
+            "channels": cf.settings.as_dict()["channels"]}
+
+
 # --------------------------------------------------------------------------
 # lscem view
 # --------------------------------------------------------------------------
