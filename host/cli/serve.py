@@ -309,6 +309,9 @@ def cmd_view(args) -> int:
     from ..view import View
 
     thresholds = quality_args(args)
+    _recording_channels(args)
+    if getattr(args, "channels", None) is not None:
+        return _view_channels(args, thresholds)
     vol, desc = _cli.load_input(args)
     # the mode's options checked as lscem render checks them, before any work
     opts = _cli.mode_options(args, vol, default_window=False)
@@ -381,6 +384,129 @@ def cmd_view(args) -> int:
                    {"source": desc, "quality": summary, "note": "a finished stack: no session "
                     "report (lscem acquire writes one beside recording.tif)"})
         print(f"serving {src.name} ({nz} slices); Ctrl-C to stop", file=sys.stderr, flush=True)
+        try:
+            if args.serve_linger is not None:
+                srv.linger(args.serve_linger)
+            else:
+                while srv.running:
+                    srv.linger(3600.0)
+        except KeyboardInterrupt:
+            pass
+    finally:
+        srv.stop()
+    return 0
+
+
+def _recording_channels(args) -> None:
+    """A multi-channel lscem recording viewed without --channel/--channels: all of its
+    channels, in the colours its session used (session.json beside it) unless --colors."""
+    if args.stack is None or getattr(args, "channels", None) is not None \
+            or getattr(args, "channel", None) is not None:
+        return
+    from ..recording import RecordingError, recording_channels
+
+    try:
+        n = recording_channels(args.stack)
+    except (RecordingError, OSError, ValueError):
+        return
+    if n <= 1:
+        return
+    args.channels = tuple(range(n))
+    beside = Path(args.stack).parent / "session.json"
+    if args.colors is None and beside.is_file():
+        try:
+            chans = (json.loads(beside.read_text()).get("config") or {}).get("channels") or []
+            cols = tuple(tuple(float(v) for v in c["rgb"]) for c in chans)
+            if len(cols) == n:
+                args.colors = cols
+            wins = [c.get("window") for c in chans]
+            if len(wins) == n and all(wins) and args.window is None and args.mode != "alpha":
+                args.window_all = [tuple(float(v) for v in w) for w in wins]
+                args.window = args.window_all[-1]
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+
+
+def _view_channels(args, thresholds) -> int:
+    """``lscem view`` of several channels: the blend as the live image and the overview;
+    quality on the first channel in --channels order."""
+    from ..quality import QualityMonitor
+    from ..session import mode_kw_for
+    from ..view import View
+    from ..volume import Volume
+    from .channels import channel_meta
+
+    cs, settings = _cli.load_channels(args)
+    first = cs.data[0]
+    nz = int(first.shape[0])
+    bits = _cli.bits_for(first)
+    src = Path(args.stack) if args.stack else Path("phantom")
+    desc = {"input": str(src), "shape": list(cs.shape), "dtype": str(cs.data.dtype),
+            "spacing": list(cs.spacing), **channel_meta(settings),
+            "quality_channel": settings.indices[0]}
+    report = None
+    beside = src.parent / "session.json"
+    if args.stack and beside.is_file() and src.name == "recording.tif":
+        try:
+            report = json.loads(beside.read_text())
+        except (OSError, ValueError):
+            report = None
+    qdata = first
+    if first.dtype.kind == "f":
+        lo, hi = float(first.min()), float(first.max())
+        qdata = np.rint((first - lo) / ((hi - lo) or 1.0) * 65535.0).astype(np.uint16)
+    mon = QualityMonitor(bits=bits, pixel_um=(cs.spacing[1], cs.spacing[2]),
+                         thresholds=thresholds, maxsize=max(2, nz + 1))
+    for k in range(nz):
+        mon.submit(k, k * cs.spacing[0], qdata[k])
+    mon.close()
+    rows = list(mon.rows)
+    summary = dict(mon.summary())
+    if not getattr(args, "serve", None):
+        print(json.dumps({"source": desc, "channels": settings.as_dict()["channels"],
+                          "quality": {**summary, "rows": rows}}, indent=1, default=float))
+        return 0
+    view = _cli.view_from_args(args)
+    mode = args.mode
+    kw = {"shading": _cli.shading_from_args(args)}
+    kw = {k: v for k, v in kw.items() if v is not None}
+
+    def kw_for(m):
+        return mode_kw_for(kw, m)
+
+    vols = [Volume(cs.data[k], cs.spacing) for k in range(cs.n_channels)]
+    renderer = _cli.renderer_from_args(args)
+    z_range = (0.0, max(1e-6, (nz - 1) * cs.spacing[0]))
+    viewer = ChannelOverviewViewer(lambda: _cli.renderer_from_args(args), vols,
+                                   View(rotate=args.overview_rotate, size=tuple(args.size)),
+                                   mode, kw_for, settings, z_range_um=z_range)
+    info = {"source": desc, "slices": nz, "step_um": cs.spacing[0], "mode": mode,
+            "window": None, "view": list(view.rotate), "size": list(view.size),
+            "device": renderer.device_info.device,
+            "modes": ["mip", "minip", "average", "nearest"] + (
+                ["alpha"] if cs.n_channels == 1 else []),
+            "thresholds": summary.get("thresholds"), "finished": True,
+            "channels": settings.as_dict()["channels"],
+            "overview_view": {"rotate": list(args.overview_rotate), "zoom": 1.0, "mode": mode,
+                              "window": None}}
+    srv = start_server(args, title=f"lscem view: {src.name}", info=info, render=viewer)
+    hub = srv.hub
+    try:
+        live = ChannelOverviewViewer(lambda: renderer, vols, view, mode, kw_for, settings,
+                                     z_range_um=z_range)
+        rgb, _, linfo = live.pictures({"rotate": list(view.rotate), "zoom": view.zoom})
+        hub.live(rgb, nz, linfo)
+        png, oinfo = viewer({"rotate": list(args.overview_rotate), "zoom": 1.0})
+        hub.overview(png, nz, oinfo)
+        for row in rows:
+            hub.quality(row)
+        hub.progress({"slice": nz, "of": nz, "depth_um": (nz - 1) * cs.spacing[0],
+                      "state": "done", "faults": [], "retries": 0})
+        hub.report(report if report is not None else
+                   {"source": desc, "quality": summary, "note": "a finished stack: no session "
+                    "report (lscem acquire writes one beside recording.tif)"})
+        print(f"serving {src.name} ({nz} slices, {cs.n_channels} channels); Ctrl-C to stop",
+              file=sys.stderr, flush=True)
         try:
             if args.serve_linger is not None:
                 srv.linger(args.serve_linger)
