@@ -642,7 +642,7 @@ class Session:
         self.devices = {
             "imager": {"info": _info_dict(im.info), "usb": _usb_strings(im.device),
                        "config": {"width": width, "height": height, "bits": cfg.bits,
-                                  "channels": nch}},
+                                  **({"channels": nch} if nch > 1 else {})}},
             "relay": {"info": _info_dict(rl.info), "usb": _usb_strings(rl.device),
                       "status_before": _info_dict(before)},
             "render": _render_info(r),

@@ -78,8 +78,7 @@ def render_channels_cmd(args, out) -> int:
     from ..multichannel import render_channels
     from .common import load_channels, renderer_from_args, shading_from_args, view_from_args
 
-    check_channels_mode(args)
-    cs, settings = load_channels(args)
+    cs, settings = load_channels(args)          # checks the options, then the mode
     attenuation = None
     if getattr(args, "attenuation", "off") != "off":
         from ..io import ChannelStack
