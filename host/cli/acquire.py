@@ -292,9 +292,7 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
                             "its own colours (set them with --tf)")
     _cli.check_channel_args(args)
     if args.channels is not None:
-        from .channels import check_channels_mode
-
-        check_channels_mode(args)
+        _cli.check_channels_mode(args)
         chans = tuple(args.channels)
         if args.source == "phantom" and chans != (0,):
             raise _cli.CliError(f"--channels {','.join(map(str, chans))}: the built-in phantom "

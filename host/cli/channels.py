@@ -10,20 +10,9 @@ import time
 
 import numpy as np
 
-from .common import CliError
+from .common import CliError, check_channels_mode
 
 __all__ = ["check_channels_mode", "render_channels_cmd", "channel_json", "write_outputs"]
-
-
-def check_channels_mode(args) -> None:
-    """The one mode --channels cannot take yet: alpha with several channels (CliError,
-    before any work)."""
-    from ..multichannel import ALPHA_NEEDS_KERNELS
-
-    chans = getattr(args, "channels", None)
-    if chans is not None and args.mode == "alpha" and len(chans) > 1:
-        raise CliError("--channels " + ",".join(map(str, chans)) + ": "
-                       + ALPHA_NEEDS_KERNELS.format(n=len(chans)))
 
 
 def _compensate(cs, mode):

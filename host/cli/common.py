@@ -20,7 +20,7 @@ __all__ = ["CliError", "DEFAULT_OUT", "add_view_args", "add_render_args", "add_i
            "load_input", "view_from_args", "renderer_from_args", "param_overrides",
            "output_path", "mode_options", "parse_tf", "write_render_outputs", "mpi_timeout",
            "idle_timeout", "check_channel_args", "channel_settings_from_args", "load_channels",
-           "CHANNELS_NOT_WIRED"]
+           "CHANNELS_NOT_WIRED", "check_channels_mode"]
 
 DEFAULT_OUT = Path("lscem-out")
 
@@ -288,10 +288,22 @@ def add_input_args(p: argparse.ArgumentParser) -> None:
 
 
 #: What a command says for --channels where its multi-channel rendering is not wired in
-#: (``lscem acquire --mpi``): render, view and acquire take --channels in the grey modes.
+#: (``lscem render --mpi``, ``lscem acquire --mpi``): render, view and acquire take
+#: --channels in the grey modes.
 CHANNELS_NOT_WIRED = ("--channels: rendering several channels together is not available in this "
                       "command yet (issue 13); render one channel with --channel N, or run "
                       "it without --mpi")
+
+
+def check_channels_mode(args) -> None:
+    """The one mode --channels cannot take yet: alpha with several channels (CliError,
+    before any work)."""
+    from ..multichannel import ALPHA_NEEDS_KERNELS
+
+    chans = getattr(args, "channels", None)
+    if chans is not None and args.mode == "alpha" and len(chans) > 1:
+        raise CliError("--channels " + ",".join(map(str, chans)) + ": "
+                       + ALPHA_NEEDS_KERNELS.format(n=len(chans)))
 
 
 def check_channel_args(args) -> None:
@@ -372,7 +384,6 @@ def load_channels(args):
     options together, the file, its channel count): what a command renders in colour.
     The built-in phantom has one channel."""
     from ..io import read_channels
-    from .channels import check_channels_mode
 
     check_channel_args(args)
     check_channels_mode(args)
