@@ -20,7 +20,7 @@ __all__ = ["CliError", "DEFAULT_OUT", "add_view_args", "add_render_args", "add_i
            "load_input", "view_from_args", "renderer_from_args", "param_overrides",
            "output_path", "mode_options", "parse_tf", "write_render_outputs", "mpi_timeout",
            "idle_timeout", "check_channel_args", "channel_settings_from_args", "load_channels",
-           "CHANNELS_NOT_WIRED"]
+           "CHANNELS_NOT_WIRED", "check_channels_mode"]
 
 DEFAULT_OUT = Path("lscem-out")
 
@@ -289,10 +289,23 @@ def add_input_args(p: argparse.ArgumentParser) -> None:
                    help="dtype of the built-in phantom (default uint16, 12-bit)")
 
 
-#: What a command says for --channels until its multi-channel rendering is wired in.
+#: What a command says for --channels where its multi-channel rendering is not wired in
+#: (``lscem render --mpi``, ``lscem acquire --mpi``): render, view and acquire take
+#: --channels in the grey modes.
 CHANNELS_NOT_WIRED = ("--channels: rendering several channels together is not available in this "
-                      "command yet (issue 13: the renderer's multi-channel support is being "
-                      "built); render one channel with --channel N")
+                      "command yet (issue 13); render one channel with --channel N, or run "
+                      "it without --mpi")
+
+
+def check_channels_mode(args) -> None:
+    """The one mode --channels cannot take yet: alpha with several channels (CliError,
+    before any work)."""
+    from ..multichannel import ALPHA_NEEDS_KERNELS
+
+    chans = getattr(args, "channels", None)
+    if chans is not None and args.mode == "alpha" and len(chans) > 1:
+        raise CliError("--channels " + ",".join(map(str, chans)) + ": "
+                       + ALPHA_NEEDS_KERNELS.format(n=len(chans)))
 
 
 def check_channel_args(args) -> None:
@@ -375,6 +388,7 @@ def load_channels(args):
     from ..io import read_channels
 
     check_channel_args(args)
+    check_channels_mode(args)
     if args.stack is None:
         if tuple(args.channels) != (0,):
             raise CliError(f"--channels {','.join(map(str, args.channels))}: the built-in "
@@ -403,7 +417,7 @@ def load_input(args):
     check_channel_args(args)
     if getattr(args, "channels", None) is not None:
         load_channels(args)          # every check of the channels, then:
-        raise CliError(CHANNELS_NOT_WIRED)
+        raise CliError(CHANNELS_NOT_WIRED)   # a command that renders them does not get here
 
     if args.stack is None:
         from ..phantom import PHANTOM_SPACING, phantom
