@@ -194,6 +194,15 @@ PARAMS: dict[str, Param] = {
             lambda v: v in (0, 1), "0 or 1",
         ),
         Param(
+            "GATHER", 0,
+            "CPU builds: load the LANES words of a packet with one x86 gather (AVX2: LANES "
+            "8 or 16; AVX-512F: LANES 16) where the device compiler is an x86 clang with "
+            "it (PoCL); elsewhere, and with 0, one load per lane. Linear layout: the "
+            "voxel pairs (PAIR_READS=1) or float32 voxels; also skip keys and alpha's "
+            "transfer function.",
+            lambda v: v in (0, 1), "0 or 1",
+        ),
+        Param(
             "COUNT_ACCESS", 0,
             "Instrumented build: count words read per buffer (1) or not (0).",
             lambda v: v in (0, 1), "0 or 1",
@@ -204,10 +213,16 @@ PARAMS: dict[str, Param] = {
 #: Named presets. Each is a partial mapping over :data:`PARAMS`; missing names keep
 #: their default.
 PRESETS: dict[str, dict[str, Any]] = {
-    "pocl": {"BRICK": 8, "NUM_CU": 2, "CHANNEL_DEPTH": 64, "PAIR_READS": 1},
-    "pocl-small-brick": {"BRICK": 4, "NUM_CU": 2, "PAIR_READS": 1},
-    "pocl-large-brick": {"BRICK": 16, "NUM_CU": 2, "PAIR_READS": 1},
-    "pocl-unbricked": {"BRICK": 1, "NUM_CU": 2, "PAIR_READS": 0},
+    # PoCL on CPUs: 16 lanes (one AVX-512 register; two AVX2 ones) read by gathers, and
+    # work-groups of 8 x 4 packets (128 x 4 pixels, as 16 x 4 packets of 8 lanes were)
+    "pocl": {"BRICK": 8, "NUM_CU": 2, "CHANNEL_DEPTH": 64, "PAIR_READS": 1,
+             "LANES": 16, "GATHER": 1, "WG_X": 8},
+    "pocl-small-brick": {"BRICK": 4, "NUM_CU": 2, "PAIR_READS": 1, "LANES": 16, "GATHER": 1,
+                         "WG_X": 8},
+    "pocl-large-brick": {"BRICK": 16, "NUM_CU": 2, "PAIR_READS": 1, "LANES": 16, "GATHER": 1,
+                         "WG_X": 8},
+    "pocl-unbricked": {"BRICK": 1, "NUM_CU": 2, "PAIR_READS": 0, "LANES": 16, "GATHER": 1,
+                       "WG_X": 8},
     # Intel's FPGA emulator (lscem[intel]): the INTEL_FPGA design, every stage replica a
     # thread.  Measured (docs/fpga.md): one replica per stage and deep FIFOs are fastest
     # there (fewer blocked threads on 2 cores); 1024 is the deepest its compiler takes
@@ -239,6 +254,8 @@ def validate_for_target(values: Mapping[str, Any], target: str | None) -> None:
     if values.get("PAIR_READS") == 1:
         raise ParamError(f"PAIR_READS=1 (misaligned paired reads) is for CPU builds; "
                          f"{target} takes PAIR_READS=0")
+    if values.get("GATHER") == 1:
+        raise ParamError(f"GATHER=1 (x86 gathers) is for CPU builds; {target} takes GATHER=0")
 
 
 def resolve(preset: str | None = None, **overrides: Any) -> dict[str, Any]:

@@ -112,7 +112,7 @@ static inline void comp_step(comp_t* s, sampleL smp, intL upd, intL n, float dt,
 {
     floatL v = SAMPLE_VALUE(smp);
     (void)fr;
-    s->count += select((intL)(0), (intL)(1), upd);
+    s->count += LSEL((intL)(0), (intL)(1), upd);      /* LSEL etc.: lanes.h */
     upd = upd && (v == v);          /* a NaN sample was skipped (skip.h): count only */
 #if defined(MODE_MIP) || defined(MODE_MINIP)
 #if defined(MODE_MIP)
@@ -120,30 +120,44 @@ static inline void comp_step(comp_t* s, sampleL smp, intL upd, intL n, float dt,
 #else
     intL win = upd && (v < s->a0);
 #endif
-    s->a0 = select(s->a0, v, win);
-    s->a2 = select(s->a2, cvt_floatL(n) * dt, win);
+    s->a0 = LSEL(s->a0, v, win);
+    s->a2 = LSEL(s->a2, cvt_floatL(n) * dt, win);
 #elif defined(MODE_AVERAGE)
-    s->a0 = select(s->a0, s->a0 + v, upd);
+    s->a0 = LSEL(s->a0, s->a0 + v, upd);
 #elif defined(MODE_NEAREST)
     intL hit = upd && (v >= cp.z);
-    s->a0 = select(s->a0, v, hit);
-    s->a1 = select(s->a1, cvt_floatL(n) * dt, hit);
-    s->a2 = select(s->a2, (floatL)(1.0f), hit);
+    s->a0 = LSEL(s->a0, v, hit);
+    s->a1 = LSEL(s->a1, cvt_floatL(n) * dt, hit);
+    s->a2 = LSEL(s->a2, (floatL)(1.0f), hit);
 #if SHADE
-    s->a3 = select(s->a3, shade_lit(smp.ndl, fr->phong) + shade_spec(smp.ndl, fr->phong), hit);
+    s->a3 = LSEL(s->a3, shade_lit(smp.ndl, fr->phong) + shade_spec(smp.ndl, fr->phong), hit);
 #endif
 #else /* MODE_ALPHA */
-    v = select(v, (floatL)(cp.x), v != v);
-    floatL u = clamp((v - cp.x) * cp.y, 0.0f, 1.0f) * (float)(TF_SIZE - 1);
-    intL i = min(cvt_intL(u), (intL)(TF_SIZE - 2));      /* (intL): see locate() */
+    v = LSEL(v, (floatL)(cp.x), v != v);
+    floatL u = LCLAMP((v - cp.x) * cp.y, 0.0f, 1.0f) * (float)(TF_SIZE - 1);
+    intL i = LMIN(cvt_intL(u), (intL)(TF_SIZE - 2));     /* (intL): see locate() */
     floatL f = u - cvt_floatL(i);
     floatL r, g, b, a;
+#if LANES_GATHER
+    /* GATHER=1 (lanes.h): each component of the two rows in one gather, then the same
+     * arithmetic lane-wise */
+    {
+        __constant const float* t = (__constant const float*)tf;
+        intL i4 = i * 4;
+        floatL ta, tb;
+        ta = GATHER_F32(t, i4);     tb = GATHER_F32(t + 4, i4);     r = ta + f * (tb - ta);
+        ta = GATHER_F32(t + 1, i4); tb = GATHER_F32(t + 5, i4);     g = ta + f * (tb - ta);
+        ta = GATHER_F32(t + 2, i4); tb = GATHER_F32(t + 6, i4);     b = ta + f * (tb - ta);
+        ta = GATHER_F32(t + 3, i4); tb = GATHER_F32(t + 7, i4);     a = ta + f * (tb - ta);
+    }
+#else
     UNROLL
     for (int l = 0; l < LANES; l++) {
         float4 ta = tf[LI(i, l)], tb = tf[LI(i, l) + 1];
         float4 c = ta + LF(f, l) * (tb - ta);
         LF(r, l) = c.x; LF(g, l) = c.y; LF(b, l) = c.z; LF(a, l) = c.w;
     }
+#endif
 #if SHADE
     if (fr->light.w > 0.0f)                      /* gradient-modulated opacity */
         a *= clamp(smp.gm * fr->light.w, 0.0f, 1.0f);
@@ -153,10 +167,10 @@ static inline void comp_step(comp_t* s, sampleL smp, intL upd, intL n, float dt,
     b = b * lit + spec;
 #endif
     floatL w = (1.0f - s->a3) * a;
-    s->a0 = select(s->a0, s->a0 + w * r, upd);
-    s->a1 = select(s->a1, s->a1 + w * g, upd);
-    s->a2 = select(s->a2, s->a2 + w * b, upd);
-    s->a3 = select(s->a3, s->a3 + w, upd);
+    s->a0 = LSEL(s->a0, s->a0 + w * r, upd);
+    s->a1 = LSEL(s->a1, s->a1 + w * g, upd);
+    s->a2 = LSEL(s->a2, s->a2 + w * b, upd);
+    s->a3 = LSEL(s->a3, s->a3 + w, upd);
 #endif
 }
 

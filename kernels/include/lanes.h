@@ -60,6 +60,75 @@ typedef LSCEM_CAT(uint, LANES) uintL;
 
 #define ALL_LANES ((intL)(0) == (intL)(0))
 
+/*
+ * Lane-wise select, min, max and clamp written as operators, for the per-sample code
+ * (locate, fetch, comp_step, skipping):
+ *
+ *   LSEL(a, b, m)        select(a, b, m): b where mask m is set (masks as above)
+ *   LMIN(a, b), LMAX     min, max (integers; floats without NaN)
+ *   LCLAMP(x, lo, hi)    clamp as PoCL computes it: (x > lo ? x : lo), then (< hi ? : hi)
+ *
+ * Why not the builtins: PoCL 3.0 (the pip wheel, LLVM 14) calls its builtin library
+ * out of line on AVX-512 Xeons.  The library is compiled for skylake-avx512, the kernel
+ * for the host CPU (rocketlake here), whose LLVM 14 feature list lacks CLWB; LLVM
+ * inlines no callee whose target features are not a subset of the caller's, so each
+ * select/min/clamp is a call, and every call spills the live vector registers (all
+ * caller-saved).  Measured: 9 calls per sample in the MIP loop, 1.33x the throughput
+ * without them.  The operators give the same bits (a vector ?: is select()); arguments
+ * may be evaluated twice, so pass expressions without side effects.
+ */
+#define LSEL(a, b, m) ((m) ? (b) : (a))
+#define LMIN(a, b) ((a) < (b) ? (a) : (b))
+#define LMAX(a, b) ((a) > (b) ? (a) : (b))
+#define LCLAMP(x, lo, hi) LMIN(LMAX((x), (lo)), (hi))
+
+/*
+ * Gathers (GATHER=1, CPU builds): a packet's LANES 32-bit words in one instruction, where
+ * the device compiler is a clang for x86 with AVX2 (8 lanes: one vpgatherdd of ymm; 16 lanes:
+ * two) or AVX-512F (16 lanes: one of zmm).  LLVM 14 does not form gathers from the
+ * per-lane loads (it emits a load and an insert per lane), and OpenCL C has no gather,
+ * so they are clang's x86 builtins, the ones <immintrin.h> wraps.  Elsewhere (another
+ * ISA, Oclgrind's SPIR, LANES 1..4, GATHER=0) LANES_GATHER is 0 and callers keep their
+ * per-lane loads.  The words are read as they are: every address must be valid for all
+ * four bytes, as the per-lane load it replaces.
+ *
+ *   GATHER_U32(p, idx, es)    uintL: lane l the uint at byte address p + es * idx[l]
+ *                             (es 1, 2, 4 or 8, a constant; p a __global pointer)
+ *   GATHER_F32(p, idx)        floatL: lane l p[idx[l]], p a __global or __constant
+ *                             float pointer
+ */
+#if GATHER && defined(__has_builtin)
+#if __has_builtin(__builtin_ia32_gatherd_d256) && defined(__AVX2__)
+#define LANES_HAVE_GATHER_AVX2 1
+#endif
+#if __has_builtin(__builtin_ia32_gathersiv16si) && defined(__AVX512F__)
+#define LANES_HAVE_GATHER_AVX512 1
+#endif
+#endif
+#if defined(LANES_HAVE_GATHER_AVX512) && LANES == 16
+#define LANES_GATHER 1
+#define GATHER_U32(p, idx, es) as_uint16( \
+    __builtin_ia32_gathersiv16si((int16)(0), (p), (idx), (ushort)0xffff, (es)))
+#define GATHER_F32(p, idx) as_float16( \
+    __builtin_ia32_gathersiv16sf((float16)(0.0f), (p), (idx), (ushort)0xffff, 4))
+#elif defined(LANES_HAVE_GATHER_AVX2) && LANES == 8
+#define LANES_GATHER 1
+#define GATHER_U32(p, idx, es) as_uint8( \
+    __builtin_ia32_gatherd_d256((int8)(0), (__global const int*)(p), (idx), (int8)(-1), (es)))
+#define GATHER_F32(p, idx) as_float8( \
+    __builtin_ia32_gatherd_ps256((float8)(0.0f), (p), (idx), (float8)(-1.0f), 4))
+#elif defined(LANES_HAVE_GATHER_AVX2) && LANES == 16
+#define LANES_GATHER 1
+#define GATHER_U32(p, idx, es) (uint16)( \
+    as_uint8(__builtin_ia32_gatherd_d256((int8)(0), (__global const int*)(p), (idx).lo, (int8)(-1), (es))), \
+    as_uint8(__builtin_ia32_gatherd_d256((int8)(0), (__global const int*)(p), (idx).hi, (int8)(-1), (es))))
+#define GATHER_F32(p, idx) (float16)( \
+    as_float8(__builtin_ia32_gatherd_ps256((float8)(0.0f), (p), (idx).lo, (float8)(-1.0f), 4)), \
+    as_float8(__builtin_ia32_gatherd_ps256((float8)(0.0f), (p), (idx).hi, (float8)(-1.0f), 4)))
+#else
+#define LANES_GATHER 0
+#endif
+
 /* Ints that pad four trailing ints of a struct of floatL fields to the struct's
  * alignment, sizeof(floatL): none up to LANES 4, 4 for LANES 8, 12 for LANES 16.  The
  * channel structs make this padding an explicit, zeroed field: a channel moves whole

@@ -103,6 +103,14 @@
 #error "PAIR_READS=1 is for CPU builds (misaligned reads); FPGA builds take 0"
 #endif
 
+#ifndef GATHER
+#error "GATHER (0 or 1) is required"
+#elif GATHER != 0 && GATHER != 1
+#error "GATHER must be 0 or 1"
+#elif GATHER && (defined(INTEL_FPGA) || defined(XILINX_FPGA))
+#error "GATHER=1 is for CPU builds (x86 gathers); FPGA builds take 0"
+#endif
+
 #ifndef COUNT_ACCESS
 #error "COUNT_ACCESS (0 or 1) is required"
 #elif COUNT_ACCESS != 0 && COUNT_ACCESS != 1

@@ -92,24 +92,24 @@ static inline cellL locate(mpos3L q, const frame_t* f)
 {
     cellL c;
 #if defined(MARCH_FIXED)
-    intL x = clamp(q.x, (intL)(0), (intL)((f->nx - 1) << FIX_BITS));
-    intL y = clamp(q.y, (intL)(0), (intL)((f->ny - 1) << FIX_BITS));
-    intL z = clamp(q.z, (intL)(0), (intL)((f->nz - 1) << FIX_BITS));
-    c.i = min(x >> FIX_BITS, (intL)(f->nx - 2));
-    c.j = min(y >> FIX_BITS, (intL)(f->ny - 2));
-    c.k = min(z >> FIX_BITS, (intL)(f->nz - 2));
+    intL x = LCLAMP(q.x, (intL)(0), (intL)((f->nx - 1) << FIX_BITS));
+    intL y = LCLAMP(q.y, (intL)(0), (intL)((f->ny - 1) << FIX_BITS));
+    intL z = LCLAMP(q.z, (intL)(0), (intL)((f->nz - 1) << FIX_BITS));
+    c.i = LMIN(x >> FIX_BITS, (intL)(f->nx - 2));
+    c.j = LMIN(y >> FIX_BITS, (intL)(f->ny - 2));
+    c.k = LMIN(z >> FIX_BITS, (intL)(f->nz - 2));
     c.fx = cvt_floatL(x - (c.i << FIX_BITS)) * (1.0f / FIX_ONE);
     c.fy = cvt_floatL(y - (c.j << FIX_BITS)) * (1.0f / FIX_ONE);
     c.fz = cvt_floatL(z - (c.k << FIX_BITS)) * (1.0f / FIX_ONE);
 #else
-    floatL x = clamp(q.x, 0.0f, (float)(f->nx - 1));
-    floatL y = clamp(q.y, 0.0f, (float)(f->ny - 1));
-    floatL z = clamp(q.z, 0.0f, (float)(f->nz - 1));
+    floatL x = LCLAMP(q.x, 0.0f, (float)(f->nx - 1));     /* LCLAMP, LMIN: lanes.h */
+    floatL y = LCLAMP(q.y, 0.0f, (float)(f->ny - 1));
+    floatL z = LCLAMP(q.z, 0.0f, (float)(f->nz - 1));
     /* (intL) on the scalar: Oclgrind 21.10 reads the scalar of an integer
      * min(vector, scalar) lane-wise, out of bounds (the vector form means the same) */
-    c.i = min(cvt_intL(x), (intL)(f->nx - 2));
-    c.j = min(cvt_intL(y), (intL)(f->ny - 2));
-    c.k = min(cvt_intL(z), (intL)(f->nz - 2));
+    c.i = LMIN(cvt_intL(x), (intL)(f->nx - 2));
+    c.j = LMIN(cvt_intL(y), (intL)(f->ny - 2));
+    c.k = LMIN(cvt_intL(z), (intL)(f->nz - 2));
     c.fx = x - cvt_floatL(c.i);
     c.fy = y - cvt_floatL(c.j);
     c.fz = z - cvt_floatL(c.k);
@@ -158,6 +158,14 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
     const int sy = f->nx, sz = f->nx * f->ny;
     intL b = (c.k * f->ny + c.j) * f->nx + c.i;
     uintL w0, w1, w2, w3;
+#if LANES_GATHER && defined(VOXEL_TYPE_UINT16)
+    /* GATHER=1 (lanes.h): each of the four pairs of the packet in one gather of 32-bit
+     * words, exactly the pair (uint8 pairs are 16 bits: a gather would read past them) */
+    w0 = GATHER_U32(vol, b, sizeof(voxel_t));
+    w1 = GATHER_U32(vol, b + sy, sizeof(voxel_t));
+    w2 = GATHER_U32(vol, b + sz, sizeof(voxel_t));
+    w3 = GATHER_U32(vol, b + (sz + sy), sizeof(voxel_t));
+#else
     UNROLL
     for (int l = 0; l < LANES; l++) {
         __global const voxel_t* q = vol + LI(b, l);
@@ -166,6 +174,7 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
         LU(w2, l) = PAIR_WORD(q + sz);
         LU(w3, l) = PAIR_WORD(q + sz + sy);
     }
+#endif
 #undef PAIR_WORD
     g0 = as_intL(w0 & mask); g1 = as_intL(w0 >> shift);
     g2 = as_intL(w1 & mask); g3 = as_intL(w1 >> shift);
@@ -174,6 +183,13 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
 #else
     const int sy = f->nx, sz = f->nx * f->ny;
     intL b = (c.k * f->ny + c.j) * f->nx + c.i;
+#if LANES_GATHER && defined(VOXEL_TYPE_FLOAT32)
+    /* GATHER=1 (lanes.h): each corner of the packet in one gather */
+    g0 = GATHER_F32(vol, b);           g1 = GATHER_F32(vol + 1, b);
+    g2 = GATHER_F32(vol + sy, b);      g3 = GATHER_F32(vol + sy + 1, b);
+    g4 = GATHER_F32(vol + sz, b);      g5 = GATHER_F32(vol + sz + 1, b);
+    g6 = GATHER_F32(vol + sz + sy, b); g7 = GATHER_F32(vol + sz + sy + 1, b);
+#else
     UNROLL
     for (int l = 0; l < LANES; l++) {
         int o = LI(b, l);
@@ -182,6 +198,7 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
         PUT(g4, vol[o + sz]);      PUT(g5, vol[o + sz + 1]);
         PUT(g6, vol[o + sz + sy]); PUT(g7, vol[o + sz + sy + 1]);
     }
+#endif
 #endif
 #undef PUT
     floatL c0 = lerpL(cvt_floatL(g0), cvt_floatL(g1), c.fx), c1 = lerpL(cvt_floatL(g2), cvt_floatL(g3), c.fx);

@@ -35,9 +35,13 @@ static inline floatL skip_key(__global const float* restrict keys, intL i, intL 
 {
     intL b = ((k / SKIP_BLOCK) * f->sby + (j / SKIP_BLOCK)) * f->sbx + (i / SKIP_BLOCK);
     floatL key;
+#if LANES_GATHER
+    key = GATHER_F32(keys, b);        /* GATHER=1: one gather (lanes.h) */
+#else
     UNROLL
     for (int l = 0; l < LANES; l++)
         LF(key, l) = keys[LI(b, l)];
+#endif
     return key;
 }
 
@@ -71,7 +75,7 @@ static inline intL skip_static(floatL key, float4 cp)
  * (real data never holds NaN: the host rejects it). */
 static inline floatL skip_standin(floatL v, intL skipped)
 {
-    return select(v, (floatL)(NAN), skipped);
+    return LSEL(v, (floatL)(NAN), skipped);     /* LSEL: lanes.h */
 }
 
 /* The packet's samples at cells c, unless every lane that needs one is skipped: then no
