@@ -29,6 +29,7 @@ typedef uint uintL;
 #define cvt_uintL convert_uint
 #define cvt_intL_sat_rte convert_int_sat_rte
 #define as_intL as_int
+#define as_floatL as_float
 #define LF(v, l) (v)
 #define LI(v, l) (v)
 #define LU(v, l) (v)
@@ -43,10 +44,13 @@ typedef LSCEM_CAT(uint, LANES) uintL;
 #define cvt_uintL LSCEM_CAT(convert_uint, LANES)
 #define cvt_intL_sat_rte LSCEM_CAT(LSCEM_CAT(convert_int, LANES), _sat_rte)
 #define as_intL LSCEM_CAT(as_int, LANES)
+#define as_floatL LSCEM_CAT(as_float, LANES)
 #define LF(v, l) (((float*)&(v))[l])
 #define LI(v, l) (((int*)&(v))[l])
 #define LU(v, l) (((uint*)&(v))[l])
-#define ANY(m) any(m)
+/* any(m): the lanes or-ed into one int whose sign is the answer, inlined where PoCL 3.0
+ * calls any() out of line (see LSEL below) */
+#define ANY(m) lanes_any_(m)
 #if LANES == 2
 #define LANE_INDEX ((floatL)(0, 1))
 #elif LANES == 4
@@ -142,13 +146,24 @@ typedef LSCEM_CAT(uint, LANES) uintL;
 #define LANES_TAIL_PAD 0
 #endif
 
+#if LANES > 1
+static inline int lanes_any_(intL m)
+{
+    int r = LI(m, 0);
+    UNROLL
+    for (int l = 1; l < LANES; l++)
+        r |= LI(m, l);
+    return r < 0;                  /* any(): the most significant bit of some lane */
+}
+#endif
+
 /* Lane-wise minimum and maximum of an intL, as int. */
 static inline int lanes_min(intL v)
 {
     int m = LI(v, 0);
     UNROLL
     for (int l = 1; l < LANES; l++)
-        m = min(m, LI(v, l));
+        m = LMIN(m, LI(v, l));
     return m;
 }
 
@@ -157,7 +172,7 @@ static inline int lanes_max(intL v)
     int m = LI(v, 0);
     UNROLL
     for (int l = 1; l < LANES; l++)
-        m = max(m, LI(v, l));
+        m = LMAX(m, LI(v, l));
     return m;
 }
 

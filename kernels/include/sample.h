@@ -129,11 +129,43 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
 #if defined(LAYOUT_CUBIC)
     uintL cell = cubic_cell_index(cvt_uintL(c.i), cvt_uintL(c.j), cvt_uintL(c.k),
                                   (uint)f->nbx, (uint)f->nby);
+#if LANES_GATHER
+    /* GATHER=1 (lanes.h): the cell's 32-bit words, word q of every lane in one gather
+     * (index in 8-byte units, signed 32-bit: used where every cell's index fits, else the
+     * per-lane loads; the test is uniform) */
+    const int q8 = (int)(sizeof(voxel8_t) / 8);
+    const ulong cells = (ulong)((f->nz - 2) / BRICK + 1) * (ulong)f->nby * (ulong)f->nbx * BRICK_CELLS;
+    if (cells * q8 <= (ulong)INT_MAX) {
+        __global const uint* wv = (__global const uint*)vol;
+        intL x8 = as_intL(cell) * q8;
+#if defined(VOXEL_TYPE_UINT8)
+        uintL u0 = GATHER_U32(wv, x8, 8), u1 = GATHER_U32(wv + 1, x8, 8);
+        g0 = as_intL(u0 & 0xffu); g1 = as_intL((u0 >> 8) & 0xffu);
+        g2 = as_intL((u0 >> 16) & 0xffu); g3 = as_intL(u0 >> 24);
+        g4 = as_intL(u1 & 0xffu); g5 = as_intL((u1 >> 8) & 0xffu);
+        g6 = as_intL((u1 >> 16) & 0xffu); g7 = as_intL(u1 >> 24);
+#elif defined(VOXEL_TYPE_UINT16)
+        uintL u0 = GATHER_U32(wv, x8, 8), u1 = GATHER_U32(wv + 1, x8, 8);
+        uintL u2 = GATHER_U32(wv + 2, x8, 8), u3 = GATHER_U32(wv + 3, x8, 8);
+        g0 = as_intL(u0 & 0xffffu); g1 = as_intL(u0 >> 16);
+        g2 = as_intL(u1 & 0xffffu); g3 = as_intL(u1 >> 16);
+        g4 = as_intL(u2 & 0xffffu); g5 = as_intL(u2 >> 16);
+        g6 = as_intL(u3 & 0xffffu); g7 = as_intL(u3 >> 16);
+#else
+        g0 = as_floatL(GATHER_U32(wv, x8, 8));     g1 = as_floatL(GATHER_U32(wv + 1, x8, 8));
+        g2 = as_floatL(GATHER_U32(wv + 2, x8, 8)); g3 = as_floatL(GATHER_U32(wv + 3, x8, 8));
+        g4 = as_floatL(GATHER_U32(wv + 4, x8, 8)); g5 = as_floatL(GATHER_U32(wv + 5, x8, 8));
+        g6 = as_floatL(GATHER_U32(wv + 6, x8, 8)); g7 = as_floatL(GATHER_U32(wv + 7, x8, 8));
+#endif
+    } else
+#endif
+    {
     UNROLL
     for (int l = 0; l < LANES; l++) {
         voxel8_t w = vol[LU(cell, l)];
         PUT(g0, w.s0); PUT(g1, w.s1); PUT(g2, w.s2); PUT(g3, w.s3);
         PUT(g4, w.s4); PUT(g5, w.s5); PUT(g6, w.s6); PUT(g7, w.s7);
+    }
     }
 #elif PAIR_READS && !defined(VOXEL_TYPE_FLOAT32)
     /* PAIR_READS (CPU builds): the two x-neighbours of a row are adjacent, so one read
