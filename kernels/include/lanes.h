@@ -29,6 +29,7 @@ typedef uint uintL;
 #define cvt_uintL convert_uint
 #define cvt_intL_sat_rte convert_int_sat_rte
 #define as_intL as_int
+#define as_uintL as_uint
 #define as_floatL as_float
 #define LF(v, l) (v)
 #define LI(v, l) (v)
@@ -44,12 +45,13 @@ typedef LSCEM_CAT(uint, LANES) uintL;
 #define cvt_uintL LSCEM_CAT(convert_uint, LANES)
 #define cvt_intL_sat_rte LSCEM_CAT(LSCEM_CAT(convert_int, LANES), _sat_rte)
 #define as_intL LSCEM_CAT(as_int, LANES)
+#define as_uintL LSCEM_CAT(as_uint, LANES)
 #define as_floatL LSCEM_CAT(as_float, LANES)
 #define LF(v, l) (((float*)&(v))[l])
 #define LI(v, l) (((int*)&(v))[l])
 #define LU(v, l) (((uint*)&(v))[l])
-/* any(m): the lanes or-ed into one int whose sign is the answer, inlined where PoCL 3.0
- * calls any() out of line (see LSEL below) */
+/* any(m), inlined where PoCL 3.0 calls any() out of line (see LSEL below):
+ * lanes_any_, after the gathers */
 #define ANY(m) lanes_any_(m)
 #if LANES == 2
 #define LANE_INDEX ((floatL)(0, 1))
@@ -133,6 +135,29 @@ typedef LSCEM_CAT(uint, LANES) uintL;
 #define LANES_GATHER 0
 #endif
 
+/* any(m) for ANY: with GATHER=1 on x86 the lanes' sign bits as a bit mask (AVX-512DQ
+ * vpmovd2m, AVX2 vmovmskps), else the lanes or-ed into one int whose sign is the
+ * answer.  (Folding by .lo/.hi halves instead compiles to a 25-instruction shuffle chain
+ * with LLVM 14, and Oclgrind 21.10 reports a branch on it as uninitialised.) */
+#if LANES > 1
+static inline int lanes_any_(intL m)
+{
+#if LANES_GATHER && LANES == 16 && defined(LANES_HAVE_GATHER_AVX512) && defined(__AVX512DQ__)
+    return __builtin_ia32_cvtd2mask512(m) != 0;
+#elif LANES_GATHER && LANES == 8
+    return __builtin_ia32_movmskps256(as_float8(m)) != 0;
+#elif LANES_GATHER && LANES == 16 && !defined(LANES_HAVE_GATHER_AVX512)
+    return (__builtin_ia32_movmskps256(as_float8(m.lo)) | __builtin_ia32_movmskps256(as_float8(m.hi))) != 0;
+#else
+    int r = LI(m, 0);
+    UNROLL
+    for (int l = 1; l < LANES; l++)
+        r |= LI(m, l);
+    return r < 0;                  /* any(): the most significant bit of some lane */
+#endif
+}
+#endif
+
 /* Ints that pad four trailing ints of a struct of floatL fields to the struct's
  * alignment, sizeof(floatL): none up to LANES 4, 4 for LANES 8, 12 for LANES 16.  The
  * channel structs make this padding an explicit, zeroed field: a channel moves whole
@@ -146,16 +171,6 @@ typedef LSCEM_CAT(uint, LANES) uintL;
 #define LANES_TAIL_PAD 0
 #endif
 
-#if LANES > 1
-static inline int lanes_any_(intL m)
-{
-    int r = LI(m, 0);
-    UNROLL
-    for (int l = 1; l < LANES; l++)
-        r |= LI(m, l);
-    return r < 0;                  /* any(): the most significant bit of some lane */
-}
-#endif
 
 /* Lane-wise minimum and maximum of an intL, as int. */
 static inline int lanes_min(intL v)

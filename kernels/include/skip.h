@@ -33,7 +33,12 @@
 static inline floatL skip_key(__global const float* restrict keys, intL i, intL j, intL k,
                               const frame_t* f)
 {
-    intL b = ((k / SKIP_BLOCK) * f->sby + (j / SKIP_BLOCK)) * f->sbx + (i / SKIP_BLOCK);
+    /* cells are >= -1 (-1: a one-voxel axis, whose block is 0): the quotient of the
+     * truncating division is that of max(., 0) as unsigned, a shift */
+    intL bi = as_intL(as_uintL(LMAX(i, (intL)(0))) / SKIP_BLOCK);
+    intL bj = as_intL(as_uintL(LMAX(j, (intL)(0))) / SKIP_BLOCK);
+    intL bk = as_intL(as_uintL(LMAX(k, (intL)(0))) / SKIP_BLOCK);
+    intL b = (bk * f->sby + bj) * f->sbx + bi;
     floatL key;
 #if LANES_GATHER
     key = GATHER_F32(keys, b);        /* GATHER=1: one gather (lanes.h) */
