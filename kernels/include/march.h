@@ -80,10 +80,10 @@ static inline packet_t packet_setup(const frame_t* f, int px0, int py,
     pk.nvalid = min(LANES, f->width - px0);
     if (f->acc == 1) {
         *q = partial_load(prev + pk.pixel, pk.nvalid);
-        cnt = select(cnt, (intL)(0), comp_is_final_packet(*q, f->cp));
+        cnt = LSEL(cnt, (intL)(0), comp_is_final_packet(*q, f->cp));
     }
-    int lo = lanes_min(select(n0, (intL)(INT_MAX), cnt <= 0));
-    int hi = lanes_max(select(n0 + cnt, (intL)(INT_MIN), cnt <= 0));
+    int lo = lanes_min(LSEL(n0, (intL)(INT_MAX), cnt <= 0));     /* LSEL: lanes.h */
+    int hi = lanes_max(LSEL(n0 + cnt, (intL)(INT_MIN), cnt <= 0));
     pk.first = hi > lo ? lo : 0;
     pk.steps = hi > lo ? hi - lo : 0;
     pk.n0 = n0;

@@ -54,16 +54,17 @@ static inline void n_range_axis(floatL p, floatL d, float lo, float hi, int lo_o
     floatL up_mx = floor(b);
     floatL dn_mx = lo_open ? ceil(a) - 1.0f : floor(a);
     floatL dn_mn = ceil(b);
-    /* comparisons: -1/0 on vectors, 1/0 on scalars; select() reads both right */
-    floatL inside_lo = lo_open ? select((floatL)(0.0f), (floatL)(1.0f), p > lo)
-                               : select((floatL)(0.0f), (floatL)(1.0f), p >= lo);
-    floatL inside = select((floatL)(0.0f), inside_lo, p <= hi);
-    floatL z_mn = select((floatL)(LSCEM_NBIG), (floatL)(-LSCEM_NBIG), inside > 0.5f);
-    floatL z_mx = select((floatL)(-LSCEM_NBIG), (floatL)(LSCEM_NBIG), inside > 0.5f);
-    floatL mn = select(select(z_mn, dn_mn, d < 0.0f), up_mn, d > 0.0f);
-    floatL mx = select(select(z_mx, dn_mx, d < 0.0f), up_mx, d > 0.0f);
-    *nmin = fmax(*nmin, clamp(mn, -LSCEM_NBIG, LSCEM_NBIG));
-    *nmax = fmin(*nmax, clamp(mx, -LSCEM_NBIG, LSCEM_NBIG));
+    /* comparisons: -1/0 on vectors, 1/0 on scalars; LSEL() (select() as an operator,
+     * lanes.h) reads both right.  mn, mx are never NaN, so LMAX/LMIN are fmax/fmin */
+    floatL inside_lo = lo_open ? LSEL((floatL)(0.0f), (floatL)(1.0f), p > lo)
+                               : LSEL((floatL)(0.0f), (floatL)(1.0f), p >= lo);
+    floatL inside = LSEL((floatL)(0.0f), inside_lo, p <= hi);
+    floatL z_mn = LSEL((floatL)(LSCEM_NBIG), (floatL)(-LSCEM_NBIG), inside > 0.5f);
+    floatL z_mx = LSEL((floatL)(-LSCEM_NBIG), (floatL)(LSCEM_NBIG), inside > 0.5f);
+    floatL mn = LSEL(LSEL(z_mn, dn_mn, d < 0.0f), up_mn, d > 0.0f);
+    floatL mx = LSEL(LSEL(z_mx, dn_mx, d < 0.0f), up_mx, d > 0.0f);
+    *nmin = LMAX(*nmin, LCLAMP(mn, -LSCEM_NBIG, LSCEM_NBIG));
+    *nmax = LMIN(*nmax, LCLAMP(mx, -LSCEM_NBIG, LSCEM_NBIG));
 }
 
 /*
@@ -190,10 +191,10 @@ static inline void ray_samples(pos3L p, dir3L d, const frame_t* f, int px0, intL
     n_range_axis(p.y, d.y, 0.0f, (float)(f->ny - 1), 0, &nmin, &nmax);
     n_range_axis(p.z, d.z, f->z_lo, f->z_hi, f->lo_open, &nmin, &nmax);
     clip_range(p, d, f, &nmin, &nmax);
-    floatL inside = select((floatL)(0.0f), (floatL)(1.0f),
+    floatL inside = LSEL((floatL)(0.0f), (floatL)(1.0f),
                            (nmax >= nmin) && ((float)px0 + LANE_INDEX < (float)f->width));
     *n0 = cvt_intL(nmin);
-    *count = cvt_intL(select((floatL)(0.0f), nmax - nmin + 1.0f, inside > 0.5f));
+    *count = cvt_intL(LSEL((floatL)(0.0f), nmax - nmin + 1.0f, inside > 0.5f));
 }
 
 #if defined(MARCH_FIXED)
