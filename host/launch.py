@@ -217,12 +217,14 @@ class EmulatedPipeline(Strategy):
     def _channels_for(self, values, tile: int, steps: int) -> dict[str, EmulatedChannel]:
         num_cu = values["NUM_CU"]
         per_cu = -(-tile // num_cu)
-        key = (num_cu, values["LANES"], per_cu, steps)
+        # the element sizes are part of the key: a shaded frame's samples are wider
+        # than an unshaded one's, and reusing the narrower buffers overruns them
+        sizes = self._channel_sizes(values)
+        key = (num_cu, tuple(sorted(sizes.items())), per_cu, steps)
         ch = self._channels.get(key)
         if ch is None:
             for k in [k for k in self._channels if k[0] != "sizes"]:
                 del self._channels[k]
-            sizes = self._channel_sizes(values)
             ch = {name: EmulatedChannel(self.rt, name, sizes[name],
                                         per_cu * (steps if name == "samples" else 1), num_cu)
                   for name in ("rays", "meta", "samples", "pixels")}
