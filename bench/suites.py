@@ -266,6 +266,16 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
             add(RenderBench, variant=variant, layout="cubic", mode="mip", shape=S, size=W,
                 preset=preset, group="scaling-brick", series=variant,
                 x=PRESETS[preset]["BRICK"], x_label="BRICK (cells per brick edge)")
+    # -- code generation on the CPU (issue 16): each of the pocl preset's choices undone
+    #    alone, beside the preset itself, NDRange linear MIP and alpha (the profiled
+    #    reasons: library calls the PoCL wheel does not inline, per-lane loads, packet width)
+    if cfg.name in ("full", "tiny"):
+        for mode in ("mip", "alpha"):
+            for ov in ({}, {"INLINE_BUILTINS": 0}, {"GATHER": 0}, {"LANES": 8},
+                       {"GATHER": 0, "LANES": 8, "INLINE_BUILTINS": 0}):
+                add(RenderBench, variant="ndrange", layout="linear", mode=mode, shape=S,
+                    size=W, overrides=ov, group="codegen",
+                    series=" ".join(f"{k}={v}" for k, v in ov.items()) or "pocl preset")
     # -- scaling: compute units
     for cu in (1, 2, 4):
         for layout in ("cubic", "linear"):

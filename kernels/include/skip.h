@@ -33,11 +33,20 @@
 static inline floatL skip_key(__global const float* restrict keys, intL i, intL j, intL k,
                               const frame_t* f)
 {
-    intL b = ((k / SKIP_BLOCK) * f->sby + (j / SKIP_BLOCK)) * f->sbx + (i / SKIP_BLOCK);
+    /* cells are >= -1 (-1: a one-voxel axis, whose block is 0): the quotient of the
+     * truncating division is that of max(., 0) as unsigned, a shift */
+    intL bi = as_intL(as_uintL(LMAX(i, (intL)(0))) / SKIP_BLOCK);
+    intL bj = as_intL(as_uintL(LMAX(j, (intL)(0))) / SKIP_BLOCK);
+    intL bk = as_intL(as_uintL(LMAX(k, (intL)(0))) / SKIP_BLOCK);
+    intL b = (bk * f->sby + bj) * f->sbx + bi;
     floatL key;
+#if LANES_GATHER
+    key = GATHER_F32(keys, b);        /* GATHER=1: one gather (lanes.h) */
+#else
     UNROLL
     for (int l = 0; l < LANES; l++)
         LF(key, l) = keys[LI(b, l)];
+#endif
     return key;
 }
 
@@ -71,7 +80,7 @@ static inline intL skip_static(floatL key, float4 cp)
  * (real data never holds NaN: the host rejects it). */
 static inline floatL skip_standin(floatL v, intL skipped)
 {
-    return select(v, (floatL)(NAN), skipped);
+    return LSEL(v, (floatL)(NAN), skipped);     /* LSEL: lanes.h */
 }
 
 /* The packet's samples at cells c, unless every lane that needs one is skipped: then no
