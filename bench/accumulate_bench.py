@@ -16,8 +16,13 @@ besides:
 * ``read_ms``                  median wall time of update() minus its kernel: launch,
                                upload of the new slice, read-back of the image
 
-Validation: the last update's partial image against the full re-render of the same
-slices (itself validated by the render benchmarks).
+Validation: the last update's partial image against the float64 reference of all N
+slices (:mod:`lscem.reference`, exact sample positions; every k-th row of a large frame,
+as the render benchmarks), with the sample counts exact.  Not against the float32 full
+re-render: with MARCH=float that one drifts along its ~1000-step rays (up to 3e-3 of the
+range at 1024² oblique on the phantom), while the accumulated image restarts the march
+at each slab and stays closer to the exact positions; the difference is kept as
+``validation.details.vs_full_render``.
 """
 
 from __future__ import annotations
@@ -28,9 +33,15 @@ import time
 import numpy as np
 
 from .benchmarks import POCL_LABEL, shape_name, view_name
-from .lifecycle import Benchmark, Outcome, compare_partials
+from .lifecycle import Benchmark, Outcome, compare_partials, row_stride, value_range
 
 __all__ = ["LiveUpdateBench"]
+
+
+def _max_diff(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest |a - b| of the values (partial x) where b took a sample."""
+    some = b[..., 1] > 0
+    return float(np.max(np.abs(a[..., 0][some] - b[..., 0][some]), initial=0.0))
 
 
 class LiveUpdateBench(Benchmark):
@@ -87,13 +98,20 @@ class LiveUpdateBench(Benchmark):
         extra = {"update_kernel_ms": kernel, "update_wall_ms": wall, "device_bytes": held,
                  "flatness": late / early, "full_over_update": float(full.kernel_ms) / med,
                  "read_ms": statistics.median(w - k for w, k in zip(wall[1:], upd)),
-                 "full_partial": full.partial}
+                 "full_frame": full}
         return Outcome(up.partial, times, extra)
 
     def validate(self, o):
-        v = compare_partials(self.mode, o.output, o.extra["full_partial"], self.dtype,
-                             strict_counts=False)
-        v.details["against"] = "full re-render of the same slices (itself validated)"
+        full = o.extra["full_frame"]
+        stride = row_stride(full.samples, self.size[1], self.ctx.validate_budget)
+        from lscem.render import ERT_DEFAULT
+
+        ref, info = self.ctx.reference(self.ds, self.view, self.mode, full.geometry, stride,
+                                       ert=ERT_DEFAULT)
+        v = compare_partials(self.mode, o.output[::stride], ref, self.dtype, strict_counts=True)
+        v.details.update(row_stride=stride, rows_validated=int(ref.shape[0]),
+                         against="the float64 reference of all slices (lscem.reference)",
+                         vs_full_render=_max_diff(o.output, full.partial) / value_range(self.dtype))
         return v
 
     def report(self, entry, validation, reps):
