@@ -80,16 +80,19 @@ def channel_volumes(source, spacing=None) -> list[Volume]:
     return vols
 
 
-def _default_window(vol: Volume) -> tuple[float, float]:
-    from .outputs import default_window
+def _default_window(vol: Volume, n_channels: int) -> tuple[float, float]:
+    """A blend's channel: its own range (lscem.outputs.channel_window); one channel
+    alone: today's picture (lscem.outputs.default_window)."""
+    from .outputs import channel_window, default_window
 
-    return default_window(vol.data if vol.nz else np.zeros((1, 1, 1), vol.dtype))
+    data = vol.data if vol.nz else np.zeros((1, 1, 1), vol.dtype)
+    return channel_window(data) if n_channels > 1 else default_window(data)
 
 
 def resolve_settings(settings: ChannelSettings | None, volumes: Sequence[Volume], mode: str,
                      thresholds: Sequence[float | None] | None = None) -> ChannelSettings:
     """``settings`` (default: channels 0..C-1 in the default colours) with every grey
-    window filled in (each channel's :func:`lscem.outputs.default_window`) and, given
+    window filled in (each channel's :func:`lscem.outputs.channel_window`) and, given
     ``thresholds``, those in place of unset ones."""
     n = len(volumes)
     if settings is None:
@@ -102,7 +105,7 @@ def resolve_settings(settings: ChannelSettings | None, volumes: Sequence[Volume]
     for k, (s, vol) in enumerate(zip(settings, volumes)):
         win = s.window
         if win is None and mode != "alpha":
-            win = _default_window(vol)
+            win = _default_window(vol, n)
         th = s.threshold
         if th is None and thresholds is not None and thresholds[k] is not None:
             th = float(thresholds[k])

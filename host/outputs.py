@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["OutputError", "IMAGE_EXTENSIONS", "check_output", "default_window", "bits_for",
+__all__ = ["OutputError", "IMAGE_EXTENSIONS", "check_output", "default_window", "channel_window", "bits_for",
            "bits_of", "float_window", "check_window", "check_writable_dir",
            "display_u8", "write_image", "write_png_u8", "atomic_write", "write_channel_image"]
 
@@ -138,6 +138,26 @@ def default_window(data: np.ndarray, bits: int | None = None) -> tuple[float, fl
     from .render import subsample
 
     return float_window(np.asarray(subsample(d), np.float64))
+
+
+def channel_window(data: np.ndarray) -> tuple[float, float]:
+    """The display window of one channel of a blend (``--channels`` without ``--window``):
+    the 0.1th .. 99.9th percentile of its subsample (lscem.render.subsample), whatever its
+    dtype, each channel its own, as Fiji's auto contrast and napari's composites start
+    from each channel's own range.  The detector's full scale (:func:`default_window`)
+    would leave a dim channel invisible beside a bright one in an additive blend (the
+    real 2-channel confocal stack: one channel up to ~7500 of 65535), and a channel's
+    background pedestal would tint the whole picture."""
+    from .render import subsample
+
+    sub = np.asarray(subsample(np.asarray(data)), np.float64)
+    finite = sub[np.isfinite(sub)]
+    if finite.size == 0:
+        return 0.0, 1.0
+    lo, hi = (float(v) for v in np.percentile(finite, (0.1, 99.9)))
+    if not hi > lo:
+        hi = float(finite.max()) if float(finite.max()) > lo else lo + 1.0
+    return lo, hi
 
 
 def check_window(window) -> tuple[float, float]:

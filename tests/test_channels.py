@@ -313,8 +313,12 @@ def test_channel_settings_from_args():
     assert all(t is not None and t.unit == 0.5 and t.hi == 100.0 for t in s.tfs)
     np.testing.assert_allclose(s.tfs[0].table[:, 0], s.tfs[0].table[:, 2])   # a grey ramp
     data = np.zeros((2, 2, 3, 3), np.uint8)
+    data[1, 0, 0, 0] = 9
     a = p.parse_args(["--channels", "0,1"])
-    assert channel_settings_from_args(a, data=data).windows == ((0.0, 255.0),) * 2
+    w = channel_settings_from_args(a, data=data).windows       # a blend: each its own range
+    assert w[0] == (0.0, 1.0) and w[1][0] == 0.0 and 0 < w[1][1] < 9
+    a = p.parse_args(["--channels", "0"])
+    assert channel_settings_from_args(a, data=data[:1]).windows == ((0.0, 255.0),)
     assert channel_settings_from_args(p.parse_args([])) is None
 
 

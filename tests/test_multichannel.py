@@ -191,3 +191,21 @@ def test_real_two_channel_stack(renderer, mode):
     ref = blend_ref([f.image for f in cf.frames], cf.settings.colours, cf.settings.windows)
     np.testing.assert_allclose(cf.rgb, ref, atol=1e-6)
     assert cf.rgb8.any()
+
+
+def test_default_windows_are_each_channels_own_range():
+    """Without --window, each channel of a blend gets its own range (0.1th..99.9th
+    percentile), not the detector's full scale: a dim channel beside a bright one stays
+    visible, and its background pedestal goes black; one channel keeps full scale."""
+    from lscem.outputs import channel_window, default_window
+
+    rng = np.random.default_rng(1)
+    bright = rng.integers(0, 60000, (8, 40, 40)).astype(np.uint16)
+    dim = (300 + rng.integers(0, 200, (8, 40, 40))).astype(np.uint16)   # pedestal 300
+    lo, hi = channel_window(dim)
+    assert 300 <= lo < 302 and 497 < hi <= 499
+    assert default_window(dim) == (0.0, 65535.0) or default_window(dim) == (0.0, 4095.0)
+    blo, bhi = channel_window(bright)
+    assert blo < 100 and 59000 < bhi < 60000
+    flat = np.full((4, 5, 5), 7, np.uint16)
+    assert channel_window(flat) == (7.0, 8.0)

@@ -92,7 +92,9 @@ def test_render_channels_png_and_floats(tmp_path, cli, stack2):
                 np.testing.assert_array_equal(arr[0, k], singles[k][0])   # values
                 np.testing.assert_array_equal(arr[1, k], singles[k][1])   # depths
             images = [s[0] for s in singles]
-            windows = [(0.0, 4095.0)] * 2
+            # no --window: each channel of the blend its own 0.1th..99.9th percentile
+            windows = [tuple(np.percentile(data[c].astype(np.float64), (0.1, 99.9)))
+                       for c in (1, 0)]
         else:
             assert arr.shape == (2, 40, 48)
             for k in range(2):

@@ -345,7 +345,7 @@ def channel_settings_from_args(args, *, available: int | None = None, unit: floa
     ``available``: channels in the file (an index beyond is an error naming
     ``source``); ``unit``: alpha's opacity unit (the smallest voxel spacing); ``data``:
     the ``(c, z, y, x)`` channels read, for the default windows of the grey modes (each
-    channel's :func:`lscem.outputs.default_window`)."""
+    channel's :func:`lscem.outputs.channel_window`)."""
     from ..channels import ChannelError, ChannelSettings
 
     check_channel_args(args)
@@ -369,9 +369,10 @@ def channel_settings_from_args(args, *, available: int | None = None, unit: floa
                        "its channels' colours (set them with --tf and --colors)")
     parsed_tfs = [parse_tf(t, unit, colour="grey") for t in tfs]
     if not windows and mode != "alpha" and data is not None:
-        from ..outputs import default_window as _default
+        from ..outputs import channel_window, default_window
 
-        windows = [_default(d) for d in data]
+        # a blend: each channel its own range; one channel: today's full scale
+        windows = [channel_window(d) if len(data) > 1 else default_window(d) for d in data]
     try:
         return ChannelSettings.build(chans, colours=getattr(args, "colors", None),
                                      windows=windows or None, tfs=parsed_tfs or None,
