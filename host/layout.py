@@ -60,7 +60,38 @@ def _cell_layer(s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
     return out
 
 
-class CubicBricked:
+class _SliceLayers:
+    """Slice-by-slice filling shared by the layouts whose layer k is built from slices k
+    and k+1 (:class:`CubicBricked`'s cell layers, :class:`SlicePair`'s entry layers);
+    a subclass writes a layer with ``_write_slices(k, s0, s1)``."""
+
+    def append(self, slice_yx: np.ndarray) -> int:
+        """Append the next slice; return the layer written.
+
+        Slice k (k >= 1) completes layer k-1.  The first slice writes a provisional
+        layer 0 whose two planes are both slice 0."""
+        s = np.asarray(slice_yx)
+        if s.shape != (self.ny, self.nx):
+            raise LayoutError(f"slice shape {s.shape} does not match the volume's "
+                              f"(y, x) = ({self.ny}, {self.nx})")
+        if s.dtype != self.dtype:
+            raise LayoutError(f"slice dtype {s.dtype} does not match the volume's {self.dtype}")
+        if self.nz >= self.nz_max:
+            raise LayoutError(f"volume is full: it holds {self.nz_max} slices")
+        if self._last is None:
+            # Provisional layer 0 with both planes = slice 0, so that the plane z = 0 can
+            # be sampled before slice 1 arrives; slice 1 overwrites it.
+            written = 0
+            self._write_slices(0, s, s)
+        else:
+            written = self.nz - 1
+            self._write_slices(written, self._last, s)
+        self._last = s.copy()
+        self.nz += 1
+        return written
+
+
+class CubicBricked(_SliceLayers):
     """A cubic-bricked volume buffer, built whole or slice by slice.
 
     Parameters
@@ -108,30 +139,8 @@ class CubicBricked:
         pad[: self.ny - 1, : self.nx - 1] = layer
         self.cells[k // b, :, :, k % b] = pad.reshape(nby, b, nbx, b, 8).transpose(0, 2, 1, 3, 4)
 
-    def append(self, slice_yx: np.ndarray) -> int:
-        """Append the next slice; return the cell layer written.
-
-        Slice k (k >= 1) completes cell layer k-1.  The first slice writes a provisional
-        cell layer 0 whose two planes are both slice 0."""
-        s = np.asarray(slice_yx)
-        if s.shape != (self.ny, self.nx):
-            raise LayoutError(f"slice shape {s.shape} does not match the volume's "
-                              f"(y, x) = ({self.ny}, {self.nx})")
-        if s.dtype != self.dtype:
-            raise LayoutError(f"slice dtype {s.dtype} does not match the volume's {self.dtype}")
-        if self.nz >= self.nz_max:
-            raise LayoutError(f"volume is full: it holds {self.nz_max} slices")
-        if self._last is None:
-            # Provisional cell layer 0 with both planes = slice 0, so that the plane z = 0
-            # can be sampled before slice 1 arrives; slice 1 overwrites it.
-            written = 0
-            self._write_layer(0, _cell_layer(s, s))
-        else:
-            written = self.nz - 1
-            self._write_layer(written, _cell_layer(self._last, s))
-        self._last = s.copy()
-        self.nz += 1
-        return written
+    def _write_slices(self, k: int, s0: np.ndarray, s1: np.ndarray) -> None:
+        self._write_layer(k, _cell_layer(s0, s1))
 
     def brick_layer_range(self, k: int) -> tuple[int, int]:
         """Element range (in cells) of the brick layer holding cell layer k: what to upload."""
@@ -185,7 +194,7 @@ def cubic_to_stack(cb: CubicBricked) -> np.ndarray:
     return out
 
 
-class SlicePair:
+class SlicePair(_SliceLayers):
     """A slice-pair volume buffer, built whole or slice by slice.
 
     Parameters
@@ -219,34 +228,9 @@ class SlicePair:
         nz, ny, nx = (int(n) for n in shape_zyx)
         return max(nz - 1, 1) * ny * nx * 2 * np.dtype(dtype).itemsize
 
-    def _write_layer(self, k: int, s0: np.ndarray, s1: np.ndarray) -> None:
+    def _write_slices(self, k: int, s0: np.ndarray, s1: np.ndarray) -> None:
         self.entries[k, ..., 0] = s0
         self.entries[k, ..., 1] = s1
-
-    def append(self, slice_yx: np.ndarray) -> int:
-        """Append the next slice; return the entry layer written.
-
-        Slice k (k >= 1) completes entry layer k-1.  The first slice writes a provisional
-        entry layer 0 whose two planes are both slice 0 (as :meth:`CubicBricked.append`)."""
-        s = np.asarray(slice_yx)
-        if s.shape != (self.ny, self.nx):
-            raise LayoutError(f"slice shape {s.shape} does not match the volume's "
-                              f"(y, x) = ({self.ny}, {self.nx})")
-        if s.dtype != self.dtype:
-            raise LayoutError(f"slice dtype {s.dtype} does not match the volume's {self.dtype}")
-        if self.nz >= self.nz_max:
-            raise LayoutError(f"volume is full: it holds {self.nz_max} slices")
-        if self._last is None:
-            # Provisional entry layer 0 with both planes = slice 0, so that the plane
-            # z = 0 can be sampled before slice 1 arrives; slice 1 overwrites it.
-            written = 0
-            self._write_layer(0, s, s)
-        else:
-            written = self.nz - 1
-            self._write_layer(written, self._last, s)
-        self._last = s.copy()
-        self.nz += 1
-        return written
 
     def layer_range(self, k: int) -> tuple[int, int]:
         """Element range (in entries) of entry layer k: what to upload."""

@@ -264,16 +264,21 @@ def write_image(path, mode: str, image: np.ndarray, depth: np.ndarray | None = N
                                     {"mode": mode, "depth_um_window": list(dwin), **(meta or {})}))
         return out
     arr, axes = _float_planes(mode, image, depth, tiff=ext != ".npy")
+    return [_write_floats(p, ext, arr, axes)]
+
+
+def _write_floats(p: Path, ext: str, arr: np.ndarray, axes: str) -> Path:
+    """``arr`` as ``.npy``, or as an ImageJ TIFF with ``axes``, written atomically."""
     if ext == ".npy":
         def _npy(tmp):
             with open(tmp, "wb") as fh:
                 np.save(fh, arr)
-        return [atomic_write(p, _npy)]
+        return atomic_write(p, _npy)
     import tifffile
 
     def _tif(tmp):
         tifffile.imwrite(tmp, arr, imagej=True, metadata={"axes": axes})
-    return [atomic_write(p, _tif)]
+    return atomic_write(p, _tif)
 
 
 def write_channel_image(path, mode: str, images: np.ndarray, rgb8: np.ndarray,
@@ -299,13 +304,4 @@ def write_channel_image(path, mode: str, images: np.ndarray, rgb8: np.ndarray,
         dep = np.stack([np.asarray(d, np.float32) if d is not None else np.full_like(i, np.nan)
                         for d, i in zip(depths or [None] * len(img), img)])
         arr, axes = np.stack([img, dep]), "ZCYX"
-    if ext == ".npy":
-        def _npy(tmp):
-            with open(tmp, "wb") as fh:
-                np.save(fh, arr)
-        return [atomic_write(p, _npy)]
-    import tifffile
-
-    def _tif(tmp):
-        tifffile.imwrite(tmp, arr, imagej=True, metadata={"axes": axes})
-    return [atomic_write(p, _tif)]
+    return [_write_floats(p, ext, arr, axes)]

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from .common import CliError, check_channels_mode
+from .common import CliError, check_channels_mode, json_record
 
 __all__ = ["check_channels_mode", "render_channels_cmd", "channel_json", "write_outputs"]
 
@@ -91,16 +91,8 @@ def render_channels_cmd(args, out) -> int:
             "spacing": list(cs.spacing)}
     if args.json:
         rec = {
-            "device": r.device_info.device, "platform": r.device_info.platform_version,
-            "mode": args.mode, **r.describe(),
-            "image": list(view.size), "samples": cf.samples,
-            # all channels' renders of one frame together
-            "kernel_ms": {"median": statistics.median(ms), "min": min(ms), "max": max(ms),
-                          "all": ms},
-            "msamples_per_s": cf.samples / (statistics.median(ms) * 1e3),
-            "repeat": args.repeat, "wall_s": wall, "output": shown, **extra, **desc,
-            "view": {"rotate": list(view.rotate), "zoom": view.zoom, "pan": list(view.pan),
-                     "step": view.step},
+            # kernel times: all channels' renders of one frame together
+            **json_record(r, args, view, cf.samples, ms, wall, shown, extra, desc),
             "n_channels": len(settings),
             "channels": channel_json(cfs),
             "settings": cf.settings.as_dict(),

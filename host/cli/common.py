@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import statistics
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +21,7 @@ __all__ = ["CliError", "DEFAULT_OUT", "add_view_args", "add_render_args", "add_i
            "load_input", "view_from_args", "renderer_from_args", "param_overrides",
            "output_path", "mode_options", "parse_tf", "write_render_outputs", "mpi_timeout",
            "idle_timeout", "check_channel_args", "channel_settings_from_args", "load_channels",
+           "json_record",
            "CHANNELS_NOT_WIRED", "check_channels_mode"]
 
 DEFAULT_OUT = Path("lscem-out")
@@ -661,3 +663,21 @@ def add_attenuation_arg(p, *, group=None, offline: bool = False) -> None:
         help=f"depth-attenuation compensation: gain exp(mu*z) per slice, z from the first "
              f"slice; auto: mu fitted ({how}; mu >= 0, gain <= 8); MU: a fixed mu in 1/µm; "
              f"off (default: the data as measured, comparable between runs)")
+
+
+def json_record(r, args, view, samples: int, ms: list, wall: float, shown: str, extra: dict,
+                desc: dict) -> dict:
+    """The fields every ``lscem render --json`` record starts with (one channel or a
+    blend's): device, launch, image, samples, kernel times of the repeats, output, input
+    and view."""
+    med = statistics.median(ms)
+    return {
+        "device": r.device_info.device, "platform": r.device_info.platform_version,
+        "mode": args.mode, **r.describe(),
+        "image": list(view.size), "samples": samples,
+        "kernel_ms": {"median": med, "min": min(ms), "max": max(ms), "all": ms},
+        "msamples_per_s": samples / (med * 1e3),
+        "repeat": args.repeat, "wall_s": wall, "output": shown, **extra, **desc,
+        "view": {"rotate": list(view.rotate), "zoom": view.zoom, "pan": list(view.pan),
+                 "step": view.step},
+    }

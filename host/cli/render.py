@@ -15,7 +15,7 @@ import statistics
 import time
 
 from .. import params as _params
-from .common import (DEFAULT_OUT, CliError, add_attenuation_arg, add_input_args,
+from .common import (DEFAULT_OUT, CliError, json_record, add_attenuation_arg, add_input_args,
                      add_render_args, add_view_args, load_input, mode_options, output_path, param_overrides, renderer_from_args,
                      view_from_args, write_render_outputs)
 
@@ -72,15 +72,7 @@ def cmd_render(args) -> int:
     shown = str(out) if out is not None else "/dev/null"
     if args.json:
         rec = {
-            "device": r.device_info.device, "platform": r.device_info.platform_version,
-            "mode": args.mode, **r.describe(),
-            "image": list(view.size), "samples": f.samples,
-            "kernel_ms": {"median": statistics.median(ms), "min": min(ms), "max": max(ms),
-                          "all": ms},
-            "msamples_per_s": f.samples / (statistics.median(ms) * 1e3),
-            "repeat": args.repeat, "wall_s": wall, "output": shown, **extra, **desc,
-            "view": {"rotate": list(view.rotate), "zoom": view.zoom, "pan": list(view.pan),
-                     "step": view.step},
+            **json_record(r, args, view, f.samples, ms, wall, shown, extra, desc),
             "window": list(window) if window else None,
             "params": {k: v for k, v in f.params.items()},
         }

@@ -304,7 +304,6 @@ def add_view_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def cmd_view(args) -> int:
-    from ..quality import QualityMonitor
     from ..session import mode_kw_for
     from ..view import View
 
@@ -318,26 +317,9 @@ def cmd_view(args) -> int:
     data = vol.data
     nz = int(vol.nz if not vol.single_plane else 1)
     bits = _cli.bits_for(data)
-    report = None
     src = Path(args.stack) if args.stack else Path("phantom")
-    beside = src.parent / "session.json"
-    if args.stack and beside.is_file() and src.name == "recording.tif":
-        try:
-            report = json.loads(beside.read_text())
-        except (OSError, ValueError):
-            report = None
-    # quality rows of every slice (float stacks: scaled to 16 bits' range for the metrics)
-    qdata = data
-    if data.dtype.kind == "f":
-        lo, hi = float(data.min()), float(data.max())
-        qdata = np.rint((data - lo) / ((hi - lo) or 1.0) * 65535.0).astype(np.uint16)
-    mon = QualityMonitor(bits=bits, pixel_um=(vol.spacing[1], vol.spacing[2]),
-                         thresholds=thresholds, maxsize=max(2, nz + 1))
-    for k in range(nz):
-        mon.submit(k, k * vol.spacing[0], qdata[k])
-    mon.close()
-    rows = list(mon.rows)
-    summary = dict(mon.summary())
+    report = _session_report_beside(args, src)
+    rows, summary = _quality_rows(data[:nz], vol.spacing, bits, thresholds)
     if not getattr(args, "serve", None):
         print(json.dumps({"source": desc, "quality": {**summary, "rows": rows}}, indent=1,
                          default=float))
@@ -397,6 +379,35 @@ def cmd_view(args) -> int:
     return 0
 
 
+def _session_report_beside(args, src: Path) -> dict | None:
+    """The session report (session.json) beside a recording.tif, or None."""
+    beside = src.parent / "session.json"
+    if args.stack and beside.is_file() and src.name == "recording.tif":
+        try:
+            return json.loads(beside.read_text())
+        except (OSError, ValueError):
+            return None
+    return None
+
+
+def _quality_rows(data: np.ndarray, spacing, bits, thresholds) -> tuple[list, dict]:
+    """The quality monitor's rows and summary of every slice of ``data`` (z, y, x); float
+    stacks are scaled to 16 bits' range for the metrics."""
+    qdata = data
+    if data.dtype.kind == "f":
+        lo, hi = float(data.min()), float(data.max())
+        qdata = np.rint((data - lo) / ((hi - lo) or 1.0) * 65535.0).astype(np.uint16)
+    from ..quality import QualityMonitor
+
+    nz = int(data.shape[0])
+    mon = QualityMonitor(bits=bits, pixel_um=(spacing[1], spacing[2]),
+                         thresholds=thresholds, maxsize=max(2, nz + 1))
+    for k in range(nz):
+        mon.submit(k, k * spacing[0], qdata[k])
+    mon.close()
+    return list(mon.rows), dict(mon.summary())
+
+
 def _recording_channels(args) -> None:
     """A multi-channel lscem recording viewed without --channel/--channels: all of its
     channels, in the colours its session used (session.json beside it) unless --colors."""
@@ -430,7 +441,6 @@ def _recording_channels(args) -> None:
 def _view_channels(args, thresholds) -> int:
     """``lscem view`` of several channels: the blend as the live image and the overview;
     quality on the first channel in --channels order."""
-    from ..quality import QualityMonitor
     from ..session import mode_kw_for
     from ..view import View
     from ..volume import Volume
@@ -444,24 +454,8 @@ def _view_channels(args, thresholds) -> int:
     desc = {"input": str(src), "shape": list(cs.shape), "dtype": str(cs.data.dtype),
             "spacing": list(cs.spacing), **channel_meta(settings),
             "quality_channel": settings.indices[0]}
-    report = None
-    beside = src.parent / "session.json"
-    if args.stack and beside.is_file() and src.name == "recording.tif":
-        try:
-            report = json.loads(beside.read_text())
-        except (OSError, ValueError):
-            report = None
-    qdata = first
-    if first.dtype.kind == "f":
-        lo, hi = float(first.min()), float(first.max())
-        qdata = np.rint((first - lo) / ((hi - lo) or 1.0) * 65535.0).astype(np.uint16)
-    mon = QualityMonitor(bits=bits, pixel_um=(cs.spacing[1], cs.spacing[2]),
-                         thresholds=thresholds, maxsize=max(2, nz + 1))
-    for k in range(nz):
-        mon.submit(k, k * cs.spacing[0], qdata[k])
-    mon.close()
-    rows = list(mon.rows)
-    summary = dict(mon.summary())
+    report = _session_report_beside(args, src)
+    rows, summary = _quality_rows(first, cs.spacing, bits, thresholds)
     if not getattr(args, "serve", None):
         print(json.dumps({"source": desc, "channels": settings.as_dict()["channels"],
                           "quality": {**summary, "rows": rows}}, indent=1, default=float))
