@@ -25,19 +25,25 @@ from .compositing import (
 )
 from .decompose import slab_bounds, visibility_order
 from .render import (
+    CHANNEL_PATH,
     OPERATOR_FOR_MODE,
     DistributedVolume,
+    MPIChannelFrame,
     MPIFrame,
     MPIRenderer,
     SlabSource,
     render_mpi,
+    stack_partials,
+    unstack_partials,
 )
 
 __all__ = [
     "ALIASES",
+    "CHANNEL_PATH",
     "OPERATORS",
     "OPERATOR_FOR_MODE",
     "DistributedVolume",
+    "MPIChannelFrame",
     "MPIFrame",
     "MPIRenderer",
     "SlabSource",
@@ -55,5 +61,7 @@ __all__ = [
     "plan_binary_swap",
     "simulate_composite",
     "slab_bounds",
+    "stack_partials",
+    "unstack_partials",
     "visibility_order",
 ]

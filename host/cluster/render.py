@@ -70,8 +70,12 @@ from .decompose import slab_bounds, visibility_order
 __all__ = [
     "OPERATOR_FOR_MODE",
     "DistributedVolume",
+    "MPIChannelFrame",
     "MPIFrame",
     "MPIRenderer",
+    "CHANNEL_PATH",
+    "stack_partials",
+    "unstack_partials",
     "SlabSource",
     "global_parameters",
     "render_mpi",
@@ -142,9 +146,11 @@ class SlabSource:
         return cls(a.shape, a.dtype, lambda z0, z1: a[z0:z1 + 1], description)
 
     @classmethod
-    def from_npy(cls, path) -> "SlabSource":
+    def from_npy(cls, path, channel: int | None = None) -> "SlabSource":
         """A 3-D ``.npy`` file of a supported native dtype, memory-mapped: each rank
-        reads only its own slices.
+        reads only its own slices.  ``channel``: one channel of a 4-D ``(z, c, y, x)``
+        file (the ``.npy`` convention of :func:`lscem.io.read_channels`); a 3-D file
+        is channel 0.
 
         Raises
         ------
@@ -154,6 +160,21 @@ class SlabSource:
         from ..volume import SUPPORTED_DTYPES
 
         mm = np.load(path, mmap_mode="r", allow_pickle=False)
+        if channel is not None and isinstance(mm, np.ndarray) and mm.ndim == 4:
+            nc = mm.shape[1]
+            if not 0 <= int(channel) < nc:
+                raise ValueError(f"{path}: channel {channel} out of range: the file has "
+                                 f"{nc} channel(s) (0..{nc - 1})")
+            full, c = mm, int(channel)
+            shape = (mm.shape[0],) + mm.shape[2:]
+            if shape[0] < 2 or full.dtype not in SUPPORTED_DTYPES or full.dtype.byteorder == ">":
+                raise ValueError(f"{path}: not a (z, c, y, x) .npy array of a supported dtype "
+                                 f"with 2 or more slices")
+            return cls(shape, full.dtype, lambda z0, z1: full[z0:z1 + 1, c],
+                       {"input": str(path), "reader": "npy-mmap"})
+        if channel not in (None, 0):
+            raise ValueError(f"{path}: channel {channel} out of range: the file has 1 "
+                             f"channel(s) (0..0)")
         if not isinstance(mm, np.ndarray) or mm.ndim != 3 or mm.shape[0] < 2:
             raise ValueError(f"{path}: not a 3-D .npy array of 2 or more slices")
         if mm.dtype not in SUPPORTED_DTYPES or mm.dtype.byteorder == ">":
@@ -338,6 +359,16 @@ def _window_of(dtype, vmax, sub) -> list:
     return list(float_window(np.asarray(sub, np.float64)))
 
 
+def _channel_window_of(sub) -> tuple[float, float]:
+    """A blend's default window of one channel from its subsample ``d[::s, ::s, ::s]``:
+    :func:`lscem.outputs.channel_window` of the whole channel takes the same subsample
+    (its own :func:`lscem.render.subsample` of ``sub`` is ``sub`` itself, the stride of
+    a ~2-million-voxel array being 1)."""
+    from ..outputs import channel_window
+
+    return channel_window(np.asarray(sub))
+
+
 def _tf_from(params: dict):
     from ..render import default_tf_from
 
@@ -387,6 +418,101 @@ class MPIFrame:
     frame_ms: float              #: this rank: entry to return
     ranks: list | None = None    #: root: a dict per rank (see MPIRenderer.render)
     parameters: dict | None = None  #: threshold / transfer function used
+
+
+#: How a multi-channel frame is rendered on each rank (the JSON records and bench rows
+#: name it): the grey modes render each channel with its own launch and composite all C
+#: partial images in one binary swap.  Alpha with several channels will be one merged
+#: premultiplied RGBA partial per rank (the kernels' per-sample merge, issue 13) through
+#: the ordinary alpha swap: then a one-launch path ("one launch, merged RGBA").
+CHANNEL_PATH = "per-channel launches"
+
+
+def stack_partials(partials) -> np.ndarray:
+    """C partial images ``(H, W, K)`` side by side as one ``(H, C*W, K)`` image (row y
+    holds row y of channel 0, then of channel 1, ...), contiguous.
+
+    Every compositing operator works per pixel and the binary swap splits images by
+    rows, so compositing this one image is compositing the C images -- each pixel sees
+    the same operands in the same order as in a swap of its channel alone, bit for bit
+    -- with one exchange per step carrying all C channels' rows."""
+    ps = [np.asarray(q) for q in partials]
+    if not ps or len({q.shape for q in ps}) != 1 or ps[0].ndim != 3:
+        raise ValueError(f"need one or more partial images of one (H, W, K) shape, got "
+                         f"{[q.shape for q in ps]}")
+    st = np.stack(ps, axis=1)                    # (H, C, W, K)
+    return np.ascontiguousarray(st.reshape(st.shape[0], -1, st.shape[-1]))
+
+
+def unstack_partials(image: np.ndarray, n: int) -> np.ndarray:
+    """The inverse of :func:`stack_partials`: ``(H, C*W, K)`` -> ``(C, H, W, K)``."""
+    h, cw, k = image.shape
+    if n < 1 or cw % n:
+        raise ValueError(f"an image of width {cw} does not hold {n} channel(s)")
+    return np.ascontiguousarray(image.reshape(h, n, cw // n, k).transpose(1, 0, 2, 3))
+
+
+@dataclasses.dataclass
+class MPIChannelFrame:
+    """One multi-channel frame rendered over MPI (:meth:`MPIRenderer.render_channels`).
+    Images are None except on the root.
+
+    ``frames`` holds one :class:`MPIFrame` per channel (its image, depth and composited
+    partial on the root; its ``local`` Frame on every rank); ``rgb`` / ``rgb8`` are the
+    blend (:func:`lscem.colour.composite`), as :class:`lscem.multichannel.ChannelFrame`'s.
+    """
+
+    mode: str
+    frames: list                 #: one MPIFrame per channel, in settings order
+    settings: Any                #: ChannelSettings used (windows, thresholds resolved)
+    rgb: np.ndarray | None       #: (H, W, 3) float32 blend (root)
+    rgb8: np.ndarray | None      #: its 8-bit picture (root)
+    order: list
+    operator: str
+    composite: CompositeStats    #: the one swap of all channels
+    render_ms: float             #: this rank: all channels' Renderer.render wall time
+    kernel_ms: float             #: this rank: all channels' device time
+    composite_ms: float
+    frame_ms: float
+    ranks: list | None = None    #: root: a dict per rank (channels' samples and kernel ms)
+    path: str = CHANNEL_PATH
+
+    @property
+    def n_channels(self) -> int:
+        return len(self.frames)
+
+    @property
+    def images(self) -> np.ndarray | None:
+        if any(f.image is None for f in self.frames):
+            return None
+        return np.stack([f.image for f in self.frames])
+
+    @property
+    def depths(self) -> list:
+        return [f.depth for f in self.frames]
+
+    @property
+    def partials(self) -> np.ndarray | None:
+        if any(f.partial is None for f in self.frames):
+            return None
+        return np.stack([f.partial for f in self.frames])
+
+    @property
+    def image(self):
+        return self.rgb
+
+    @property
+    def samples(self) -> int | None:
+        """Samples of every channel on every rank (root); this rank's elsewhere."""
+        return int(sum(f.samples for f in self.frames))
+
+    @property
+    def channel_samples(self) -> list:
+        return [int(f.samples) for f in self.frames]
+
+    @property
+    def parameters(self) -> list:
+        return [f.parameters for f in self.frames]
 
 
 # --------------------------------------------------------------------------- renderer
@@ -559,6 +685,9 @@ class MPIRenderer:
                 sub = np.concatenate([pc for _, pc, _ in sorted(got, key=lambda t: t[0])])
                 params = global_parameters(sub, dvol.spacing)
                 params["window"] = _window_of(dvol.dtype, max(m for _, _, m in got), sub)
+                # a blend's default window of this channel (lscem.outputs.channel_window
+                # of the same subsample one process takes)
+                params["channel_window"] = list(_channel_window_of(sub))
             # receivers wait longer than the gather does: the root, waiting on the rank
             # that failed, gives up first and names it
             dvol._params = self.msg.to_all(params, self.root, _TAG_PARAMS, "the parameters",
@@ -636,6 +765,187 @@ class MPIRenderer:
                         kernel_ms=local.kernel_ms, composite_ms=composite_ms, composite=cst,
                         frame_ms=(time.perf_counter() - t0) * 1e3, ranks=ranks,
                         parameters=used or None)
+
+    # ------------------------------------------------------------------ channels
+    def distribute_channels(self, data, spacing, n_channels: int | None = None,
+                            description: dict | None = None) -> list:
+        """Give every rank its slab of every channel: one :class:`DistributedVolume` per
+        channel, in order.
+
+        Parameters
+        ----------
+        data : sequence of SlabSource, or array_like
+            One :class:`SlabSource` per channel on every rank (e.g.
+            ``SlabSource.from_npy(path, channel=c)``), or the whole ``(c, z, y, x)``
+            array on the root (None elsewhere; then give ``n_channels``).
+        """
+        if data is not None and not isinstance(data, np.ndarray) and all(
+                isinstance(d, SlabSource) for d in data):
+            srcs = list(data)
+        else:
+            if n_channels is None:
+                raise ValueError("a (c, z, y, x) array on the root needs n_channels= on "
+                                 "every rank")
+            if self.rank == self.root:
+                a = np.asarray(data)
+                if a.ndim != 4 or a.shape[0] != n_channels:
+                    raise ValueError(f"the root's channels are {a.shape}, not "
+                                     f"({n_channels}, z, y, x)")
+                srcs = [a[c] for c in range(n_channels)]
+            else:
+                srcs = [None] * int(n_channels)
+        dvs = [self.distribute(d, spacing, description=description) for d in srcs]
+        if len({dv.global_shape for dv in dvs}) != 1:
+            from ..render import RenderError
+
+            raise _collective(RenderError(f"the channels differ in shape: "
+                                          f"{[dv.global_shape for dv in dvs]}"))
+        return dvs
+
+    def channel_settings(self, dvols: Sequence[DistributedVolume], mode: str,
+                         settings=None):
+        """``settings`` (default channels 0..C-1 in the default colours) with every
+        whole-volume default resolved as one process resolves it
+        (:func:`lscem.multichannel.resolve_settings`, :meth:`lscem.Renderer.render`):
+        each grey window unset -- with several channels the channel's own
+        :func:`lscem.outputs.channel_window`, with one the full scale --, nearest's
+        threshold unset -- the channel's Otsu threshold --, alpha's transfer function
+        unset -- the channel's percentile ramp. Collective (:meth:`parameters`)."""
+        from ..channels import ChannelSettings, ChannelSpec
+        from ..render import RenderError
+
+        n = len(dvols)
+        if settings is None:
+            settings = ChannelSettings.build(range(n))
+        if len(settings) != n:
+            raise _collective(RenderError(f"{len(settings)} channel setting(s) for {n} "
+                                          f"distributed channel(s)"))
+        specs = []
+        for s, dv in zip(settings, dvols):
+            win, th, tf = s.window, s.threshold, s.tf
+            if win is None and mode != "alpha":
+                p = self.parameters(dv)
+                win = tuple(p["channel_window"] if n > 1 else p["window"])
+            if th is None and mode == "nearest":
+                th = float(self.parameters(dv)["threshold"])
+            if tf is None and mode == "alpha":
+                tf = _tf_from(self.parameters(dv))
+            specs.append(ChannelSpec(s.index, s.colour, win, tf, th))
+        return ChannelSettings(tuple(specs))
+
+    def _channel_partials(self, dvols, view, mode, settings, ert, shading) -> list:
+        """This rank's partial image(s) of its slab: the grey modes (and alpha with one
+        channel) one Frame per channel, each its own launch.  The partials that
+        travel are these, side by side (:func:`stack_partials`).  Alpha with several
+        channels, once the kernels merge channels per sample, is one Frame here whose
+        partial is the merged premultiplied RGBA, composited by the ordinary ``over``
+        swap -- :func:`lscem.multichannel.check_mode` refuses it until then."""
+        frames = []
+        for s, dv in zip(settings, dvols):
+            kw: dict = {"ert": ert}
+            if mode == "nearest":
+                kw["threshold"] = s.threshold
+            if mode == "alpha":
+                kw["tf"] = s.tf
+            if shading is None:
+                frames.append(self.renderer.render(dv.volume, view, mode, **kw))
+            else:
+                z0, z1 = dv.z_range
+                frames.append(self.renderer.render(
+                    dv.ghosted, view, mode, shading=shading,
+                    z_range=(float(z0), float(z1), int(z0 > 0)), **kw))
+        return frames
+
+    def render_channels(self, dvols: Sequence[DistributedVolume], view, mode: str = "mip",
+                        settings=None, *, ert: float | None = None, shading=None,
+                        stats: bool = True) -> MPIChannelFrame:
+        """Render C channels and blend them; the picture lands on the root.
+
+        Every rank renders its slab of each channel (:data:`CHANNEL_PATH`), the C
+        partial images travel side by side through *one* binary swap
+        (:func:`stack_partials`: one exchange per step carrying all channels), and the
+        root finishes each channel and blends them exactly as
+        :func:`lscem.multichannel.render_channels` does (:func:`lscem.colour.composite`
+        with the same resolved settings, :meth:`channel_settings`).
+
+        Parameters are those of :func:`lscem.multichannel.render_channels`; ``dvols``
+        from :meth:`distribute_channels`. Alpha takes one channel only until the
+        kernels merge channels per sample (RenderError on every rank alike).
+        """
+        from ..colour import composite as blend
+        from ..multichannel import check_mode
+        from ..render import ERT_DEFAULT, RenderError, finish
+
+        t0 = time.perf_counter()
+        dvols = list(dvols)
+        if mode not in OPERATOR_FOR_MODE:
+            raise _collective(RenderError(f"unknown mode {mode!r}; choose from "
+                                          f"{', '.join(OPERATOR_FOR_MODE)}"))
+        try:
+            check_mode(mode, len(dvols))
+        except RenderError as e:
+            raise _collective(e)
+        ert = ERT_DEFAULT if ert is None else ert
+        settings = self.channel_settings(dvols, mode, settings)
+        t1 = time.perf_counter()
+        locs = self._channel_partials(dvols, view, mode, settings, ert, shading)
+        render_ms = (time.perf_counter() - t1) * 1e3
+        kernel_ms = float(sum(f.kernel_ms for f in locs))
+        g = locs[0].geometry
+        if g.perspective and g.z_order == 0:
+            raise RenderError("sort-last compositing of a perspective view needs the eye "
+                              "above the first slice or below the last (every ray then "
+                              "crosses the slabs in one order); move it (distance=, rotate=)")
+        op = OPERATOR_FOR_MODE[mode]
+        order = visibility_order(dvols[0].bounds, float(g.z_order))
+        t2 = time.perf_counter()
+        result, cst = composite(self.comm, stack_partials([f.partial for f in locs]), op,
+                                order=order, root=self.root, timeout=self.timeout,
+                                abort=self.abort, overwrite_input=True, return_stats=True)
+        composite_ms = (time.perf_counter() - t2) * 1e3
+        mine = {"rank": self.rank, "host": self.host, "slices": list(dvols[0].z_range),
+                "samples": int(sum(f.samples for f in locs)),
+                "channel_samples": [int(f.samples) for f in locs],
+                "channel_kernel_ms": [float(f.kernel_ms) for f in locs],
+                "render_ms": render_ms, "kernel_ms": kernel_ms,
+                "composite_ms": composite_ms, "composite_wait_ms": cst.seconds_wait * 1e3,
+                "composite_compute_ms": cst.seconds_compute * 1e3, "role": cst.role,
+                "vrank": cst.vrank, "bytes_sent": cst.bytes_sent,
+                "bytes_received": cst.bytes_received, "gather_bytes_sent": cst.gather_bytes_sent,
+                "gather_bytes_received": cst.gather_bytes_received,
+                "params_ms": (t1 - t0) * 1e3}
+        ranks = self.msg.to_root(mine, self.root, _TAG_STATS, "the statistics") if stats else None
+        parts = unstack_partials(result, len(locs)) if self.rank == self.root else None
+        frames = []
+        for c, (s, loc) in enumerate(zip(settings, locs)):
+            image = depth = partial = None
+            samples = loc.samples
+            if parts is not None:
+                partial = parts[c]
+                image, depth = finish(mode, partial, shaded=shading is not None)
+                if ranks is not None:
+                    samples = sum(r["channel_samples"][c] for r in ranks)
+            used: dict = {}
+            if mode == "nearest":
+                used["threshold"] = s.threshold
+            if mode == "alpha":
+                used.update(tf_lo=s.tf.lo, tf_hi=s.tf.hi, ert=ert)
+            frames.append(MPIFrame(mode=mode, image=image, depth=depth, partial=partial,
+                                   local=loc, order=order, operator=op, samples=samples,
+                                   render_ms=render_ms, kernel_ms=float(loc.kernel_ms),
+                                   composite_ms=composite_ms, composite=cst,
+                                   frame_ms=0.0, parameters=used or None))
+        rgb = rgb8 = None
+        if parts is not None:
+            imgs = [f.image for f in frames]
+            rgb, rgb8 = blend(mode, imgs[0] if mode == "alpha" else np.stack(imgs), settings)
+        frame_ms = (time.perf_counter() - t0) * 1e3
+        for f in frames:
+            f.frame_ms = frame_ms
+        return MPIChannelFrame(mode=mode, frames=frames, settings=settings, rgb=rgb, rgb8=rgb8,
+                               order=order, operator=op, composite=cst, render_ms=render_ms,
+                               kernel_ms=kernel_ms, composite_ms=composite_ms,
+                               frame_ms=frame_ms, ranks=ranks)
 
 
 def render_mpi(comm, data, spacing, view, mode: str = "mip", *, timeout=DEFAULT_TIMEOUT,

@@ -1,0 +1,204 @@
+"""Multi-channel sort-last rendering over MPI (``MPIRenderer.render_channels``,
+``mpiexec ... lscem render --mpi --channels``).
+
+One ``mpiexec`` launch per rank count (2, 4) renders 2- and 3-channel stacks (uneven slabs:
+24 and 20 slices) in the grey modes and four views (``mpi_scripts/channels_check.py``); the
+test renders the same in this process with :func:`lscem.multichannel.render_channels` and
+compares to the standard of tests/test_mpi_render.py: per channel 1e-5 of the value range,
+exact sample counts and hit masks (every sample taken by exactly one rank); the resolved
+settings (default windows, Otsu thresholds) exactly; the composited partial of each
+channel bit for bit that of the channel rendered alone over MPI (one swap carrying all
+channels is C swaps); the blend against a float64 blend written here from the rule in
+lscem.colour's docstring.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import lscem
+from lscem.channels import ChannelSettings
+from lscem.cluster import simulate_composite, stack_partials, unstack_partials
+from lscem.multichannel import render_channels
+from lscem.render import Renderer
+
+from conftest import smooth_volume
+
+SCRIPTS = Path(__file__).parent / "mpi_scripts"
+sys.path.insert(0, str(SCRIPTS))
+import channels_check as cc  # noqa: E402  (the case list)
+from test_mpi_render import _mpiexec  # noqa: E402
+
+TOL = 1e-5
+
+
+def _blend_reference(images, colours, windows):
+    """The additive rule, written out in float64: each channel windowed to [0, 1] (NaN
+    -> 0), times its colour, summed, clipped."""
+    out = np.zeros(images.shape[1:] + (3,))
+    for img, k, (lo, hi) in zip(images.astype(np.float64), colours, windows):
+        w = (img - lo) / (hi - lo)
+        w = np.where(np.isfinite(w), np.minimum(np.maximum(w, 0.0), 1.0), 0.0)
+        out += w[..., None] * np.asarray(k, np.float64)
+    return np.minimum(np.maximum(out, 0.0), 1.0)
+
+
+def _rows_sent(p, rank, height, order):
+    """Rows a rank sends in the fold and the swap rounds of the schedule."""
+    from lscem.cluster import plan_binary_swap
+
+    pl = plan_binary_swap(p, order.index(rank), height)
+    rows = height if pl.fold is not None and pl.fold[0] == "send" else 0
+    return rows + sum(rd.send[1] - rd.send[0] for rd in pl.rounds)
+
+
+# ----------------------------------------------------------------------- in-process
+
+
+@pytest.mark.parametrize("op", ["max", "min", "sum", "nearest", "over"])
+@pytest.mark.parametrize("p", [1, 2, 3, 4, 5])
+def test_stacked_swap_is_per_channel_swaps(op, p):
+    # the binary-swap schedule (simulate_composite: the same plan and in-place kernels as
+    # composite) on C images side by side equals it on each channel alone, bit for bit
+    rng = np.random.default_rng(p)
+    c, h, w = 3, 7, 5
+    imgs = rng.random((p, c, h, w, 4)).astype(np.float32)
+    imgs[..., 1] = np.round(imgs[..., 1] * 4)      # ties in nearest's depth and counts
+    imgs[..., 0] = np.round(imgs[..., 0] * 8)      # ties in max / min
+    if op == "over":
+        imgs[..., :3] *= imgs[..., 3:4]
+    order = list(rng.permutation(p))
+    stacked = simulate_composite([stack_partials(list(imgs[r])) for r in range(p)], op, order)
+    got = unstack_partials(stacked, c)
+    for k in range(c):
+        alone = simulate_composite([imgs[r, k] for r in range(p)], op, order)
+        assert got[k].tobytes() == alone.tobytes(), (op, p, k)
+    # and the reference of the exact operators (any grouping gives the same pixels)
+    if op in ("max", "min", "nearest"):
+        from lscem.cluster import composite_reference
+
+        for k in range(c):
+            ref = composite_reference([imgs[r, k] for r in range(p)], op, order,
+                                      dtype=np.float32)
+            np.testing.assert_array_equal(got[k], ref)
+
+
+def test_stack_unstack_round_trip_and_errors():
+    a = np.arange(2 * 3 * 4 * 4, dtype=np.float32).reshape(2, 3, 4, 4)
+    s = stack_partials(list(a))
+    assert s.shape == (3, 8, 4) and s.flags.c_contiguous
+    np.testing.assert_array_equal(s[1, 4:], a[1, 1])       # row 1 of channel 1
+    np.testing.assert_array_equal(unstack_partials(s, 2), a)
+    with pytest.raises(ValueError, match="width 8 does not hold 3"):
+        unstack_partials(s, 3)
+    with pytest.raises(ValueError, match="one \\(H, W, K\\) shape"):
+        stack_partials([a[0], a[1, :2]])
+
+
+# ----------------------------------------------------------------------- MPI
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("mpi_channels")
+    c2 = np.stack([smooth_volume((24, 40, 36), np.uint16, seed=s) for s in (11, 12)], axis=1)
+    c3 = np.stack([smooth_volume((20, 30, 44), np.float32, seed=s) for s in (21, 22, 23)],
+                  axis=1)
+    np.save(d / "c2.npy", c2)     # (z, c, y, x)
+    np.save(d / "c3.npy", c3)
+    return d
+
+
+@pytest.fixture(scope="module")
+def references(data_dir, runtime):
+    """Single-process multi-channel renders of every case: key -> (ChannelFrame, value
+    range per channel)."""
+    r = Renderer(runtime=runtime)
+    refs = {}
+    for name in ("c2", "c3"):
+        data = np.load(data_dir / f"{name}.npy").transpose(1, 0, 2, 3)
+        vols = [lscem.Volume(np.ascontiguousarray(d), cc.SPACING[name]) for d in data]
+        ranges = [float(d.max()) - float(d.min()) for d in data]
+        for vi in range(len(cc.VIEWS)):
+            for mode in cc.MODES:
+                refs[f"{name}/{mode}/{vi}"] = (
+                    render_channels(r, vols, cc.view(vi), mode, cc.settings_for(name)), ranges)
+    return refs
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("p", [2, 4])
+def test_mpi_channels_equal_single_process(p, data_dir, references, tmp_path):
+    out = tmp_path / f"channels-{p}.npz"
+    code, so, se = _mpiexec(p, [sys.executable, SCRIPTS / "channels_check.py", data_dir, out],
+                            timeout=150.0)
+    assert code == 0, f"rc={code}\nstdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
+    got = np.load(out)
+    meta = json.loads(str(got["meta"]))
+    assert meta["p"] == p and set(meta["settings"]) == set(references)
+    # uneven slabs: 23 and 19 cells over p ranks
+    for name, nz in (("c2", 24), ("c3", 20)):
+        cells = [b[1] - b[0] for b in meta["bounds"][name]]
+        assert sum(cells) == nz - 1 and len(cells) == p
+        assert len(set(cells)) == 2, (name, cells)
+    for key, (ref, ranges) in references.items():
+        mode = key.split("/")[1]
+        st = ref.settings
+        used = meta["settings"][key]["channels"]
+        # the whole-volume defaults (windows, thresholds) are exactly one process's
+        assert [tuple(u["window"]) for u in used] == [tuple(w) for w in st.windows], key
+        assert [u["threshold"] for u in used] == list(st.thresholds), key
+        assert [u["rgb"] for u in used] == st.colours.tolist(), key
+        imgs = []
+        for c, (f, vr) in enumerate(zip(ref.frames, ranges)):
+            k = f"{key}/{c}"
+            img = got[k + "/img"]
+            imgs.append(img)
+            assert img.dtype == np.float32 and img.shape == f.image.shape, k
+            assert int(got[k + "/n"]) == f.samples > 0, k      # no sample lost or doubled
+            err = float(np.max(np.abs(img.astype(np.float64) - f.image))) / vr
+            assert err <= TOL, f"{k}: {err:.3g} of the value range > {TOL}"
+            par = got[k + "/par"]
+            # one swap of all channels = this channel's own swap, bit for bit
+            assert par.tobytes() == got[k + "/one"].tobytes(), k
+            if mode == "average":
+                np.testing.assert_array_equal(par[..., 1], f.partial[..., 1], err_msg=k)
+            if mode in ("mip", "minip"):
+                np.testing.assert_array_equal(par[..., 1] > 0, f.partial[..., 1] > 0, err_msg=k)
+            if mode == "nearest":
+                hit = f.partial[..., 2] > 0
+                np.testing.assert_array_equal(par[..., 2] > 0, hit, err_msg=k)
+                dep = got[k + "/dep"]
+                np.testing.assert_allclose(dep[hit], f.depth[hit], rtol=1e-6, err_msg=k)
+        # the blend on the root: the rule applied to the root's images ...
+        imgs = np.stack(imgs)
+        rgb = got[key + "/rgb"]
+        want = _blend_reference(imgs, st.colours, st.windows)
+        assert rgb.dtype == np.float32 and rgb.shape == imgs.shape[1:] + (3,), key
+        assert np.max(np.abs(rgb - want)) <= 1e-6, key
+        np.testing.assert_array_equal(got[key + "/rgb8"], np.rint(want * 255).astype(np.uint8))
+        # ... and what one process shows: within the images' tolerance through the windows
+        slack = sum(TOL * vr / (w[1] - w[0]) for vr, w in zip(ranges, st.windows)) + 1e-6
+        assert np.max(np.abs(rgb.astype(np.float64) - ref.rgb)) <= slack, key
+        assert np.abs(got[key + "/rgb8"].astype(int) - ref.rgb8).max() <= 1, key
+        sw = meta["swap"][key]
+        assert sw["path"] == "per-channel launches"
+        assert sw["channel_samples"] == [f.samples for f in ref.frames]
+        # one swap: each step's message holds the rows of all C channels (C times the
+        # bytes of one channel's swap, by the schedule), not C messages of one channel
+        n = len(ref.frames)
+        h, w = ref.frames[0].image.shape
+        assert sw["bytes_sent"] == [n * w * 16 * _rows_sent(p, cc_rank, h, meta["order"][key])
+                                    for cc_rank in range(p)], key
+    # views from below reverse the visibility order
+    assert meta["order"]["c2/mip/2"] == list(range(p))[::-1]
+    errs = meta["errors_all_ranks"]
+    assert len(errs) == p
+    for e in errs:
+        assert "mode alpha with 3 channels" in e["alpha"]
+        assert "2 channel setting(s) for 3 distributed channel(s)" in e["count"]
