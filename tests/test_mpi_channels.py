@@ -202,3 +202,114 @@ def test_mpi_channels_equal_single_process(p, data_dir, references, tmp_path):
     for e in errs:
         assert "mode alpha with 3 channels" in e["alpha"]
         assert "2 channel setting(s) for 3 distributed channel(s)" in e["count"]
+
+
+# ----------------------------------------------------------------------- CLI
+
+
+def _cli(n, *args, timeout=120.0):
+    return _mpiexec(n, [sys.executable, "-m", "lscem.cli", "render", "--mpi", *args],
+                    timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def two_tif(tmp_path_factory):
+    import tifffile
+
+    d = tmp_path_factory.mktemp("mpi_channels_cli")
+    c = np.stack([smooth_volume((13, 30, 34), np.uint16, seed=s) for s in (1, 2)], axis=1)
+    tif = d / "two.tif"
+    tifffile.imwrite(tif, c, imagej=True, resolution=(2.0, 2.0),
+                     metadata={"spacing": 1.5, "unit": "um", "axes": "ZCYX"})
+    return tif
+
+
+@pytest.mark.mpi
+def test_cli_channels_tiff_png_json(two_tif, tmp_path, capsys):
+    from skimage.io import imread
+
+    from lscem.cli import main
+
+    common = ["--channels", "1,0", "--colors", "cyan,yellow", "--window", "0,4095",
+              "--window", "100,3000", "--size", "34x30", "--rotate", "30,20,0", "--json"]
+    code, so, se = _cli(2, two_tif, "-o", tmp_path / "mpi.png", *common)
+    assert code == 0, f"stdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
+    lines = [ln for ln in so.splitlines() if ln.strip()]
+    assert len(lines) == 1, so                       # rank 0 alone prints
+    rec = json.loads(lines[0])
+    capsys.readouterr()
+    assert main(["render", str(two_tif), "-o", str(tmp_path / "one.png"), *common]) == 0
+    one = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # the record names the channels, as one process's does, plus the MPI fields
+    assert rec["n_channels"] == 2 and rec["channel_indices"] == [1, 0]
+    assert [c["index"] for c in rec["channels"]] == [1, 0]
+    assert [c["colour"] for c in rec["channels"]] == ["cyan", "yellow"]
+    assert [c["window"] for c in rec["channels"]] == [[0.0, 4095.0], [100.0, 3000.0]]
+    assert rec["settings"] == one["settings"]
+    assert rec["samples"] == one["samples"] == sum(c["samples"] for c in rec["channels"])
+    assert [c["samples"] for c in rec["channels"]] == [c["samples"] for c in one["channels"]]
+    assert rec["ranks"] == 2 and rec["reader"] == "rank0-scatter" and rec["mode"] == "mip"
+    assert rec["channel_path"] == "per-channel launches" and rec["blend"] == "additive"
+    assert rec["shape"] == [2, 13, 30, 34] and rec["spacing"] == [1.5, 0.5, 0.5]
+    for k in ("device", "kernel_ms", "msamples_per_s", "frame_ms", "per_rank", "order",
+              "operator", "bytes_per_rank", "outputs"):
+        assert k in rec, k
+    assert all(len(p["channel_samples"]) == 2 for p in rec["per_rank"])
+    a = imread(tmp_path / "mpi.png").astype(int)
+    b = imread(tmp_path / "one.png").astype(int)
+    assert a.shape == b.shape == (30, 34, 3) and np.abs(a - b).max() <= 1
+    assert a.max() > 100                       # not vacuous: the channels show
+
+
+@pytest.mark.mpi
+def test_cli_channels_npy_nearest_four_ranks(data_dir, tmp_path, capsys):
+    from lscem.cli import main
+
+    src = data_dir / "c3.npy"                # (z, c, y, x): memory-mapped by every rank
+    common = ["--channels", "2,0,1", "--mode", "nearest", "--spacing", "1.5,0.6,0.6",
+              "--size", "40x32", "--rotate", "200,30,10", "--json"]
+    code, so, se = _cli(4, src, "-o", tmp_path / "mpi.npy", *common)
+    assert code == 0, f"stdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
+    rec = json.loads(so.strip().splitlines()[-1])
+    capsys.readouterr()
+    assert main(["render", str(src), "-o", str(tmp_path / "one.npy"), *common]) == 0
+    one = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rec["reader"] == "npy-mmap" and rec["ranks"] == 4 and rec["order"] == [3, 2, 1, 0]
+    # default windows and Otsu thresholds: one process's, exactly
+    assert rec["settings"] == one["settings"]
+    got, ref = np.load(tmp_path / "mpi.npy"), np.load(tmp_path / "one.npy")
+    assert got.shape == ref.shape == (2, 3, 32, 40)
+    data = np.load(src)
+    for k, c in enumerate((2, 0, 1)):
+        vr = float(data[:, c].max() - data[:, c].min())
+        hit = np.isfinite(ref[1, k])
+        assert hit.any() and (~hit).any()
+        np.testing.assert_array_equal(np.isfinite(got[1, k]), hit)
+        assert np.max(np.abs(got[0, k] - ref[0, k])) <= TOL * vr
+        np.testing.assert_allclose(got[1, k][hit], ref[1, k][hit], rtol=1e-6)
+
+
+CLI_ERRORS = [
+    # (ranks, arguments, expected in stderr)
+    (2, ["TIF", "--channels", "0,5"], "channel 5 out of range"),
+    (4, ["NPY", "--spacing", "1,1,1", "--channels", "0,3"], "out of range"),
+    (2, ["TIF", "--channels", "0,1", "--mode", "alpha"], "mode alpha with 2 channels"),
+    (2, ["TIF", "--channels", "0,1", "--colors", "red"], "--colors gives 1 colour(s) for 2"),
+    (2, ["TIF", "--channels", "0,1", "--window", "0,1", "--window", "0,2", "--window", "0,3"],
+     "--window given 3 times for 2 channel(s)"),
+    (2, ["--phantom-shape", "6x20x20", "--channels", "0,1"], "the built-in phantom has one"),
+    (3, ["TIF", "--channels", "0,0"], "channel 0 is given twice"),
+]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("p, argv, pattern", CLI_ERRORS,
+                         ids=[f"p{p}-{'-'.join(a[1:3])}" for p, a, _ in CLI_ERRORS])
+def test_cli_channel_errors_stop_every_rank(p, argv, pattern, two_tif, data_dir, tmp_path):
+    argv = [{"TIF": str(two_tif), "NPY": str(data_dir / "c3.npy")}.get(a, a) for a in argv]
+    code, so, se = _cli(p, *argv, "-o", tmp_path / "x.png", timeout=60.0)
+    assert code == 2, f"rc={code}\nstderr:\n{se[-3000:]}"       # every rank, no hang
+    assert pattern in se, se[-3000:]
+    assert not (tmp_path / "x.png").exists()
+    if "twice" not in pattern:                   # argparse's own errors print on each rank
+        assert se.count("lscem: error") == 1, se

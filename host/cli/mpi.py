@@ -125,11 +125,10 @@ def _run(comm, args, state) -> int:
     rank, size = comm.Get_rank(), comm.Get_size()
     if args.repeat < 1:
         raise CliError("--repeat must be at least 1")
-    from .common import CHANNELS_NOT_WIRED, check_channel_args
+    from .common import check_channel_args, check_channels_mode
 
     check_channel_args(args)
-    if getattr(args, "channels", None) is not None:
-        raise CliError(CHANNELS_NOT_WIRED)
+    check_channels_mode(args)       # alpha with several channels: a usage error, all ranks
     if getattr(args, "attenuation", "off") != "off":
         # the whole-stack fit would need every rank's slice levels on one rank first
         raise CliError("--attenuation is not supported with render --mpi yet: compensate "
@@ -141,6 +140,8 @@ def _run(comm, args, state) -> int:
     mr = MPIRenderer(comm, device, timeout=timeout, variant=args.variant, layout=args.layout,
                      preset=args.preset, skip=args.skip, binary=args.binary,
                      watchdog_s=args.watchdog)
+    if getattr(args, "channels", None) is not None:
+        return _run_channels(comm, args, state, mr, out, view, timeout)
     data, spacing, desc = _source(args, rank, mr.msg)
     state["collective"] = False  # a slab's own error (e.g. NaN) is seen by one rank
     dv = mr.distribute(data, spacing, description=desc)
@@ -165,17 +166,7 @@ def _run(comm, args, state) -> int:
     frame_ms = [fr.frame_ms for fr in frames]
     info = mr.device_info
     if args.json:
-        per_rank = []
-        for r in range(size):
-            rows = [fr.ranks[r] for fr in frames]
-            med = {k: statistics.median(x[k] for x in rows)
-                   for k in ("render_ms", "kernel_ms", "composite_ms", "composite_wait_ms",
-                             "composite_compute_ms")}
-            last = rows[-1]
-            per_rank.append({**{k: last[k] for k in ("rank", "host", "slices", "samples", "role",
-                                                     "vrank", "bytes_sent", "bytes_received",
-                                                     "gather_bytes_sent", "gather_bytes_received")},
-                             **med})
+        per_rank = _per_rank(frames, size)
         rec = {
             "device": info.device, "platform": info.platform_version,
             "mode": args.mode, **mr.renderer.describe(),
@@ -210,6 +201,170 @@ def _run(comm, args, state) -> int:
               f"{statistics.median(ms):.1f} ms, compositing "
               f"{max(p['composite_ms'] for p in f.ranks):.1f} ms)", flush=True)
     return 0
+def _per_rank(frames, size, extra=()) -> list:
+    """Per rank over the repeats: the last frame's counts, the median times."""
+    per_rank = []
+    for r in range(size):
+        rows = [fr.ranks[r] for fr in frames]
+        med = {k: statistics.median(x[k] for x in rows)
+               for k in ("render_ms", "kernel_ms", "composite_ms", "composite_wait_ms",
+                         "composite_compute_ms")}
+        last = rows[-1]
+        per_rank.append({**{k: last[k] for k in ("rank", "host", "slices", "samples", "role",
+                                                 "vrank", "bytes_sent", "bytes_received",
+                                                 "gather_bytes_sent", "gather_bytes_received")
+                            + tuple(extra)},
+                         **med})
+    return per_rank
+
+
+def _channel_source(args, rank, msg):
+    """(data for MPIRenderer.distribute_channels, spacing, description, channels in the
+    file) of ``--channels``; errors alike on every rank. The phantom has one channel; a
+    ``.npy`` of a supported dtype is memory-mapped (4-D: ``(z, c, y, x)``, each rank
+    reading its slices of each channel); any other file is read by rank 0
+    (:func:`lscem.io.read_channels`), which sends every channel's slabs."""
+    from ..channels import ChannelError, check_channels
+    from ..cluster.render import SlabSource, _TAG_INPUT
+    from ..io import StackError
+
+    chans = tuple(args.channels)
+    if args.stack is None:
+        if chans != (0,):
+            raise CliError(f"--channels {','.join(map(str, chans))}: the built-in phantom has "
+                           "one channel (0); give a multi-channel STACK")
+        data, sp, desc = _source(args, rank, msg)
+        return [data], sp, desc, 1
+    path = Path(args.stack)
+    magic = b""
+    if path.is_file():
+        try:
+            with open(path, "rb") as fh:
+                magic = fh.read(6)
+        except OSError:
+            pass
+    if magic == b"\x93NUMPY":
+        try:
+            mm = np.load(path, mmap_mode="r", allow_pickle=False)
+        except (ValueError, OSError):
+            mm = None                       # read_channels on rank 0 reports it
+        if isinstance(mm, np.ndarray) and mm.ndim in (3, 4):
+            nc = mm.shape[1] if mm.ndim == 4 else 1
+            try:
+                check_channels(chans, nc, source=str(args.stack))
+            except ChannelError as e:
+                raise CliError(str(e)) from None
+            try:
+                srcs = [SlabSource.from_npy(path, channel=c) for c in chans]
+            except (ValueError, OSError):
+                srcs = None                 # converted or reported by read_channels
+            if srcs is not None:
+                if args.spacing is None:
+                    raise CliError(f"{args.stack}: the file records no (complete) voxel size; "
+                                   f"give --spacing Z,Y,X in µm (known: (None, None, None))")
+                return (srcs, tuple(args.spacing),
+                        {"input": str(args.stack), "reader": "npy-mmap"}, nc)
+    header, data = None, None
+    if rank == 0:
+        try:
+            from ..io import read_channels
+
+            cs = read_channels(args.stack, chans, spacing=args.spacing)
+            if cs.spacing is None:
+                header = {"error": f"{args.stack}: the file records no (complete) voxel size; "
+                                   f"give --spacing Z,Y,X in µm (known: "
+                                   f"{cs.metadata.get('partial_spacing')})"}
+            else:
+                data = cs.data
+                header = {"spacing": list(cs.spacing),
+                          "available": cs.metadata.get("channels")}
+        except StackError as e:
+            header = {"error": str(e)}
+    header = msg.to_all(header, 0, _TAG_INPUT, "reading the stack on rank 0")
+    if "error" in header:
+        raise CliError(header["error"])
+    return (data, tuple(header["spacing"]), {"input": str(args.stack), "reader": "rank0-scatter"},
+            header.get("available"))
+
+
+def _run_channels(comm, args, state, mr, out, view, timeout) -> int:
+    """``lscem render --mpi --channels``: every rank renders its slab of each channel, the
+    channels' partial images go through one binary swap, rank 0 blends and writes as
+    ``lscem render --channels`` does (lscem.cli.channels)."""
+    from .channels import channel_meta, write_outputs
+    from .common import channel_settings_from_args, json_record, shading_from_args
+
+    rank, size = comm.Get_rank(), comm.Get_size()
+    chans = tuple(args.channels)
+    data, spacing, desc, available = _channel_source(args, rank, mr.msg)
+    # every channel option checked alike on every rank (windows left unset: they are
+    # resolved from the whole channels, MPIRenderer.channel_settings)
+    settings = channel_settings_from_args(args, available=available, unit=min(spacing),
+                                          source=str(args.stack or "phantom"))
+    shading = shading_from_args(args)
+    state["collective"] = False  # a slab's own error (e.g. NaN) is seen by one rank
+    dvs = mr.distribute_channels(data, spacing, n_channels=len(chans), description=desc)
+    frames = []
+    t0 = time.perf_counter()
+    for _ in range(args.repeat):
+        frames.append(mr.render_channels(dvs, view, args.mode, settings, shading=shading))
+    wall = time.perf_counter() - t0
+    if rank != 0:
+        return 0
+    cf = frames[-1]
+    src = str(args.stack) if args.stack is not None else "phantom"
+    extra = write_outputs(out, args.mode, cf, {"input": src})
+    shown = str(out) if out is not None else "/dev/null"
+    # critical path of a frame: the slowest rank's device time, all channels
+    ms = [max(r["kernel_ms"] for r in fr.ranks) for fr in frames]
+    frame_ms = [fr.frame_ms for fr in frames]
+    if args.json:
+        per_rank = _per_rank(frames, size, extra=("channel_samples", "channel_kernel_ms"))
+        dv = dvs[0]
+        chan_rows = []
+        for k, s in enumerate(cf.settings):
+            cms = [max(r["channel_kernel_ms"][k] for r in fr.ranks) for fr in frames]
+            med = statistics.median(cms)
+            d = s.as_dict()
+            d.update({"kernel_ms": {"median": med, "min": min(cms), "max": max(cms),
+                                    "all": cms},
+                      "samples": cf.channel_samples[k],
+                      "msamples_per_s": cf.channel_samples[k] / (med * 1e3) if med > 0 else None})
+            chan_rows.append(d)
+        rec = {
+            **json_record(mr.renderer, args, view, cf.samples, ms, wall, shown, extra,
+                          {**dv.description, "shape": [len(chans)] + list(dv.global_shape)}),
+            "n_channels": len(chans), "channels": chan_rows,
+            "settings": cf.settings.as_dict(), "channel_indices": list(chans),
+            "blend": "additive" if args.mode != "alpha" else "alpha (one channel)",
+            "channel_path": cf.path,
+            "params": {k: v for k, v in cf.frames[0].local.params.items()},
+            # MPI
+            "ranks": size, "operator": cf.operator, "order": cf.order,
+            "threads_per_rank": mr.threads, "timeout_s": timeout,
+            "frame_ms": {"median": statistics.median(frame_ms), "all": frame_ms},
+            "render_ms": [p["kernel_ms"] for p in per_rank],
+            "render_wall_ms": [p["render_ms"] for p in per_rank],
+            "composite_ms": [p["composite_ms"] for p in per_rank],
+            "bytes_per_rank": [p["bytes_sent"] + p["gather_bytes_sent"] for p in per_rank],
+            "per_rank": per_rank,
+            "parameters": cf.parameters,
+        }
+        print(json.dumps(rec, default=float), flush=True)
+    else:
+        meta = channel_meta(cf.settings)
+        info = mr.device_info
+        print(f"{src} {tuple(dvs[0].global_shape)} {dvs[0].dtype} channels "
+              f"{','.join(map(str, chans))} ({','.join(meta['colours'])}) -> {shown} "
+              f"({args.mode}, {view.size[0]}x{view.size[1]}, {mr.renderer.strategy.name}/"
+              f"{mr.renderer.layout}) on {size} MPI ranks x {info.device} "
+              f"[{info.platform_version}]: {statistics.median(frame_ms):.1f} ms/frame "
+              f"(slowest rank's kernel {statistics.median(ms):.1f} ms for {len(chans)} "
+              f"channels, one swap of all channels "
+              f"{max(p['composite_ms'] for p in cf.ranks):.1f} ms)", flush=True)
+    return 0
+
+
 def acquire_mpi(args) -> int:
     """Entry point of ``lscem acquire --mpi`` (under mpiexec); returns the exit status."""
     from .common import CHANNELS_NOT_WIRED, check_channel_args
