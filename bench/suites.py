@@ -20,7 +20,9 @@ termination), empty-space skipping and access counts where the renderer has them
 scaling with image size, brick size, compute units, threads (PoCL in subprocesses with
 POCL_MAX_PTHREAD_COUNT; native C with its thread count), depth (full re-render, and the
 accumulative update where lscem.accumulate exists), overheads (transfers, program
-build warm and cold, empty-kernel launch) and the "phantom build" row (host NumPy/SciPy
+build warm and cold, empty-kernel launch), the multi-channel rows of the full suite
+(2- and 4-channel MIP and nearest, a 2-channel accumulative update:
+:mod:`lscem.bench.channels_bench`) and the "phantom build" row (host NumPy/SciPy
 time of lscem.phantom.phantom_slice per 1024x1024 slice of the default volume, four
 slices across the strata; the record's ``phantom_version`` says which model).
 """
@@ -42,6 +44,7 @@ from .lifecycle import PairedBench, run_benchmark
 from .live_bench import OverviewLatencyBench, SessionRateBench, SessionRatePair
 from .quality_bench import QualityBench
 from .accumulate_bench import LiveUpdateBench
+from .channels_bench import ChannelAccumulateBench, ChannelRenderBench
 
 __all__ = ["SUITES", "SuiteConfig", "build_suite", "run_suite", "feature_support", "Item"]
 
@@ -311,6 +314,20 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
     #    the depth suite's size, one slice per update, axis and oblique
     for rot in (AXIS, OBLIQUE):
         b = LiveUpdateBench(ctx, shape=dshape, size=dsize, rotate=rot)
+        if features.get("accumulate"):
+            items.append(Item(b.name, skip=features["accumulate"]))
+        else:
+            items.append(Item(b.name, make=lambda b=b: b))
+    # -- several channels (issue 13): 2- and 4-channel renders of the phantom (channel c:
+    #    seed c) at the suite's size, and a 2-channel accumulative update (one slice onto
+    #    the rest), each beside the one-channel rows of the same configuration; samples of
+    #    every channel; the rows name the path ("per-channel launches" today)
+    if cfg.name in ("full", "tiny"):
+        for n in (2, 4):
+            for mode in ("mip", "nearest"):
+                add(ChannelRenderBench, n_channels=n, mode=mode, shape=S, size=W,
+                    rotate=OBLIQUE)
+        b = ChannelAccumulateBench(ctx, n_channels=2, depth=S[0], chunk=1, shape=S, size=W)
         if features.get("accumulate"):
             items.append(Item(b.name, skip=features["accumulate"]))
         else:

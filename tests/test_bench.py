@@ -384,3 +384,55 @@ def test_live_update_goal_rows(tiny_record):
         assert e["device_bytes"] == 2 * e["params"]["shape"][1] * e["params"]["shape"][2] * 2
         assert set(e["goals"]) == {"median update <= 5 ms", "late / early <= 1.1", "full / update >= 30"}
     assert "| live update |" in records.markdown_table([rec])
+
+
+def test_channel_rows_run_validate_and_name_their_path(ctx, monkeypatch):
+    """The multi-channel rows (bench/channels_bench.py, full and tiny suites; not the
+    quick one): 2- and 4-channel MIP and nearest renders and a 2-channel accumulative
+    update, each validated per channel against the float64 reference and its blend
+    against lscem.colour's rule on those references; samples over all channels; the
+    channels and the path ("per-channel launches") named. A wrong blend fails validation."""
+    from lscem.bench.suites import SUITES, build_suite, run_suite
+
+    rec = run_suite("tiny", ctx=ctx, only=["channels/"])
+    rows = {e["name"]: e for e in rec["results"]}
+    want = {f"channels/{n}ch/ndrange/cubic/{m}/uint16/6x24x20/16x12/oblique"
+            for n in (2, 4) for m in ("mip", "nearest")}
+    want.add("channels/accumulate/2ch/ndrange/cubic/mip/uint16/6x24x20/16x12/oblique/"
+             "depth=6/chunk=1")
+    assert set(rows) == want
+    for name, e in rows.items():
+        for k in records.ENTRY_FIELDS:
+            assert k in e, (name, k)
+        assert e["status"] in ("ok", "unstable") and e["validation"]["ok"], (name, e)
+        n = e["params"]["n_channels"]
+        assert e["params"]["channels"] == list(range(n)) and len(e["channels"]) == n
+        assert e["params"]["channel_path"] == e["channel_path"] == "per-channel launches"
+        assert len(e["reps"]) == 2 and all(r > 0 for r in e["reps"])
+        det = e["validation"]["details"]
+        assert len(det["channels"]) == n and det["blend_error"] <= det["blend_tolerance"]
+        assert len(e["channel_kernel_ms"]) == n
+        assert e["msamples_per_s"]["median"] == pytest.approx(e["samples"] / (e["median"] * 1e3))
+        if e["kind"] == "render-channels":
+            # every channel's samples counted: the reference's own counts, summed
+            assert e["samples"] == sum(c["reference_samples"] for c in det["channels"])
+            assert e["channel_samples"] == [c["reference_samples"] for c in det["channels"]]
+    acc = next(e for n, e in rows.items() if "/accumulate/" in n)
+    assert acc["samples"] > 0 and acc["full_render"] is False
+    text = records.markdown_table([rec])
+    assert "channels/4ch/ndrange/cubic/nearest" in text
+    quick = [it.name for it in build_suite(ctx, SUITES["quick"], {"native": "off"})]
+    assert not any(n.startswith("channels/") for n in quick)        # the quick suite stays short
+    # the validation can fail: a blend that is not lscem.colour's rule is caught
+    import lscem.multichannel as mc
+
+    real = mc.composite
+
+    def dim(mode, images, settings):
+        rgb, rgb8 = real(mode, images, settings)
+        return rgb * 0.9, rgb8
+
+    monkeypatch.setattr(mc, "composite", dim)
+    bad = run_suite("tiny", ctx=ctx, only=["channels/2ch/ndrange/cubic/mip"])
+    (e,) = bad["results"]
+    assert e["status"] == "invalid" and "blend" in e["validation"]["reason"], e["validation"]
