@@ -7,7 +7,10 @@ and each rank reads its own slices; any other file (TIFF, LSM, ...) is read by r
 with :func:`lscem.io.read_stack` and the slabs are sent to the ranks. Rank 0 writes the
 PNG (and the depth PNG of ``--mode nearest``) and, with ``--json``, prints one line
 holding what ``lscem render --json`` prints plus ``ranks``, per-rank render and
-compositing times and bytes exchanged.
+compositing times and bytes exchanged. With ``--channels`` (grey modes) every rank
+renders its slab of each channel and the channels' partial images go through one binary
+swap side by side (lscem.cluster.stack_partials); rank 0 blends and writes what
+``lscem render --channels`` writes.
 
 Acquire: rank 0 runs ``lscem acquire`` (lscem.cli.acquire) with the cluster's
 accumulator (lscem.cluster.online.OnlineRoot); the other ranks serve it.
