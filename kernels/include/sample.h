@@ -207,11 +207,43 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
 #endif
     const uint sy = (uint)f->nx;
     uintL e = (cvt_uintL(c.k) * (uint)f->ny + cvt_uintL(c.j)) * sy + cvt_uintL(c.i);
+#if LANES_GATHER
+    /* GATHER=1 (lanes.h): the two rows' 32-bit words, word q of every lane in one gather:
+     * uint8, one word per row (both entries); uint16, two (one entry each); float32, four
+     * (one voxel each).  Index in entries, signed 32-bit: used where every entry's index
+     * fits, else the per-lane reads (the test is uniform). */
+    const ulong entries = (ulong)(f->nz - 1) * (ulong)f->ny * (ulong)f->nx;
+    if (entries <= (ulong)INT_MAX) {
+        const intL ea = as_intL(e), eb = ea + (int)sy;
+#if defined(VOXEL_TYPE_UINT8)
+        uintL a = GATHER_U32(vol, ea, 2), b = GATHER_U32(vol, eb, 2);
+        g0 = as_intL(a & 0xffu); g4 = as_intL((a >> 8) & 0xffu);
+        g1 = as_intL((a >> 16) & 0xffu); g5 = as_intL(a >> 24);
+        g2 = as_intL(b & 0xffu); g6 = as_intL((b >> 8) & 0xffu);
+        g3 = as_intL((b >> 16) & 0xffu); g7 = as_intL(b >> 24);
+#elif defined(VOXEL_TYPE_UINT16)
+        uintL a0 = GATHER_U32(vol, ea, 4), a1 = GATHER_U32(vol + 1, ea, 4);
+        uintL b0 = GATHER_U32(vol, eb, 4), b1 = GATHER_U32(vol + 1, eb, 4);
+        g0 = as_intL(a0 & 0xffffu); g4 = as_intL(a0 >> 16);
+        g1 = as_intL(a1 & 0xffffu); g5 = as_intL(a1 >> 16);
+        g2 = as_intL(b0 & 0xffffu); g6 = as_intL(b0 >> 16);
+        g3 = as_intL(b1 & 0xffffu); g7 = as_intL(b1 >> 16);
+#else
+        __global const uint* wv = (__global const uint*)vol;
+        g0 = as_floatL(GATHER_U32(wv, ea, 8));     g4 = as_floatL(GATHER_U32(wv + 1, ea, 8));
+        g1 = as_floatL(GATHER_U32(wv + 2, ea, 8)); g5 = as_floatL(GATHER_U32(wv + 3, ea, 8));
+        g2 = as_floatL(GATHER_U32(wv, eb, 8));     g6 = as_floatL(GATHER_U32(wv + 1, eb, 8));
+        g3 = as_floatL(GATHER_U32(wv + 2, eb, 8)); g7 = as_floatL(GATHER_U32(wv + 3, eb, 8));
+#endif
+    } else
+#endif
+    {
     UNROLL
     for (int l = 0; l < LANES; l++) {
         voxel4_t a = PAIR_ROW(LU(e, l)), b = PAIR_ROW(LU(e, l) + sy);
         PUT(g0, a.s0); PUT(g4, a.s1); PUT(g1, a.s2); PUT(g5, a.s3);
         PUT(g2, b.s0); PUT(g6, b.s1); PUT(g3, b.s2); PUT(g7, b.s3);
+    }
     }
 #undef PAIR_ROW
 #elif PAIR_READS && !defined(VOXEL_TYPE_FLOAT32)

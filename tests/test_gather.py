@@ -1,0 +1,69 @@
+"""GATHER=1 (kernels/include/lanes.h): x86 gather built-ins in CPU builds give the images
+of the per-lane loads (GATHER=0) bit for bit, in every layout and voxel type whose fetch
+has a gathered path (sample.h: linear's corner pairs and float32 corners, the pair
+layout's entries, the cubic cell's words), in the modes whose compositing gathers too
+(alpha's transfer-function rows, composite.h) and with empty-space skipping (the block
+keys, skip.h).
+
+On a device without AVX2 gathers both builds are the same code and these tests compare
+it with itself; the bench's `codegen` rows show whether the gathered build ran."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import lscem
+from lscem.render import Renderer
+
+from conftest import smooth_volume, value_range
+
+
+def _kw(mode, dtype):
+    rng = value_range(dtype)
+    if mode == "nearest":
+        return {"threshold": 0.55 * rng}
+    if mode == "alpha":
+        return {"tf": lscem.TransferFunction.ramp(0.2 * rng, 0.9 * rng, opacity=0.3), "ert": 0.97}
+    return {}
+
+
+_CACHE: dict = {}
+
+
+def _renderers(runtime, layout="linear", skip=False):
+    """GATHER=1 and GATHER=0 renderers of one layout (cached for the module)."""
+    key = (layout, skip)
+    if key not in _CACHE:
+        _CACHE[key] = [Renderer(runtime=runtime, GATHER=g, layout=layout, skip=skip) for g in (1, 0)]
+    return _CACHE[key]
+
+
+def test_the_parameter_reaches_the_build(runtime):
+    on, off = _renderers(runtime)
+    assert on.base_params["GATHER"] == 1 and off.base_params["GATHER"] == 0
+    assert "-DGATHER=0" in runtime.options(off.base_params)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
+@pytest.mark.parametrize("layout", ["linear", "pair", "cubic"])
+@pytest.mark.parametrize("mode", ["mip", "nearest", "alpha"])
+def test_images_are_bit_identical(runtime, layout, dtype, mode):
+    stack = smooth_volume((15, 27, 37), dtype, seed=5)
+    vol = lscem.Volume(stack, spacing=(1.4, 0.6, 0.6))
+    view = lscem.View(rotate=(30, -20, 15), size=(37, 21), zoom=0.9)   # odd width: idle lanes
+    a, b = (r.render(vol, view, mode, **_kw(mode, dtype)) for r in _renderers(runtime, layout))
+    np.testing.assert_array_equal(a.partial, b.partial)
+    assert np.isfinite(a.image).any() and np.ptp(a.image[np.isfinite(a.image)]) > 0
+
+
+@pytest.mark.parametrize("layout", ["linear", "pair"])
+def test_with_skipping(runtime, layout):
+    stack = smooth_volume((15, 27, 37), np.uint16, seed=6)
+    stack[:, :, :12] = 0                                   # empty blocks to skip
+    vol = lscem.Volume(stack, spacing=(1.4, 0.6, 0.6))
+    view = lscem.View(rotate=(25, 35, 0), size=(40, 24))
+    for mode in ("mip", "alpha"):
+        a, b = (r.render(vol, view, mode, **_kw(mode, np.uint16))
+                for r in _renderers(runtime, layout, skip=True))
+        np.testing.assert_array_equal(a.partial, b.partial)
