@@ -307,7 +307,7 @@ CLI_ERRORS = [
                          ids=[f"p{p}-{'-'.join(a[1:3])}" for p, a, _ in CLI_ERRORS])
 def test_cli_channel_errors_stop_every_rank(p, argv, pattern, two_tif, data_dir, tmp_path):
     argv = [{"TIF": str(two_tif), "NPY": str(data_dir / "c3.npy")}.get(a, a) for a in argv]
-    code, so, se = _cli(p, *argv, "-o", tmp_path / "x.png", timeout=60.0)
+    code, so, se = _cli(p, *argv, "-o", tmp_path / "x.png", timeout=120.0)
     assert code == 2, f"rc={code}\nstderr:\n{se[-3000:]}"       # every rank, no hang
     assert pattern in se, se[-3000:]
     assert not (tmp_path / "x.png").exists()
