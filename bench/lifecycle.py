@@ -22,8 +22,9 @@ Tolerances, on the phantom's noisy data: the kernel marches by repeated float32
 additions, the reference samples at exact positions, so a value differs by
 |gradient| x position error (up to ~1e-4 voxel after 1000 steps).  Scalar modes: the
 finished image within ``TOL_REL`` of the value range and the sample counts exact;
-nearest: the hit mask may differ on ``TOL_FLIP`` of the rays (values within rounding of
-the threshold); alpha: ``TOL_ALPHA`` absolute in premultiplied RGBA (early termination
+nearest: on ``TOL_FLIP`` of the rays the hit may differ, in whether there is one or in
+which sample it is (a value within rounding of the threshold), the values compared where
+both hit the same sample; alpha: ``TOL_ALPHA`` absolute in premultiplied RGBA (early termination
 leaves at most 1 - ert = 1/512 of transmittance).
 """
 
@@ -250,14 +251,25 @@ def compare_partials(mode: str, got: np.ndarray, ref: np.ndarray, dtype, *,
     a, r = _finish(mode, got), _finish(mode, ref)
     details: dict = {"value_range": vr}
     if mode == "nearest":
+        # A ray whose first sample at or above the threshold lies within rounding of it
+        # may hit one sample earlier or later (or not at all) in the kernel's float32
+        # march than in the reference: a flip of *which* sample is hit, told by the hit
+        # depth (n * dt: equal to float32 rounding for the same sample, a whole step
+        # apart otherwise).  Flips of either kind are bounded together by TOL_FLIP;
+        # values are compared on the rays that hit the same sample.
         hit_g, hit_r = got[..., 2] > 0, ref[..., 2] > 0
-        flips = int(np.count_nonzero(hit_g != hit_r))
         both = hit_g & hit_r
-        err = float(np.max(np.abs(a[both] - r[both]), initial=0.0)) / vr
-        frac = flips / max(hit_g.size, 1)
-        details.update(flips=flips, flip_fraction=frac)
+        same = np.isclose(got[..., 1], ref[..., 1], rtol=1e-5, atol=1e-4)
+        moved = both & ~same
+        flips = int(np.count_nonzero(hit_g != hit_r))
+        n_moved = int(np.count_nonzero(moved))
+        keep = both & same
+        err = float(np.max(np.abs(a[keep] - r[keep]), initial=0.0)) / vr
+        frac = (flips + n_moved) / max(hit_g.size, 1)
+        details.update(flips=flips, moved_hits=n_moved, flip_fraction=frac)
         ok = err <= tol_rel and frac <= TOL_FLIP
-        reason = "" if ok else f"error {err:.3g} of range (tol {tol_rel}), hit flips {frac:.3g} (tol {TOL_FLIP})"
+        reason = "" if ok else (f"error {err:.3g} of range (tol {tol_rel}), hit flips {flips} and "
+                                f"hits on another sample {n_moved}: {frac:.3g} of the rays (tol {TOL_FLIP})")
         return Validation(bool(ok), err, "fraction of value range", tol_rel, details, reason)
     err = float(np.max(np.abs(a - r), initial=0.0)) / vr
     if strict_counts or mode == "average":

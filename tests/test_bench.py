@@ -80,6 +80,31 @@ def test_wrong_alpha_is_flagged():
     assert lifecycle.compare_partials("mip", bad, mip, np.uint16, strict_counts=False).ok
 
 
+def test_nearest_hits_on_another_sample_count_as_flips():
+    """A hit one sample later (value within rounding of the threshold one sample
+    earlier) is a flip of which sample is hit: a few pass, their values not compared;
+    many fail; a wrong value on the same sample fails."""
+    dt = 1.25
+    ref = np.zeros((40, 50, 4))
+    ref[..., 0] = 1000.0                     # value at the hit
+    ref[..., 1] = 7 * dt                     # depth: sample 7
+    ref[..., 2] = 1.0
+    got = ref.copy()
+    assert lifecycle.compare_partials("nearest", got, ref, np.uint16).ok
+    got[3, 4, :2] = (600.0, 6 * dt)          # one ray hits sample 6: 1 of 2000 rays
+    v = lifecycle.compare_partials("nearest", got, ref, np.uint16)
+    assert v.ok and v.details["moved_hits"] == 1 and v.details["flips"] == 0
+    got[:2, :, :2] = (600.0, 6 * dt)         # 100 rays: 5 %
+    v = lifecycle.compare_partials("nearest", got, ref, np.uint16)
+    assert not v.ok and v.details["moved_hits"] >= 100
+    got = ref.copy()
+    got[5, 5, 0] += 10.0                     # the same sample, another value
+    assert not lifecycle.compare_partials("nearest", got, ref, np.uint16).ok
+    got = ref.copy()
+    got[5, 5, 1] += 1e-6 * got[5, 5, 1]      # float32 rounding of the same depth
+    assert lifecycle.compare_partials("nearest", got, ref, np.uint16).details["moved_hits"] == 0
+
+
 def test_row_stride_is_power_of_two():
     assert lifecycle.row_stride(100, 64, None) == 1
     assert lifecycle.row_stride(100, 64, 1000) == 1
