@@ -124,6 +124,13 @@ class Context:
             self._renderers[key] = r
         return r
 
+    def release_device_memory(self) -> int:
+        """Drop every cached renderer's device copies (between rows: the datasets stay,
+        each row uploads what it renders again, untimed; without this a full suite holds
+        a copy of every dataset in every layout and renderer it used, and the 24 GiB
+        machine runs out before the end).  Returns the bytes dropped."""
+        return sum(r.release_all() for r in self._renderers.values())
+
     def native(self):
         """The native baseline, or raise NativeUnavailable (the reason is kept)."""
         from .native import NativeUnavailable, load

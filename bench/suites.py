@@ -432,8 +432,12 @@ def _selects(pattern: str, name: str) -> bool:
 
 def run_suite(suite: str = "quick", *, device: str | None = None, only: list[str] | None = None,
               reps: int | None = None, warmup: int | None = None, progress=None,
-              ctx: Context | None = None, native: bool = True) -> dict:
-    """Run a suite; return its record (not yet written)."""
+              ctx: Context | None = None, native: bool = True, on_entry=None) -> dict:
+    """Run a suite; return its record (not yet written).
+
+    ``on_entry(record)``: called after every row with the record so far (``incomplete``
+    set until the last row), so that a caller can write it as it grows: a run that is
+    killed keeps every row it finished."""
     from . import records
 
     cfg = SUITES[suite]
@@ -462,6 +466,7 @@ def run_suite(suite: str = "quick", *, device: str | None = None, only: list[str
                                        "only": only, "features": features,
                                        "config": {k: v for k, v in cfg.__dict__.items()}})
     n = len(items)
+    rec["incomplete"] = {"rows_done": 0, "rows": n}
     for i, it in enumerate(items, 1):
         if it.skip:
             rec["skipped"].append({"name": it.name, "reason": it.skip})
@@ -478,6 +483,12 @@ def run_suite(suite: str = "quick", *, device: str | None = None, only: list[str
         say(f"[{i}/{n}] {e['status']:>8} {it.name}: "
             + (f"{med:.3f} ms median" if med else "no time")
             + (f", err {val:.2g}" if isinstance(val, (int, float)) else ""))
+        ctx.release_device_memory()
+        rec["incomplete"]["rows_done"] = i
+        if on_entry is not None and i < n:
+            rec["wall_s"] = round(time.perf_counter() - t0, 2)
+            on_entry(rec)
+    del rec["incomplete"]
     rec["wall_s"] = round(time.perf_counter() - t0, 2)
     rec["settings"]["reference_s"] = round(ctx.refs.seconds, 2)
     return rec

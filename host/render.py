@@ -482,6 +482,15 @@ class Renderer:
         launch uses it); the next render uploads it again.  Returns whether one was held."""
         return self._volumes.pop(vol, None) is not None
 
+    def release_all(self) -> int:
+        """Drop every device copy and skip table this renderer holds (for a long-lived
+        renderer that has rendered many volumes: the bench between its rows); returns
+        the bytes of the volume copies dropped."""
+        n = sum(int(dv.nbytes) for dv in self._volumes.values())
+        self._volumes.clear()
+        self._skip_tables.clear()
+        return n
+
     def device_bytes(self, vol: Volume) -> int:
         """Bytes of this renderer's device copy of ``vol`` (0: none held)."""
         dv = self._volumes.get(vol)

@@ -461,3 +461,56 @@ def test_channel_rows_run_validate_and_name_their_path(ctx, monkeypatch):
     bad = run_suite("tiny", ctx=ctx, only=["channels/2ch/ndrange/cubic/mip"])
     (e,) = bad["results"]
     assert e["status"] == "invalid" and "blend" in e["validation"]["reason"], e["validation"]
+
+
+def test_the_record_grows_row_by_row_and_device_copies_are_dropped(ctx, tmp_path):
+    """run_suite hands the record to on_entry after every row but the last (marked
+    incomplete, every finished row in it), and drops the renderers' device copies
+    between rows, so that a full suite's memory does not grow with its rows."""
+    from lscem.bench.suites import run_suite
+
+    names = ["ndrange/cubic/mip/uint16/6x24x20/16x12/oblique",
+             "ndrange/linear/mip/uint16/6x24x20/16x12/oblique",
+             "ndrange/pair/mip/uint16/6x24x20/16x12/oblique"]
+    seen, held = [], []
+
+    def on_entry(rec):
+        seen.append((rec["incomplete"]["rows_done"], len(rec["results"])))
+        held.append(sum(r.device_bytes(ds.volume) for r in ctx._renderers.values()
+                        for ds in ctx._datasets.values()))
+        records.write_record(rec, tmp_path / "growing.json")
+
+    rec = run_suite("tiny", ctx=ctx, only=[n + "$" for n in names], reps=1, warmup=0,
+                    on_entry=on_entry)
+    n = len(rec["results"])
+    assert set(names) <= {e["name"] for e in rec["results"]} and "incomplete" not in rec
+    assert seen == [(i, i) for i in range(1, n)]     # after every row but the last
+    assert held == [0] * (n - 1)
+    part = records.load_record(tmp_path / "growing.json")
+    assert part["incomplete"]["rows_done"] == n - 1 and len(part["results"]) == n - 1
+
+
+def test_cli_bench_writes_the_record_as_it_grows(monkeypatch, tmp_path):
+    """lscem bench: a run killed after its first row leaves a record of that row."""
+    from lscem.bench import suites
+    from lscem.cli import main
+
+    real = suites.run_suite
+
+    class Killed(Exception):
+        pass
+
+    def killed_after_one(*a, on_entry=None, **kw):
+        def hook(rec):
+            on_entry(rec)
+            raise Killed
+        return real(*a, on_entry=hook, **kw)
+
+    monkeypatch.setattr(suites, "run_suite", killed_after_one)
+    out = tmp_path / "r.json"
+    with pytest.raises(Killed):
+        main(["bench", "--only", "ndrange/cubic/mip/uint16/32x256x256/256x256/axis$",
+              "ndrange/linear/mip/uint16/32x256x256/256x256/axis$", "--reps", "1",
+              "--warmup", "0", "--no-native", "--quiet", "-o", str(out)])
+    rec = records.load_record(out)
+    assert len(rec["results"]) == 1 and rec["incomplete"] == {"rows_done": 1, "rows": 2}

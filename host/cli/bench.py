@@ -113,9 +113,16 @@ def cmd_bench(args) -> int:
     suite = "emulator" if args.emulator else "full" if args.full else "quick"
     say(f"lscem bench: {suite} suite (PoCL and FPGA-emulator figures are CPU emulation, not "
         f"FPGA performance)")
+    out_path = args.output if args.plot is None else None
+    where: list = []
+
+    def checkpoint(rec):      # the record as it grows: a killed run keeps its rows
+        where[:] = [records.write_record(rec, where[0] if where else out_path)]
+
     rec = run_suite(suite, device=args.device, only=args.only, reps=args.reps,
-                    warmup=args.warmup, progress=say, native=not args.no_native)
-    path = records.write_record(rec, args.output if args.plot is None else None)
+                    warmup=args.warmup, progress=say, native=not args.no_native,
+                    on_entry=checkpoint)
+    path = records.write_record(rec, where[0] if where else out_path)
     table = records.markdown_table([rec])
     md = path.with_suffix(".md")
     md.write_text(table + "\n\n## FPGA model assumptions\n\n" + model.assumptions_table() + "\n")
