@@ -483,7 +483,14 @@ class Session:
         Replace an existing recording file.
     accumulator_factory : callable, optional
         ``factory(renderer, volume, view, mode, **mode_kw)``; default
-        :class:`lscem.accumulate.Accumulator`.
+        :class:`lscem.accumulate.Accumulator`.  One channel only (with
+        ``config.channels`` it is refused: give ``channel_accumulator_factory``).
+    channel_accumulator_factory : callable, optional
+        With ``config.channels``: ``factory(renderer, volumes, view, mode, settings,
+        **mode_kw)`` (``volumes`` one growing Volume per channel, ``mode_kw`` ``ert``
+        and ``shading``); default :class:`lscem.multichannel.ChannelAccumulator`.  E.g.
+        :meth:`lscem.cluster.online.OnlineRoot.channel_accumulator` (``lscem acquire
+        --mpi --channels``).
     on_slice : callable, optional
         ``on_slice(SliceRecord)``, from the capture thread, after the slice is recorded
         and in the volume.
@@ -507,6 +514,7 @@ class Session:
     def __init__(self, imager, relay, recording, config: SessionConfig | None = None, *,
                  renderer=None, backend=None, overwrite: bool = False,
                  accumulator_factory: Callable | None = None,
+                 channel_accumulator_factory: Callable | None = None,
                  on_slice: Callable | None = None, on_render: Callable | None = None,
                  on_overview: Callable | None = None, on_quality: Callable | None = None):
         self.config = config or SessionConfig()
@@ -516,6 +524,7 @@ class Session:
         self.overwrite = overwrite
         self._renderer = renderer
         self._factory = accumulator_factory
+        self._channel_factory = channel_accumulator_factory
         self.on_slice, self.on_render, self.on_overview = on_slice, on_render, on_overview
         self.on_quality = on_quality
         self.quality_monitor = None
@@ -997,10 +1006,12 @@ class Session:
             kw.pop("tf", None)
             self.mode_kw = kw
             if self._factory is not None:
-                raise ValueError("accumulator_factory does not take several channels")
+                raise ValueError("accumulator_factory does not take several channels; give "
+                                 "channel_accumulator_factory")
             mkw = self._kw_for(cfg.mode)
-            return ChannelAccumulator(r, self.volumes, cfg.view, cfg.mode, cfg.channels,
-                                      **{k: v for k, v in mkw.items() if k != "threshold"})
+            factory = self._channel_factory or ChannelAccumulator
+            return factory(r, self.volumes, cfg.view, cfg.mode, cfg.channels,
+                           **{k: v for k, v in mkw.items() if k != "threshold"})
         self.mode_kw = kw
         factory = self._factory
         if factory is None:

@@ -264,11 +264,13 @@ def _check_faults_fit(args, n: int) -> None:
                                 f"{','.join(map(str, late))} would never happen")
 
 
-def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=None,
+def cmd_acquire(args, *, renderer=None, accumulator_factory=None,
+                channel_accumulator_factory=None, report_extra=None,
                 banner: str | None = None) -> int:
     """``lscem acquire``. The keywords are for ``lscem acquire --mpi`` on rank 0
-    (lscem.cli.mpi): the renderer to use, the Session's ``accumulator_factory``, a
-    callable returning extra report entries, and a line printed after the banner."""
+    (lscem.cli.mpi): the renderer to use, the Session's ``accumulator_factory`` and
+    ``channel_accumulator_factory`` (with ``--channels``), a callable returning extra
+    report entries, and a line printed after the banner."""
     from ..outputs import OutputError
     from ..session_outputs import check_session_folder
 
@@ -330,6 +332,7 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
     try:
         return _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_box,
                         renderer=renderer, accumulator_factory=accumulator_factory,
+                        channel_accumulator_factory=channel_accumulator_factory,
                         report_extra=report_extra, banner=banner)
     finally:
         if srv is not None:
@@ -337,7 +340,8 @@ def cmd_acquire(args, *, renderer=None, accumulator_factory=None, report_extra=N
 
 
 def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_box, *,
-             renderer, accumulator_factory, report_extra, banner) -> int:
+             renderer, accumulator_factory, report_extra, banner,
+             channel_accumulator_factory=None) -> int:
     from ..devices import DeviceError, DeviceNotFoundError
     from ..session import Session, SessionConfig, open_emulated, open_usb, replay_accumulation
     from ..session_outputs import SessionOutputs
@@ -422,7 +426,8 @@ def _acquire(args, out, rec_path, usb, faults, thresholds, motion, srv, viewer_b
     events: queue.Queue = queue.Queue()
     session = Session(rig.imager, rig.relay, rec_path, cfg, renderer=renderer,
                       backend=rig.backend, overwrite=args.overwrite,
-                      accumulator_factory=accumulator_factory,
+                      accumulator_factory=None if channels is not None else accumulator_factory,
+                      channel_accumulator_factory=channel_accumulator_factory,
                       on_render=lambda ev: events.put(("render", ev)),
                       on_overview=lambda fr, nz: events.put(("overview", fr, nz)),
                       on_slice=lambda rec: events.put(("slice", rec)),

@@ -292,8 +292,8 @@ def add_input_args(p: argparse.ArgumentParser) -> None:
 
 
 #: What a command says for --channels where its multi-channel rendering is not wired in
-#: (``lscem render --mpi``, ``lscem acquire --mpi``): render, view and acquire take
-#: --channels in the grey modes.
+#: (a command that reads its input with :func:`load_input`): render, view and acquire,
+#: and render --mpi and acquire --mpi, take --channels in the grey modes.
 CHANNELS_NOT_WIRED = ("--channels: rendering several channels together is not available in this "
                       "command yet (issue 13); render one channel with --channel N, or run "
                       "it without --mpi")

@@ -370,12 +370,8 @@ def _run_channels(comm, args, state, mr, out, view, timeout) -> int:
 
 def acquire_mpi(args) -> int:
     """Entry point of ``lscem acquire --mpi`` (under mpiexec); returns the exit status."""
-    from .common import CHANNELS_NOT_WIRED, check_channel_args
+    from .common import check_channel_args, check_channels_mode
 
-    # every rank alike, before any work
-    check_channel_args(args)
-    if getattr(args, "channels", None) is not None:
-        raise CliError(CHANNELS_NOT_WIRED)
     from mpi4py import MPI
 
     from ..cluster.compositing import abort_on_error
@@ -395,6 +391,10 @@ def acquire_mpi(args) -> int:
         # start-up: every rank builds its renderer; errors are agreed on, printed once
         err, mr, timeout, idle = None, None, None, None
         try:
+            # every rank alike, before any work: the channel options together, and alpha
+            # with several channels (a usage error until the kernels merge channels)
+            check_channel_args(args)
+            check_channels_mode(args)
             timeout = mpi_timeout(args)
             idle = idle_timeout(timeout)
             device = args.device.split(",") if args.device and "," in args.device else args.device
@@ -439,6 +439,7 @@ def _run_root(mr, args, user_errors) -> int:
     try:
         status = cmd_acquire(args, renderer=mr.renderer,
                              accumulator_factory=online.accumulator,
+                             channel_accumulator_factory=online.channel_accumulator,
                              report_extra=online.report,
                              banner=f"MPI: {mr.size} ranks ({mr.threads or 'default'} "
                                     f"PoCL threads each), compositing timeout {mr.timeout} s")

@@ -60,9 +60,9 @@ from ..view import View, ray_geometry
 from ..volume import Volume
 from .compositing import ClusterError, abort_job, composite, empty_image
 from .decompose import slab_bounds, visibility_order
-from .render import OPERATOR_FOR_MODE, _Messenger
+from .render import CHANNEL_PATH, OPERATOR_FOR_MODE, _Messenger, stack_partials, unstack_partials
 
-__all__ = ["SlabAccumulator", "MPIAccumulator", "OnlineRoot", "serve", "online_bounds",
+__all__ = ["SlabAccumulator", "MPIAccumulator", "MPIChannelAccumulator", "OnlineRoot", "serve", "online_bounds",
            "DEFAULT_IDLE_TIMEOUT"]
 
 #: MPI tags of this module (compositing uses 7300..7363, lscem.cluster.render 7400..).
@@ -96,7 +96,13 @@ SlabAccumulator = Accumulator
 
 
 class _Slab:
-    """One rank's share of an online accumulation (rank 0 and the workers alike)."""
+    """One rank's share of an online accumulation (rank 0 and the workers alike).
+
+    With C channels (``spec["n_channels"]``, default 1) the rank holds its slab of every
+    channel -- one growing Volume and one accumulator per channel -- and its partial
+    image is the C channels' partial images side by side
+    (:func:`lscem.cluster.stack_partials`, ``(H, C*W, 4)``), so one binary swap carries
+    all of them.  One channel: exactly the one-channel path (its partial alone)."""
 
     def __init__(self, renderer, spec: dict, rank: int, size: int):
         self.spec, self.rank, self.size = spec, rank, size
@@ -106,19 +112,33 @@ class _Slab:
         self.nz_total = int(spec["nz_total"])
         self.shape_yx = tuple(spec["shape_yx"])
         self.spacing = tuple(spec["spacing"])
+        self.n_channels = int(spec.get("n_channels", 1))
+        #: per-channel mode parameters (nearest's thresholds, alpha's transfer function)
+        chan_kw = spec.get("channel_kw") or [{}] * self.n_channels
         self.z_range = self.bounds[rank] if rank < len(self.bounds) else None
         self.volume = self.acc = None
+        self.volumes: list = []
+        self.accs: list = []
+        self.channel_ms = [0.0] * self.n_channels
         # shaded: each slab also holds one ghost slice either side (its gradients read
         # them) and composites only its own samples, (z0, z1]
         self.shaded = spec["kw"].get("shading") is not None
         if self.z_range is not None:
             z0, z1 = self.z_range
             g0, g1 = self._held(rank)
-            self.volume = Volume.growing(self.shape_yx, g1 - g0 + 1, np.dtype(spec["dtype"]),
+            try:
+                for c in range(self.n_channels):
+                    vol = Volume.growing(self.shape_yx, g1 - g0 + 1, np.dtype(spec["dtype"]),
                                          self.spacing, z_offset=g0, global_nz=self.nz_total)
-            self.acc = SlabAccumulator(renderer, self.volume, spec["view"], self.mode,
-                                       z_limits=(z0, z1) if self.shaded else None,
-                                       **spec["kw"])
+                    self.volumes.append(vol)
+                    self.accs.append(SlabAccumulator(
+                        renderer, vol, spec["view"], self.mode,
+                        z_limits=(z0, z1) if self.shaded else None,
+                        **{**spec["kw"], **chan_kw[c]}))
+            except BaseException:
+                self.close()
+                raise
+            self.volume, self.acc = self.volumes[0], self.accs[0]
         self._set_view_only(spec["view"])
 
     def _set_view_only(self, view: View) -> None:
@@ -132,7 +152,7 @@ class _Slab:
                               "above the first slice or below the last")
         self.order = visibility_order(allb, float(g.z_order))
         w, h = view.size
-        self.empty = empty_image((h, w, 4), self.op)
+        self.empty = empty_image((h, self.n_channels * w, 4), self.op)
         self._partial = self.empty
 
     @property
@@ -146,30 +166,46 @@ class _Slab:
             return z0, z1
         return max(z0 - 1, 0), min(z1 + 1, self.nz_total - 1)
 
-    def _keep(self, up: AccumUpdate) -> None:
-        self._partial = up.partial if self.acc.has_image else self.empty
+    def _keep(self, ups: list) -> None:
+        if not self.acc.has_image:
+            self._partial = self.empty
+        elif len(ups) == 1:
+            self._partial = ups[0].partial
+        else:
+            # every channel's partial side by side: one swap for all channels
+            self._partial = stack_partials([u.partial for u in ups])
 
     def absorb(self, first: int | None, data) -> float:
-        """Append this rank's slices ``first ..`` (``data``, or None) and update;
-        returns the kernel milliseconds."""
+        """Append this rank's slices ``first ..`` (``data``: ``(k, H, W)``, with several
+        channels ``(k, C, H, W)``; or None) and update; returns the kernel milliseconds
+        (all channels)."""
+        self.channel_ms = [0.0] * self.n_channels
         if data is None or self.acc is None:
             return 0.0
         if first != self.volume.z_offset + self.volume.nz:
             raise RenderError(f"rank {self.rank}: got slice {first}, expected "
                               f"{self.volume.z_offset + self.volume.nz}")
-        for s in np.asarray(data):
-            self.volume.append(s)
-        up = self.acc.update()
-        self._keep(up)
-        return float(up.kernel_ms)
+        data = np.asarray(data)
+        planes = data[:, None] if self.n_channels == 1 and data.ndim == 3 else data
+        if planes.ndim != 4 or planes.shape[1] != self.n_channels:
+            raise RenderError(f"rank {self.rank}: got slices of shape {data.shape} for "
+                              f"{self.n_channels} channel(s)")
+        for s in planes:
+            for vol, plane in zip(self.volumes, s):
+                vol.append(plane)
+        return self._did([a.update() for a in self.accs])
+
+    def _did(self, ups: list) -> float:
+        self._keep(ups)
+        self.channel_ms = [float(u.kernel_ms) for u in ups]
+        return float(sum(self.channel_ms))
 
     def set_view(self, view: View) -> float:
         self._set_view_only(view)
+        self.channel_ms = [0.0] * self.n_channels
         if self.acc is None:
             return 0.0
-        up = self.acc.set_view(view)
-        self._keep(up)
-        return float(up.kernel_ms)
+        return self._did([a.set_view(view) for a in self.accs])
 
     def owned(self, k0: int, k1: int, rank: int):
         """(first, last) of slices k0..k1-1 inside `rank`'s slab, or None."""
@@ -180,8 +216,8 @@ class _Slab:
         return (lo, hi) if lo <= hi else None
 
     def close(self) -> None:
-        if self.acc is not None:
-            self.acc.close()
+        for a in self.accs:
+            a.close()
 
 
 def _step(comm, slab: _Slab, timeout, work) -> tuple:
@@ -202,7 +238,8 @@ def _step(comm, slab: _Slab, timeout, work) -> tuple:
     t2 = time.perf_counter()
     stats = {"rank": comm.Get_rank(), "slab": list(slab.z_range) if slab.z_range else None,
              "slices_held": slab.volume.nz if slab.volume is not None else 0,
-             "kernel_ms": kernel_ms, "work_ms": (t1 - t0) * 1e3,
+             "kernel_ms": kernel_ms, "channel_kernel_ms": list(slab.channel_ms),
+             "work_ms": (t1 - t0) * 1e3,
              "composite_ms": (t2 - t1) * 1e3, "composite_wait_ms": cst.seconds_wait * 1e3,
              "composite_compute_ms": cst.seconds_compute * 1e3, "role": cst.role,
              "bytes_sent": cst.bytes_sent, "bytes_received": cst.bytes_received,
@@ -256,6 +293,16 @@ class OnlineRoot:
         acc = MPIAccumulator(self, renderer, volume, view, mode, threshold=threshold, tf=tf,
                              ert=ert, shading=shading)
         return acc
+
+    def channel_accumulator(self, renderer, volumes, view: View, mode: str = "mip",
+                            settings=None, *, ert: float = ERT_DEFAULT,
+                            shading=None) -> "MPIChannelAccumulator":
+        """An accumulator of C channels (`volumes`: rank 0's growing volume of each
+        channel, in ``settings`` order) whose compositing runs on every rank: the
+        signature of :class:`lscem.multichannel.ChannelAccumulator` (a
+        :class:`lscem.session.Session` ``channel_accumulator_factory``)."""
+        return MPIChannelAccumulator(self, renderer, volumes, view, mode, settings, ert=ert,
+                                     shading=shading)
 
     # messages ----------------------------------------------------------------
     def _send_all(self, objs: dict, phase: str) -> int:
@@ -326,6 +373,9 @@ class OnlineRoot:
             "timeout_s": self.timeout, "operator": self.spec and OPERATOR_FOR_MODE[self.spec["mode"]],
             "order": self.log[-1]["order"] if self.log else None,
             "updates": len(self.log), "per_slice": per_slice, "log": self.log,
+            # several channels: every update's C partial images in one swap
+            "channels": self.spec and int(self.spec.get("n_channels", 1)),
+            "channel_path": self.spec and self.spec.get("path"),
             "error": self.error, "aborted": self.failed is not None,
         }}
 
@@ -346,8 +396,13 @@ class MPIAccumulator:
         self.nz_done = 0
         self.updates = 0
         self._lock = threading.Lock()
-        w, h = view.size
-        empty = np.zeros((h, w), np.float32) if mode != "alpha" else np.zeros((h, w, 4), np.float32)
+        self._blank_display()
+
+    def _blank_display(self) -> None:
+        """What :meth:`display` shows before the first update (in the current view)."""
+        w, h = self.view.size
+        empty = np.zeros((h, w), np.float32) if self.mode != "alpha" \
+            else np.zeros((h, w, 4), np.float32)
         self._display = (empty, 0)
         self._partial = np.zeros((h, w, 4), np.float32)
 
@@ -395,7 +450,7 @@ class MPIAccumulator:
                 return self._unchanged()
             self._check()
             k0, k1 = self.nz_done, nz
-            new = np.ascontiguousarray(self.volume.data[k0:k1])
+            new = self._new_slices(k0, k1)
             return self._exchange("update", list(range(k0, k1)), k1,
                                   lambda s, r: self._slices_cmd(s, r, k0, k1, new),
                                   lambda s: s.absorb(*self._own(s, 0, k0, k1, new)))
@@ -404,13 +459,9 @@ class MPIAccumulator:
         """Change the view on every rank: each re-renders its slab so far once."""
         with self._lock:
             self.view = view
-            w, h = view.size
             if self.slab is None or self.volume.nz == 0:
                 if self.slab is None:
-                    empty = np.zeros((h, w), np.float32) if self.mode != "alpha" \
-                        else np.zeros((h, w, 4), np.float32)
-                    self._display = (empty, 0)
-                    self._partial = np.zeros((h, w, 4), np.float32)
+                    self._blank_display()
                 if self.volume.nz == 0:
                     return self._unchanged(full=True)
             self._check()
@@ -420,6 +471,10 @@ class MPIAccumulator:
             return self._exchange("view", list(range(nz)), nz,
                                   lambda s, r: {"cmd": "view", "view": view},
                                   lambda s: s.set_view(view))
+
+    def _new_slices(self, k0: int, k1: int) -> np.ndarray:
+        """Slices ``k0 .. k1-1`` as they travel: ``(k, H, W)``."""
+        return np.ascontiguousarray(self.volume.data[k0:k1])
 
     def _own(self, slab: _Slab, rank: int, k0: int, k1: int, new: np.ndarray):
         own = slab.owned(k0, k1, rank)
@@ -472,19 +527,24 @@ class MPIAccumulator:
             exc = RenderError("; ".join(errors))
             root._fail(exc, cluster=False)
             raise exc
-        image, depth = finish(self.mode, composited, shaded=shading_of(self))
-        self._partial = composited
+        kernel_ms = max(r["kernel_ms"] for r in ranks)
         self.nz_done = nz
         self.updates += 1
-        self._display = (image, nz)
+        result = self._finish(kind, slices, nz, composited, ranks, kernel_ms)
         wall = (time.perf_counter() - t0) * 1e3
-        kernel_ms = max(r["kernel_ms"] for r in ranks)
         root.log.append({
             "kind": kind, "slices": slices, "nz": nz, "wall_ms": wall,
             "send_ms": (t1 - t0) * 1e3, "send_bytes": send_bytes, "kernel_ms": kernel_ms,
             "composite_ms": max(r["composite_ms"] for r in ranks),
             "composite_bytes": sum(r["bytes_sent"] + r["gather_bytes_sent"] for r in ranks),
             "order": slab.order, "ranks": ranks})
+        return result
+
+    def _finish(self, kind, slices, nz, composited, ranks, kernel_ms) -> AccumUpdate:
+        """The live image of the composited partial (rank 0)."""
+        image, depth = finish(self.mode, composited, shaded=shading_of(self))
+        self._partial = composited
+        self._display = (image, nz)
         return AccumUpdate(slices=slices, kernel_ms=kernel_ms, image=image, partial=composited,
                            nz=nz, full_render=kind == "view" or not self.exact, depth=depth)
 
@@ -495,6 +555,140 @@ class MPIAccumulator:
     def close(self) -> None:
         if self.slab is not None:
             self.slab.close()
+
+
+class MPIChannelAccumulator(MPIAccumulator):
+    """Rank 0's accumulator of C channels whose compositing runs on every rank: the
+    interface of :class:`lscem.multichannel.ChannelAccumulator` (``update`` and
+    ``set_view`` return a :class:`lscem.multichannel.ChannelUpdate`; ``display``,
+    ``settings``, ``close``, ``exact``, ``nz_done``), so a :class:`lscem.session.Session`
+    with ``channels`` uses it in its place.
+
+    Every rank holds its slab of every channel and accumulates each channel as one
+    process does; the C partial images of an update travel side by side through one
+    binary swap (:func:`lscem.cluster.stack_partials`); rank 0 splits the composite
+    (:func:`lscem.cluster.unstack_partials`), finishes each channel and blends them with
+    :func:`lscem.colour.composite` and the settings a single-process ChannelAccumulator
+    resolves (the windows given -- ``lscem acquire`` fixes them at the full scale before
+    the data arrive --, else each channel's default from the slices present at the first
+    update; nearest's thresholds given, else each channel's Otsu threshold then).
+
+    What travels per rank is :attr:`n_images` partial images: C in the grey modes (one
+    accumulator, one launch per channel: :data:`lscem.cluster.render.CHANNEL_PATH`).
+    Alpha with several channels merges the channels per sample in the kernels: a
+    rank's slab then gives *one* merged premultiplied RGBA partial, ``n_images == 1``,
+    composited by the ordinary ``over`` swap and finished as one image -- until the
+    kernels' build exists it is refused here (:func:`lscem.multichannel.check_mode`).
+    """
+
+    def __init__(self, root: OnlineRoot, renderer, volumes, view: View, mode: str,
+                 settings=None, *, ert: float = ERT_DEFAULT, shading=None):
+        from ..channels import ChannelSettings
+        from ..multichannel import channel_volumes, check_mode
+
+        vols = channel_volumes(volumes)
+        check_mode(mode, len(vols))
+        if settings is None:
+            settings = ChannelSettings.build(range(len(vols)))
+        if len(settings) != len(vols):
+            raise RenderError(f"{len(settings)} channel setting(s) for {len(vols)} volume(s)")
+        super().__init__(root, renderer, vols[0], view, mode, ert=ert, shading=shading)
+        self.volumes = vols
+        self._settings = settings
+        self._resolved = None
+        self._channel_kw: list[dict] | None = None
+        self._blank_display()
+
+    # ------------------------------------------------------------------ state
+    @property
+    def n_channels(self) -> int:
+        return len(self.volumes)
+
+    @property
+    def n_images(self) -> int:
+        """Partial images per rank and update: one per channel (grey modes)."""
+        return self.n_channels
+
+    @property
+    def path(self) -> str:
+        return CHANNEL_PATH
+
+    @property
+    def settings(self):
+        """The settings in use: windows filled in, nearest's thresholds once resolved."""
+        return self._resolved if self._resolved is not None else self._settings
+
+    def _blank_display(self) -> None:
+        w, h = self.view.size
+        self._display = (np.zeros((h, w, 3), np.float32), 0)
+        self._partial = np.zeros((h, self.n_images * w, 4), np.float32) \
+            if hasattr(self, "volumes") else np.zeros((h, w, 4), np.float32)
+        self._last = None
+
+    # ------------------------------------------------------------------ the spec
+    def _kw_resolved(self) -> dict:
+        """The common mode parameters; each channel's own (nearest's threshold, alpha's
+        transfer function) resolved on rank 0 from the slices present, as each channel's
+        :class:`lscem.Accumulator` resolves them in one process."""
+        from ..multichannel import resolve_settings
+
+        kw = {k: v for k, v in self._kw.items() if k in ("ert", "shading")}
+        if self.mode != "alpha":
+            kw.pop("ert")
+        chan = []
+        for s, vol in zip(self._settings, self.volumes):
+            c: dict = {}
+            if self.mode == "nearest":
+                c["threshold"] = (float(s.threshold) if s.threshold is not None
+                                  else float(self.renderer.default_threshold(vol)))
+            if self.mode == "alpha":
+                c["tf"] = s.tf if s.tf is not None else self.renderer.default_tf(vol)
+            chan.append(c)
+        self._channel_kw = chan
+        ths = [c["threshold"] for c in chan] if self.mode == "nearest" else None
+        self._resolved = resolve_settings(self._settings, self.volumes, self.mode, ths)
+        return kw
+
+    def _init_spec(self) -> dict:
+        spec = super()._init_spec()
+        spec.update(n_channels=self.n_channels, channel_kw=self._channel_kw,
+                    path=self.path)
+        return spec
+
+    def _new_slices(self, k0: int, k1: int) -> np.ndarray:
+        """Slices ``k0 .. k1-1`` of every channel as they travel: ``(k, C, H, W)``."""
+        return np.ascontiguousarray(np.stack([v.data[k0:k1] for v in self.volumes], axis=1))
+
+    # ------------------------------------------------------------------ results
+    def _finish(self, kind, slices, nz, composited, ranks, kernel_ms):
+        from ..colour import composite as blend
+        from ..multichannel import ChannelUpdate
+
+        parts = unstack_partials(composited, self.n_images)
+        full = kind == "view" or not self.exact
+        ups = []
+        for c, part in enumerate(parts):
+            image, depth = finish(self.mode, part, shaded=shading_of(self))
+            ms = max(r["channel_kernel_ms"][c] for r in ranks)
+            ups.append(AccumUpdate(slices=slices, kernel_ms=ms, image=image, partial=part,
+                                   nz=nz, full_render=full, depth=depth))
+        images = [u.image for u in ups]
+        rgb, rgb8 = blend(self.mode, images[0] if self.mode == "alpha" else np.stack(images),
+                          self.settings)
+        self._partial = composited
+        self._display = (rgb, nz)
+        self._last = ups
+        return ChannelUpdate(updates=ups, image=rgb, rgb8=rgb8, slices=slices,
+                             kernel_ms=kernel_ms, nz=nz, full_render=full)
+
+    def _unchanged(self, full: bool = False):
+        from ..colour import to_rgb8
+        from ..multichannel import ChannelUpdate
+
+        rgb = self._display[0]
+        ups = self._last or []
+        return ChannelUpdate(updates=list(ups), image=rgb, rgb8=to_rgb8(rgb), slices=[],
+                             kernel_ms=0.0, nz=self.nz_done, full_render=full)
 
 
 # --------------------------------------------------------------------------- workers
