@@ -274,9 +274,4 @@ def test_acquire_the_real_two_channel_stack(tmp_path, cli):
         assert t.is_imagej and t.imagej_metadata["channels"] == 2
 
 
-def test_acquire_mpi_channels_is_a_clear_usage_error(tmp_path, cli, stack2):
-    path, _ = stack2
-    r = cli("acquire", "--mpi", "--source", path, "--channels", "0,1", "--out", tmp_path / "m")
-    assert r.returncode == 2
-    assert "--channels" in r.stderr and "without --mpi" in r.stderr
-    assert not (tmp_path / "m" / "recording.tif").exists()
+# acquire --mpi --channels (and its usage errors on every rank): tests/test_mpi_acquire_channels.py

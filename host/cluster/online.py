@@ -1,4 +1,4 @@
-"""Online (accumulative) rendering over MPI: ``mpiexec -n P lscem acquire --mpi``.
+"""Online (accumulative) rendering over MPI: ``mpiexec -n P lscem acquire --mpi [--channels]``.
 
 Rank 0 runs the acquisition exactly as one process does (:class:`lscem.session.Session`:
 devices, the crash-safe recording of every slice, the growing volume, the overview);
@@ -27,6 +27,14 @@ slab (sent to it like its own) and composites only ``(z0, z1]``, lagging one sli
 the single process does (lscem.accumulate, ``z_limits``). Data-dependent defaults (nearest's threshold, alpha's transfer function) are
 resolved on rank 0 from the slices present at the first update, as the single process
 does, and sent to every rank.
+
+Several channels (``lscem acquire --mpi --channels``, :class:`MPIChannelAccumulator`,
+a Session's ``channel_accumulator_factory``): each rank holds its slab of every channel
+(one growing Volume and one accumulator per channel), rank 0 sends each rank its
+slices of every channel ``(k, C, H, W)``, and each update's C partial images travel side
+by side through one binary swap (:func:`lscem.cluster.stack_partials`); rank 0 splits
+the composite, finishes every channel and blends them as
+:class:`lscem.multichannel.ChannelAccumulator` does.
 
 Alpha with early ray termination: a slab behind an opaque one renders on, so the image
 may differ from one process's by up to ``1 - ert`` (0.002 by default); ``ert > 1``
