@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from . import model as _model
-from .lifecycle import (TOL_REL, TOL_REL_PERSPECTIVE, Benchmark, Outcome, ReferenceCache, Validation, compare_partials,
+from .lifecycle import (Benchmark, Outcome, ReferenceCache, Validation, compare_partials, value_tolerance,
                         row_stride)
 
 __all__ = ["Context", "Dataset", "RenderBench", "NativeBench", "TransferBench", "BuildBench",
@@ -351,7 +351,7 @@ class RenderBench(Benchmark):
                                        ert=self.ert, shading=self.shading)
         v = compare_partials(self.mode, f.partial[::stride], ref, self.dtype,
                              strict_counts=not self.skip,
-                             tol_rel=TOL_REL_PERSPECTIVE if f.geometry.perspective else TOL_REL)
+                             tol_rel=value_tolerance(f.geometry.dims, f.geometry.perspective))
         v.details.update(row_stride=stride, rows_validated=int(ref.shape[0]),
                          reference_samples=int(info["samples"]),
                          ambiguous_rays=int(info["ambiguous"]))
@@ -472,7 +472,8 @@ class NativeBench(Benchmark):
         stride = row_stride(self.samples, self.size[1], self.ctx.validate_budget)
         ref, info = self.ctx.reference(self.ds, self.view, self.mode, self.geom, stride,
                                        ert=self.ert)
-        v = compare_partials(self.mode, o.output[::stride], ref, self.dtype)
+        v = compare_partials(self.mode, o.output[::stride], ref, self.dtype,
+                             tol_rel=value_tolerance(self.geom.dims))
         v.details.update(row_stride=stride, rows_validated=int(ref.shape[0]),
                          reference_samples=int(info["samples"]))
         return v
@@ -770,12 +771,13 @@ class AccumulateBench(Benchmark):
         f = self.r.render(self._vol, self.view, self.mode, **kw)
         ref = f.partial if np.asarray(o.output).ndim == 3 else f.image
         got = np.asarray(o.output)
+        tol = value_tolerance(f.geometry.dims, f.geometry.perspective)
         if got.ndim == 2:
             err = float(np.max(np.abs(got - ref))) / (4095.0 if self.dtype == "uint16" else 1.0)
-            ok = err <= TOL_REL
-            return Validation(ok, err, "fraction of value range vs full render", TOL_REL, {},
+            ok = err <= tol
+            return Validation(ok, err, "fraction of value range vs full render", tol, {},
                               "" if ok else "accumulated image differs from a full render")
-        v = compare_partials(self.mode, got, ref, self.dtype, strict_counts=False)
+        v = compare_partials(self.mode, got, ref, self.dtype, strict_counts=False, tol_rel=tol)
         v.details["against"] = "full re-render of the same slices (itself validated)"
         return v
 

@@ -21,7 +21,8 @@ for bit those of the full frame); the entry records k.
 Tolerances, on the phantom's noisy data: the kernel marches by repeated float32
 additions, the reference samples at exact positions, so a value differs by
 |gradient| x position error (up to ~1e-4 voxel after 1000 steps).  Scalar modes: the
-finished image within ``TOL_REL`` of the value range and the sample counts exact;
+finished image within ``TOL_REL`` of the value range (``value_tolerance``: more for
+perspective views and volumes wider than 512 voxels) and the sample counts exact;
 nearest: on ``TOL_FLIP`` of the rays the hit may differ, in whether there is one or in
 which sample it is (a value within rounding of the threshold), the values compared where
 both hit the same sample; alpha: ``TOL_ALPHA`` absolute in premultiplied RGBA (early termination
@@ -40,7 +41,7 @@ import numpy as np
 
 __all__ = ["Outcome", "Validation", "Benchmark", "run_benchmark", "compare_partials",
            "ReferenceCache", "PairedBench", "row_stride", "summarise", "TOL_REL", "TOL_REL_PERSPECTIVE",
-           "TOL_ALPHA", "TOL_FLIP"]
+           "TOL_ALPHA", "TOL_FLIP", "TOL_REL_WIDE", "value_tolerance"]
 
 #: Value tolerance, relative to the data range.  The kernels march by float32 addition
 #: (the FPGA design's additions-only loop); on the shot-noise phantom, rays of ~1000 steps
@@ -53,6 +54,22 @@ TOL_REL = 1e-3
 TOL_REL_PERSPECTIVE = 2e-3
 TOL_ALPHA = 3e-3
 TOL_FLIP = 2e-3
+#: Volumes wider than 512 voxels along x or y: float32 positions there have half the
+#: resolution (ulp 6.1e-5 voxel between 512 and 1024), and the float march's samples lie
+#: further from the exact positions.  Measured on the 40x1024x1024 phantom, 1024^2
+#: oblique (30, 20) MIP: 2.5e-3 of the range for the kernels (every layout, variant and
+#: packet width), the same 2.5e-3 for the native C baseline's independently written
+#: float32 march, 1.2e-7 for the kernels' fixed-point march (MARCH=fixed) against its
+#: reference.
+TOL_REL_WIDE = 4e-3
+
+
+def value_tolerance(dims_xyz, perspective: bool = False) -> float:
+    """The scalar modes' value tolerance for a frame of a volume of ``dims_xyz`` voxels."""
+    tol = TOL_REL_PERSPECTIVE if perspective else TOL_REL
+    if max(int(dims_xyz[0]), int(dims_xyz[1])) > 512:
+        tol = max(tol, TOL_REL_WIDE)
+    return tol
 
 
 @dataclasses.dataclass

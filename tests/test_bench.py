@@ -514,3 +514,13 @@ def test_cli_bench_writes_the_record_as_it_grows(monkeypatch, tmp_path):
               "--warmup", "0", "--no-native", "--quiet", "-o", str(out)])
     rec = records.load_record(out)
     assert len(rec["results"]) == 1 and rec["incomplete"] == {"rows_done": 1, "rows": 2}
+
+
+def test_value_tolerance_by_frame():
+    """Wide volumes (float32 positions of half the resolution) and perspective views get
+    more; everything else the base tolerance."""
+    assert lifecycle.value_tolerance((512, 512, 64)) == lifecycle.TOL_REL
+    assert lifecycle.value_tolerance((1024, 1024, 40)) == lifecycle.TOL_REL_WIDE
+    assert lifecycle.value_tolerance((20, 600, 5)) == lifecycle.TOL_REL_WIDE
+    assert lifecycle.value_tolerance((256, 256, 32), True) == lifecycle.TOL_REL_PERSPECTIVE
+    assert lifecycle.TOL_REL < lifecycle.TOL_REL_PERSPECTIVE < lifecycle.TOL_REL_WIDE
