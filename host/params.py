@@ -149,6 +149,17 @@ PARAMS: dict[str, Param] = {
             lambda v: isinstance(v, int) and 2 <= v <= 4096, "2..4096",
         ),
         Param(
+            "CHANNELS", 1,
+            "Channels of the volume (1..4), interleaved in every layout: a voxel (linear), "
+            "a slice-pair entry and a cubic cell hold all channels' values together, so "
+            "one fetch serves every channel. Grey modes composite each channel on its own "
+            "(its own threshold) into a partial image per channel; alpha classifies each "
+            "channel through its own transfer function and merges them per sample "
+            "(lscem.colour.merge_samples) into one RGBA image. Chosen per render from the "
+            "volume; SHADE=1 and SKIP=1 take one channel.",
+            lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 4, "1..4",
+        ),
+        Param(
             "LANES", 8,
             "Rays per packet: adjacent pixels marched in lockstep (a SIMD vector on a "
             "CPU, parallel sample pipelines behind one wide channel on an FPGA).",
@@ -292,6 +303,14 @@ def validate(values: Mapping[str, Any]) -> None:
             raise ParamError(f"unknown build parameter {name!r}")
         if not p.check(v):
             raise ParamError(f"build parameter {name}={v!r} is invalid: must be {p.constraint}")
+    # the combinations the kernels refuse (params.h): one channel per gradient and
+    # per block key
+    if values.get("CHANNELS", 1) > 1:
+        for other, why in (("SHADE", "per-channel gradients are not built"),
+                           ("SKIP", "the block table keys one channel")):
+            if values.get(other, 0) == 1:
+                raise ParamError(f"build parameter {other}=1 takes CHANNELS=1, got "
+                                 f"CHANNELS={values['CHANNELS']}: {why}")
 
 
 def build_options(values: Mapping[str, Any]) -> list[str]:

@@ -24,17 +24,23 @@
  * (dynamic test: for MIP, block max <= the lane's current max) takes no sample; a packet
  * whose lanes all skip makes no fetch at all.  The image is unchanged.
  *
- * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, LANES, WG_X, WG_Y,
- * PERSPECTIVE, SHADE,
+ * Several channels (CHANNELS = 2..4, channels.h): one march, every channel's sample
+ * per fetch; the grey modes write one partial image per channel (channel-major planes,
+ * out[c * width * height + pixel], prev likewise), alpha one merged RGBA image.
+ *
+ * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, CHANNELS, LANES,
+ * WG_X, WG_Y, PERSPECTIVE, SHADE,
  * COUNT_ACCESS, SKIP, SKIP_BLOCK (and, checked but unused here, NUM_CU, CHANNEL_DEPTH).
  *
  * Arguments:
  *   vol                     the volume buffer (sample.h: linear, pair or cubic layout)
  *   frame                   geometry and compositing parameters (frame.h)
- *   tf                      alpha's transfer function (composite.h)
+ *   tf                      alpha's transfer function (composite.h); CHANNELS > 1:
+ *                           every channel's, then their mode parameters (channels.h)
  *   keys                    SKIP=1: the block table (skip.h)
  *   prev                    accumulation (frame.acc = 1 or 2): the image so far
- *   out                     width * height float4, partial form (composite.h)
+ *   out                     width * height float4, partial form (composite.h); grey
+ *                           modes with CHANNELS > 1: CHANNELS such planes
  *   counts                  COUNT_ACCESS=1: per work-item (volume words, volume reads,
  *                           transfer-function words, framebuffer words) read
  */
@@ -46,6 +52,7 @@
 #include "sample.h"
 #include "shade.h"
 #include "composite.h"
+#include "channels.h"
 #include "skip.h"
 #include "march.h"
 
@@ -56,17 +63,18 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
 {
     const frame_t f = *frame;
     TF_STAGE(tf)
+    CP_STAGE(f, tfp)                       /* the mode parameters (channels.h) */
     const int px0 = (int)get_global_id(0) * LANES, py = (int)get_global_id(1);
     if (px0 >= f.width || py >= f.height)
         return;
-    partialL q;
+    partialC q;
     packet_t pk = packet_setup(&f, px0, py, prev, &q);
-    comp_t s;
-    comp_init(&s);
+    compC s;
+    compc_init(&s);
     if (f.acc == 1)
-        comp_init_from_packet(&s, q);
+        compc_init_from(&s, q);
     ulong fetched = 0;
-    COUNTED(ulong tf_words = 0; ulong fb_words = f.acc != 0 ? 4 * pk.nvalid : 0;)
+    COUNTED(ulong tf_words = 0; ulong fb_words = f.acc != 0 ? 4 * PARTIAL_PLANES * pk.nvalid : 0;)
     mpos3L at = packet_start(&pk);
     const mstep_t d0 = march_step(&f);
     (void)d0;
@@ -79,16 +87,16 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
         if (!live)
             break;
         sampleL v = march_fetch(vol, at, &f, keys, &s, upd, &fetched, L);
-        comp_step(&s, v, upd, n, f.dt, f.cp, tfp, &f);
-        COUNTED(tf_words += COMP_TF_WORDS;)
+        compc_step(&s, v, upd, n, f.dt, cps, tfp, &f);
+        COUNTED(tf_words += TF_WORDS_PER_STEP;)
         march_advance(&at, d);
         n += 1;
     }
-    partial_store(out + pk.pixel, packet_result(&s, &pk, &f, prev), pk.nvalid);
+    partialc_store(out, pk.pixel, f.width * f.height, packet_result(&s, &pk, &f, prev), pk.nvalid);
 #if COUNT_ACCESS
     size_t wi = (size_t)get_global_id(1) * get_global_size(0) + get_global_id(0);
-    counts[4 * wi + 0] = fetched * WORDS_PER_SAMPLE;
-    counts[4 * wi + 1] = fetched * READS_PER_SAMPLE;
+    counts[4 * wi + 0] = fetched * VOL_WORDS_PER_SAMPLE;
+    counts[4 * wi + 1] = fetched * VOL_READS_PER_SAMPLE;
     counts[4 * wi + 2] = tf_words;
     counts[4 * wi + 3] = fb_words;
 #endif

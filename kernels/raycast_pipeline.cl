@@ -63,8 +63,13 @@
  * volume words, volume reads, transfer-function words, framebuffer words read; each
  * stage and replica has slots of its own (the stages run concurrently on FPGAs).
  *
+ * Several channels (CHANNELS = 2..4, channels.h): the samples channel carries every
+ * channel's sample (sampleL), the pixels channel every channel's partial pixels (grey
+ * modes: one plane each, channel-major, with the plane stride) or the merged RGBA
+ * (alpha); the stages and their loops are the same.
+ *
  * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, MARCH_*, FIX_BITS, TF_SIZE,
- * PERSPECTIVE, SHADE (the samples channel then carries sampleL: value, N.L, |g|),
+ * CHANNELS, PERSPECTIVE, SHADE (the samples channel then carries sampleL: value, N.L, |g|),
  * LANES, NUM_CU, CHANNEL_DEPTH, SKIP, SKIP_BLOCK, COUNT_ACCESS (and, checked but unused
  * here, WG_X, WG_Y).  Arguments as in raycast_ndrange.cl, plus ray_begin, ray_count: the
  * packets (row-major, LANES pixels each) of this launch.
@@ -77,15 +82,29 @@
 #include "sample.h"
 #include "shade.h"
 #include "composite.h"
+#include "channels.h"
 #include "skip.h"
 #include "march.h"
 
-/* A composited packet: the lanes' partial pixels (composite.h), where they go. */
+/* A composited packet: the lanes' partial pixels (composite.h), where they go; grey
+ * modes with CHANNELS > 1, every channel's and the plane stride (channels.h). */
+#if CHANNELS > 1 && !defined(MODE_ALPHA)
+#define PIXELS_PLANE 1
+#define PIXELS_PAD (1 + LANES_TAIL_PAD)
+typedef struct {
+    partialC value;
+    int pixel, nvalid, plane;
+    int pad[PIXELS_PAD];           /* to the struct's alignment; zeroed (lanes.h) */
+} pixels_t;
+#else
+#define PIXELS_PLANE 0
+#define PIXELS_PAD (2 + LANES_TAIL_PAD)
 typedef struct {
     partialL value;
     int pixel, nvalid;
-    int pad[2 + LANES_TAIL_PAD];   /* to the struct's alignment; zeroed (lanes.h) */
+    int pad[PIXELS_PAD];           /* to the struct's alignment; zeroed (lanes.h) */
 } pixels_t;
+#endif
 
 CHANNEL(packet_t, rays)
 CHANNEL(packet_t, meta)
@@ -139,9 +158,9 @@ STAGE_INLINE void ray_setup_body(const uint cu, ray_setup_PARAMS)
     const int per_row = (f.width + LANES - 1) / LANES;
     PIPELINE_LOOP
     FOR_CU_SHARE(r, cu, ray_begin, ray_count) {          /* SETUP_RAYS */
-        partialL q;
+        partialC q;
         packet_t pk = packet_setup(&f, (r % per_row) * LANES, r / per_row, prev, &q);
-        COUNTED(fb_words += f.acc == 1 ? 4 * pk.nvalid : 0;)
+        COUNTED(fb_words += f.acc == 1 ? 4 * PARTIAL_PLANES * pk.nvalid : 0;)
         CHAN_WRITE(rays, pk);
     }
     CHAN_CLOSE_WRITE(rays);
@@ -201,8 +220,8 @@ STAGE_INLINE void sample_fetch_body(const uint cu, sample_fetch_PARAMS)
     CHAN_CLOSE_WRITE(meta);
     CHAN_CLOSE_WRITE(samples);
 #if COUNT_ACCESS
-    counts[COUNT_SLOT(1, cu, 0)] += fetched * WORDS_PER_SAMPLE;
-    counts[COUNT_SLOT(1, cu, 1)] += fetched * READS_PER_SAMPLE;
+    counts[COUNT_SLOT(1, cu, 0)] += fetched * VOL_WORDS_PER_SAMPLE;
+    counts[COUNT_SLOT(1, cu, 1)] += fetched * VOL_READS_PER_SAMPLE;
 #endif
     (void)fetched;
 }
@@ -224,21 +243,22 @@ STAGE_INLINE void composite_body(const uint cu, composite_PARAMS)
     CHAN_OPEN_WRITE(pixels_t, pixels)
     COUNTED(ulong tf_words = 0, fb_words = 0;)
     TF_STAGE(tf)
+    CP_STAGE(f, tfp)                         /* the mode parameters (channels.h) */
     const int end = ray_begin + ray_count;
     int r = ray_begin + (int)cu;             /* this replica's next packet */
     int open = 0;                            /* a packet is being composited */
     int left = 0;                            /* its samples still to come */
     packet_t pk;
-    comp_t s;
+    compC s;
     intL n;
     COMPOSITE_LOOP
     while (open || r < end) {                              /* COMPOSITE */
         if (!open) {                         /* the next packet: in the same iteration */
             CHAN_READ(meta, pk);
-            comp_init(&s);
+            compc_init(&s);
             if (f.acc == 1)
-                comp_init_from_packet(&s, partial_load(prev + pk.pixel, pk.nvalid));
-            COUNTED(fb_words += f.acc != 0 ? 4 * pk.nvalid : 0;)
+                compc_init_from(&s, partialc_load(prev, pk.pixel, f.width * f.height, pk.nvalid));
+            COUNTED(fb_words += f.acc != 0 ? 4 * PARTIAL_PLANES * pk.nvalid : 0;)
             n = (intL)(pk.first);
             left = pk.steps;
             open = 1;
@@ -249,8 +269,8 @@ STAGE_INLINE void composite_body(const uint cu, composite_PARAMS)
             CHAN_READ(samples, v);
             int live;
             intL upd = march_takes(&pk, n, &s, &f, &live);
-            comp_step(&s, v, upd, n, f.dt, f.cp, tfp, &f);
-            COUNTED(tf_words += COMP_TF_WORDS;)
+            compc_step(&s, v, upd, n, f.dt, cps, tfp, &f);
+            COUNTED(tf_words += TF_WORDS_PER_STEP;)
             n += 1;
             left--;
         }
@@ -259,8 +279,11 @@ STAGE_INLINE void composite_body(const uint cu, composite_PARAMS)
             px.value = packet_result(&s, &pk, &f, prev);
             px.pixel = pk.pixel;
             px.nvalid = pk.nvalid;
+#if PIXELS_PLANE
+            px.plane = f.width * f.height;
+#endif
             UNROLL
-            for (int k = 0; k < 2 + LANES_TAIL_PAD; k++)
+            for (int k = 0; k < PIXELS_PAD; k++)
                 px.pad[k] = 0;
             CHAN_WRITE(pixels, px);
             open = 0;
@@ -288,7 +311,7 @@ STAGE_INLINE void write_out_body(const uint cu, write_out_PARAMS)
     FOR_CU_SHARE(r, cu, ray_begin, ray_count) {            /* WRITE */
         pixels_t px;
         CHAN_READ(pixels, px);
-        partial_store(out + px.pixel, px.value, px.nvalid);
+        partialc_store(out, px.pixel, px.plane, px.value, px.nvalid);   /* channels.h */
     }
     CHAN_CLOSE_READ(pixels);
 }

@@ -94,23 +94,65 @@ static inline intL comp_final(const comp_t* s, float4 cp)
 #define COMP_TF_WORDS 0
 #endif
 
+/* Rows of the tf buffer: the transfer function; with CHANNELS > 1 every channel's
+ * (channel c's at rows c * TF_SIZE ..) and then one row per channel of its mode
+ * parameters cp (channels.h). */
+#if CHANNELS > 1
+#define TF_ROWS (CHANNELS * TF_SIZE + CHANNELS)
+#else
+#define TF_ROWS TF_SIZE
+#endif
+
 /* The transfer function as comp_step reads it.  Vitis maps __constant to plain global
  * memory, so there a stage first copies the table into on-chip memory (a private array,
  * block RAM); elsewhere __constant is the device's constant cache. */
 #if defined(XILINX_FPGA) && defined(MODE_ALPHA)
 #define TF_PTR const float4*
-#define TF_STAGE(tf) float4 tf_onchip_[TF_SIZE]; \
-    for (int i_ = 0; i_ < TF_SIZE; i_++) tf_onchip_[i_] = (tf)[i_]; \
+#define TF_STAGE(tf) float4 tf_onchip_[TF_ROWS]; \
+    for (int i_ = 0; i_ < TF_ROWS; i_++) tf_onchip_[i_] = (tf)[i_]; \
     TF_PTR tfp = tf_onchip_;
 #else
 #define TF_PTR __constant const float4* restrict
 #define TF_STAGE(tf) TF_PTR tfp = (tf);
 #endif
 
-static inline void comp_step(comp_t* s, sampleL smp, intL upd, intL n, float dt, float4 cp,
-                             TF_PTR tf, const frame_t* fr)
+#if defined(MODE_ALPHA)
+/* Alpha's classification: v (NaN: lo) through the table tf over u = (v - lo) * scale,
+ * linearly interpolated between rows; straight colour, step-corrected opacity. */
+static inline void tf_classify(floatL v, float4 cp, TF_PTR tf, floatL* r, floatL* g,
+                               floatL* b, floatL* a)
 {
-    floatL v = SAMPLE_VALUE(smp);
+    v = LSEL(v, (floatL)(cp.x), v != v);
+    floatL u = LCLAMP((v - cp.x) * cp.y, 0.0f, 1.0f) * (float)(TF_SIZE - 1);
+    intL i = LMIN(cvt_intL(u), (intL)(TF_SIZE - 2));     /* (intL): see locate() */
+    floatL f = u - cvt_floatL(i);
+#if LANES_GATHER
+    /* GATHER=1 (lanes.h): each component of the two rows in one gather, then the same
+     * arithmetic lane-wise */
+    {
+        __constant const float* t = (__constant const float*)tf;
+        intL i4 = i * 4;
+        floatL ta, tb;
+        ta = GATHER_F32(t, i4);     tb = GATHER_F32(t + 4, i4);     *r = ta + f * (tb - ta);
+        ta = GATHER_F32(t + 1, i4); tb = GATHER_F32(t + 5, i4);     *g = ta + f * (tb - ta);
+        ta = GATHER_F32(t + 2, i4); tb = GATHER_F32(t + 6, i4);     *b = ta + f * (tb - ta);
+        ta = GATHER_F32(t + 3, i4); tb = GATHER_F32(t + 7, i4);     *a = ta + f * (tb - ta);
+    }
+#else
+    UNROLL
+    for (int l = 0; l < LANES; l++) {
+        float4 ta = tf[LI(i, l)], tb = tf[LI(i, l) + 1];
+        float4 c = ta + LF(f, l) * (tb - ta);
+        LF(*r, l) = c.x; LF(*g, l) = c.y; LF(*b, l) = c.z; LF(*a, l) = c.w;
+    }
+#endif
+}
+#endif
+
+static inline void comp_step(comp_t* s, comp_sample_t smp, intL upd, intL n, float dt,
+                             float4 cp, TF_PTR tf, const frame_t* fr)
+{
+    floatL v = COMP_VALUE(smp);
     (void)fr;
     s->count += LSEL((intL)(0), (intL)(1), upd);      /* LSEL etc.: lanes.h */
     upd = upd && (v == v);          /* a NaN sample was skipped (skip.h): count only */
@@ -133,31 +175,8 @@ static inline void comp_step(comp_t* s, sampleL smp, intL upd, intL n, float dt,
     s->a3 = LSEL(s->a3, shade_lit(smp.ndl, fr->phong) + shade_spec(smp.ndl, fr->phong), hit);
 #endif
 #else /* MODE_ALPHA */
-    v = LSEL(v, (floatL)(cp.x), v != v);
-    floatL u = LCLAMP((v - cp.x) * cp.y, 0.0f, 1.0f) * (float)(TF_SIZE - 1);
-    intL i = LMIN(cvt_intL(u), (intL)(TF_SIZE - 2));     /* (intL): see locate() */
-    floatL f = u - cvt_floatL(i);
     floatL r, g, b, a;
-#if LANES_GATHER
-    /* GATHER=1 (lanes.h): each component of the two rows in one gather, then the same
-     * arithmetic lane-wise */
-    {
-        __constant const float* t = (__constant const float*)tf;
-        intL i4 = i * 4;
-        floatL ta, tb;
-        ta = GATHER_F32(t, i4);     tb = GATHER_F32(t + 4, i4);     r = ta + f * (tb - ta);
-        ta = GATHER_F32(t + 1, i4); tb = GATHER_F32(t + 5, i4);     g = ta + f * (tb - ta);
-        ta = GATHER_F32(t + 2, i4); tb = GATHER_F32(t + 6, i4);     b = ta + f * (tb - ta);
-        ta = GATHER_F32(t + 3, i4); tb = GATHER_F32(t + 7, i4);     a = ta + f * (tb - ta);
-    }
-#else
-    UNROLL
-    for (int l = 0; l < LANES; l++) {
-        float4 ta = tf[LI(i, l)], tb = tf[LI(i, l) + 1];
-        float4 c = ta + LF(f, l) * (tb - ta);
-        LF(r, l) = c.x; LF(g, l) = c.y; LF(b, l) = c.z; LF(a, l) = c.w;
-    }
-#endif
+    tf_classify(v, cp, tf, &r, &g, &b, &a);
 #if SHADE
     if (fr->light.w > 0.0f)                      /* gradient-modulated opacity */
         a *= clamp(smp.gm * fr->light.w, 0.0f, 1.0f);

@@ -33,9 +33,11 @@
  *                          the lanes' partial pixels; accumulation in front (acc = 2)
  *                          composites them over the image so far
  *
+ * CHANNELS > 1 (channels.h): the state, the partial pixels and the sample are every
+ * channel's; the march itself is the same.
+ *
  * -D parameters read: MODE_*, MARCH_*, FIX_BITS, SKIP, COUNT_ACCESS, LANES, PERSPECTIVE,
- * SHADE (and those of
- * the headers it uses).
+ * SHADE, CHANNELS (and those of the headers it uses).
  */
 #ifndef LSCEM_MARCH_H
 #define LSCEM_MARCH_H
@@ -52,10 +54,10 @@ typedef struct {
 #endif
 } packet_t;
 
-#define NO_STATE ((const comp_t*)0)
+#define NO_STATE ((const compC*)0)
 
 static inline packet_t packet_setup(const frame_t* f, int px0, int py,
-                                    __global const float4* restrict prev, partialL* q)
+                                    __global const float4* restrict prev, partialC* q)
 {
     intL n0, cnt;
     const dir3L dl = ray_dir(f, px0, py);      /* each lane's step (ray.h) */
@@ -79,8 +81,8 @@ static inline packet_t packet_setup(const frame_t* f, int px0, int py,
     pk.pixel = py * f->width + px0;
     pk.nvalid = min(LANES, f->width - px0);
     if (f->acc == 1) {
-        *q = partial_load(prev + pk.pixel, pk.nvalid);
-        cnt = LSEL(cnt, (intL)(0), comp_is_final_packet(*q, f->cp));
+        *q = partialc_load(prev, pk.pixel, f->width * f->height, pk.nvalid);   /* channels.h */
+        cnt = LSEL(cnt, (intL)(0), compc_is_final(*q, f->cp));
     }
     int lo = lanes_min(LSEL(n0, (intL)(INT_MAX), cnt <= 0));     /* LSEL: lanes.h */
     int hi = lanes_max(LSEL(n0 + cnt, (intL)(INT_MIN), cnt <= 0));
@@ -124,10 +126,14 @@ static inline mpos3L packet_start(const packet_t* pk)
 #endif
 
 static inline sampleL march_fetch(VOLUME_ARG, mpos3L q, const frame_t* f,
-                                  __global const float* restrict keys, const comp_t* s,
+                                  __global const float* restrict keys, const compC* s,
                                   intL need, ulong* fetched, light3L L)
 {
+#if CHANNELS > 1
+    sampleL v;                  /* every channel's (channels.h) */
+#else
     floatL v;
+#endif
     int did = 1;
 #if SKIP
     cellL c = locate(q, f);
@@ -136,7 +142,7 @@ static inline sampleL march_fetch(VOLUME_ARG, mpos3L q, const frame_t* f,
     did = fetch_unless_skipped(vol, c, skipped, need, f, &v);
 #else
     (void)keys; (void)s; (void)need;
-    v = fetch_sample(vol, q, f);
+    v = fetch_channels(vol, q, f);
 #endif
     COUNTED(*fetched += did ? FETCHES_PER_SAMPLE * LANES : 0;)
 #if SHADE
@@ -214,12 +220,12 @@ static inline void march_advance(mpos3L* q, step_t d)
     q->z += d.z;
 }
 
-static inline intL march_takes(const packet_t* pk, intL n, const comp_t* s, const frame_t* f,
+static inline intL march_takes(const packet_t* pk, intL n, const compC* s, const frame_t* f,
                                int* live)
 {
     intL upd = (n >= pk->n0) && (n < pk->nend);
 #if defined(MODE_NEAREST) || defined(MODE_ALPHA)
-    intL fin = comp_final(s, f->cp);
+    intL fin = compc_final(s, f->cp);
     *live = ANY((n < pk->nend) && !fin);
     return upd && !fin;
 #else
@@ -229,12 +235,12 @@ static inline intL march_takes(const packet_t* pk, intL n, const comp_t* s, cons
 #endif
 }
 
-static inline partialL packet_result(const comp_t* s, const packet_t* pk, const frame_t* f,
+static inline partialC packet_result(const compC* s, const packet_t* pk, const frame_t* f,
                                      __global const float4* restrict prev)
 {
-    partialL r = comp_result_packet(s);
+    partialC r = compc_result(s);
     if (f->acc == 2)
-        r = comp_over_packet(r, partial_load(prev + pk->pixel, pk->nvalid));
+        r = compc_over(r, partialc_load(prev, pk->pixel, f->width * f->height, pk->nvalid));
     return r;
 }
 

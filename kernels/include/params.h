@@ -59,6 +59,16 @@
 #error "TF_SIZE must be in 2..4096"
 #endif
 
+#ifndef CHANNELS
+#error "CHANNELS (channels of the volume, interleaved) is required"
+#elif CHANNELS < 1 || CHANNELS > 4
+#error "CHANNELS must be in 1..4"
+#elif CHANNELS > 1 && SHADE
+#error "SHADE=1 takes CHANNELS=1: per-channel gradients are not built"
+#elif CHANNELS > 1 && SKIP
+#error "SKIP=1 takes CHANNELS=1: the block table keys one channel"
+#endif
+
 #ifndef LANES
 #error "LANES (rays per packet) is required"
 #elif LANES != 1 && LANES != 2 && LANES != 4 && LANES != 8 && LANES != 16

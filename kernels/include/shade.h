@@ -83,9 +83,23 @@ static inline floatL shade_spec(floatL ndl, float4 ph)
 {
     return ph.z * pow(ndl, (floatL)(ph.w));
 }
+#elif CHANNELS > 1
+/* Every channel's sample at one position (channels.h); comp_step takes one of them. */
+typedef struct {
+    floatL v[CHANNELS];
+} sampleL;
 #else
 typedef floatL sampleL;
 #define SAMPLE_VALUE(s) (s)
+#endif
+
+/* What comp_step (composite.h) takes: the sample, or one channel's value of it. */
+#if CHANNELS > 1
+typedef floatL comp_sample_t;
+#define COMP_VALUE(s) (s)
+#else
+typedef sampleL comp_sample_t;
+#define COMP_VALUE(s) SAMPLE_VALUE(s)
 #endif
 
 #endif /* LSCEM_SHADE_H */
