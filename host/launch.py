@@ -203,7 +203,9 @@ class EmulatedPipeline(Strategy):
     def _channel_sizes(self, values) -> dict[str, int]:
         """Element bytes of each channel (sizeof of packet_t, floatL, pixels_t), asked of
         the device."""
-        key = ("sizes", values["LANES"], values.get("SHADE", 0))
+        # CHANNELS > 1: samples carry every channel's, pixels the grey modes' planes
+        key = ("sizes", values["LANES"], values.get("SHADE", 0), values.get("CHANNELS", 1),
+               values["MODE"] == "alpha")
         if key not in self._channels:
             out = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, size=12)
             self.rt.kernel(self.kernel_file, values, "channel_sizes")(

@@ -29,6 +29,17 @@ Memory: 8 values per cell, so about 8x the raw volume, plus padding up to whole 
 (for 1024x1024x40 uint16 with B=8: 80 MiB raw, 650 MiB cubic).  The linear layout costs
 1x and needs eight reads per sample, the slice-pair layout 2x (156 MiB) and two reads.
 
+Several channels
+----------------
+A volume of C = 2..4 channels (:class:`lscem.volume.ChannelVolume`, build parameter
+``CHANNELS``) is interleaved in every layout, so one fetch serves every channel
+(kernels/include/channels.h): the linear voxel holds the C values together
+(``(z, y, x, c)``), a slice-pair entry the C channels' pairs (``(nz-1, ny, nx, c, 2)``),
+a cubic cell the C channels' eight corners (``(..., c, 8)``).  The buffers are C times
+one channel's: per voxel, uint16, linear 2C bytes (4 for two channels, 8 for four),
+pair 4C (8, 16), cubic about 16C (32, 64) plus brick padding.  The host builds one
+layout per channel and interleaves them on upload (:func:`interleave`).
+
 Building is vectorised and works slice by slice: cell layer ``k`` (between slices ``k``
 and ``k+1``) depends on those two slices only, so appending slice ``k`` writes exactly
 cell layer ``k-1``.  :meth:`CubicBricked.append` does that, and :func:`cubic_from_stack`
@@ -42,7 +53,15 @@ import math
 import numpy as np
 
 __all__ = ["CubicBricked", "cubic_from_stack", "cubic_to_stack", "SlicePair",
-           "pair_from_stack", "pair_to_stack", "LayoutError"]
+           "pair_from_stack", "pair_to_stack", "LayoutError", "interleave"]
+
+
+def interleave(flats) -> np.ndarray:
+    """Channel-interleaved elements from one flat layout per channel (each ``(n, k)``:
+    ``k`` = 8 corners of a cell, 2 voxels of an entry, or ``(n,)`` voxels): ``(n, C, k)``,
+    element ``i`` of channel ``c`` at ``i * C + c`` -- what a kernel built with
+    ``CHANNELS = C`` reads (kernels/include/channels.h)."""
+    return np.ascontiguousarray(np.stack([np.asarray(f) for f in flats], axis=1))
 
 
 class LayoutError(ValueError):

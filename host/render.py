@@ -25,11 +25,11 @@ from . import binary as _binary
 from . import frame as _frame
 from . import launch as _launch
 from . import params as _params
-from .layout import CubicBricked, SlicePair, cubic_from_stack, pair_from_stack
+from .layout import CubicBricked, SlicePair, cubic_from_stack, interleave, pair_from_stack
 from .runtime import Runtime
 from .transfer import TransferFunction
 from .view import RayGeometry, View, ray_geometry
-from .volume import Volume
+from .volume import ChannelVolume, Volume
 
 __all__ = ["Renderer", "Frame", "RenderError", "VARIANTS", "ERT_DEFAULT", "finish",
            "default_preset", "MAX_SAMPLES_PER_RAY", "MAX_FRAME_SAMPLES"]
@@ -154,30 +154,36 @@ _INDEX_UNITS = {"linear": ("voxels", "signed"), "pair": ("entries", "unsigned"),
 _PREFERENCE = ("cubic", "pair", "linear")
 
 
-def layout_needs(shape_zyx, dtype, layout: str, brick: int) -> tuple[int, int, int]:
-    """(device bytes, index count, index limit) of a volume in ``layout``."""
+def layout_needs(shape_zyx, dtype, layout: str, brick: int,
+                 channels: int = 1) -> tuple[int, int, int]:
+    """(device bytes, index count, index limit) of a volume in ``layout``; ``channels``
+    interleaved (kernels/include/channels.h: C values per voxel, C voxel2_t per entry, C
+    voxel8_t per cell, and the kernels index those: the count is C times the voxels,
+    entries or cells)."""
     nz, ny, nx = (int(s) for s in shape_zyx)
     item = np.dtype(dtype).itemsize
+    c = int(channels)
     if layout == "cubic":
-        nbytes = CubicBricked.nbytes_for((nz, ny, nx), dtype, brick)
+        nbytes = CubicBricked.nbytes_for((nz, ny, nx), dtype, brick) * c
         return nbytes, nbytes // (8 * item), CUBIC_MAX_CELLS
     if layout == "pair":
-        nbytes = SlicePair.nbytes_for((nz, ny, nx), dtype)
+        nbytes = SlicePair.nbytes_for((nz, ny, nx), dtype) * c
         return nbytes, nbytes // (2 * item), PAIR_MAX_ENTRIES
-    return nz * ny * nx * item, nz * ny * nx, LINEAR_MAX_VOXELS
+    return nz * ny * nx * item * c, nz * ny * nx * c, LINEAR_MAX_VOXELS
 
 
 def _size(nbytes: int) -> str:
     return f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:.1f} MiB"
 
 
-def check_layout_fits(rt: Runtime, shape_zyx, dtype, layout: str, brick: int) -> int:
+def check_layout_fits(rt: Runtime, shape_zyx, dtype, layout: str, brick: int,
+                      channels: int = 1) -> int:
     """The device bytes of the volume in ``layout``; RenderError (index widths) or
     MemoryError (device memory) naming what was wrong and the layout, if any, that fits
     (of the others, the one with the fewest reads per sample: cubic, pair, linear)."""
     nz, ny, nx = (int(s) for s in shape_zyx)
-    what = f"{nz}x{ny}x{nx} {np.dtype(dtype)}"
-    nbytes, count, limit = layout_needs(shape_zyx, dtype, layout, brick)
+    what = f"{nz}x{ny}x{nx} {np.dtype(dtype)}" + (f" x {channels} channels" if channels > 1 else "")
+    nbytes, count, limit = layout_needs(shape_zyx, dtype, layout, brick, channels)
     d = rt.device
     room = min(d.max_mem_alloc_size, d.global_mem_size)
     # a CPU device's buffers are host memory, beside the host's own copy of the cubic
@@ -191,7 +197,7 @@ def check_layout_fits(rt: Runtime, shape_zyx, dtype, layout: str, brick: int) ->
         for other in _PREFERENCE:
             if other == layout:
                 continue
-            o_bytes, o_count, o_limit = layout_needs(shape_zyx, dtype, other, brick)
+            o_bytes, o_count, o_limit = layout_needs(shape_zyx, dtype, other, brick, channels)
             if o_count <= o_limit and o_bytes <= room and (
                     free is None or host_need(other, o_bytes) <= free):
                 return (f"the {other} layout fits ({_size(o_bytes)}, "
@@ -244,7 +250,10 @@ class _DeviceVolume:
         self.layout, self.brick = layout, brick
         ny, nx = vol.shape[1:]
         cap = vol.capacity
-        nbytes = check_layout_fits(rt, (cap, ny, nx), vol.dtype, layout, brick)
+        #: channels interleaved (a ChannelVolume; kernels/include/channels.h), else None
+        self.channels = vol.n_channels if isinstance(vol, ChannelVolume) else None
+        nbytes = check_layout_fits(rt, (cap, ny, nx), vol.dtype, layout, brick,
+                                   self.channels or 1)
         self.buffer = cl.Buffer(rt.context, cl.mem_flags.READ_ONLY, size=max(nbytes, 16))
         self.nbytes = nbytes
         self.host: CubicBricked | SlicePair | None = None
@@ -260,7 +269,9 @@ class _DeviceVolume:
             if vol.generation != self.generation:      # refilled (Volume.refill): afresh
                 self.generation, self.nz, self.host = vol.generation, 0, None
             data, nz, version = vol.data, vol.nz, vol.version
-            if self.layout == "cubic":
+            if self.channels is not None and self.layout != "linear":
+                self._update_channels(rt, vol, nz)
+            elif self.layout == "cubic":
                 if self.host is None or nz < self.nz:
                     if nz >= 2 and vol.capacity == nz:
                         self.host = cubic_from_stack(data, self.brick)
@@ -281,13 +292,52 @@ class _DeviceVolume:
                 else:
                     self._append(rt, data[self.nz:nz])
             else:
-                row = data.shape[1] * data.shape[2] * data.itemsize
+                row = int(np.prod(data.shape[1:])) * data.itemsize    # channels: C values a voxel
                 lo = 0 if nz < self.nz else self.nz
                 if nz > lo:
                     cl.enqueue_copy(rt.queue, self.buffer, np.ascontiguousarray(data[lo:nz]),
                                     dst_offset=lo * row)
             self.nz, self.version = nz, version
         rt.queue.finish()
+
+    def _update_channels(self, rt: Runtime, vol: ChannelVolume, nz: int) -> None:
+        """Pair and cubic layouts of a ChannelVolume: one host layout per channel
+        (host/layout.py), uploaded interleaved: entry or cell ``i`` of channel ``c`` at
+        ``i * C + c`` (kernels/include/channels.h)."""
+        C = self.channels
+        fresh = self.host is None or nz < self.nz
+        if fresh:
+            if nz >= 2 and vol.capacity == nz:
+                build = cubic_from_stack if self.layout == "cubic" else pair_from_stack
+                args = (self.brick,) if self.layout == "cubic" else ()
+                self.host = [build(np.ascontiguousarray(vol.channel_data(c)), *args)
+                             for c in range(C)]
+                cl.enqueue_copy(rt.queue, self.buffer, interleave([h.flat() for h in self.host]))
+                return
+            shape = vol.shape[1:]
+            self.host = [CubicBricked(shape, vol.capacity, vol.dtype, self.brick)
+                         if self.layout == "cubic" else SlicePair(shape, vol.capacity, vol.dtype)
+                         for _ in range(C)]
+            lo = 0
+        else:
+            lo = self.nz
+        touched = set()
+        for k in range(lo, nz):
+            for c, h in enumerate(self.host):
+                touched.add(h.append(vol.channel_data(c)[k]))
+        if not touched:
+            return
+        per = 8 if self.layout == "cubic" else 2
+        item = per * C * self.host[0].dtype.itemsize
+        if self.layout == "pair":
+            ranges = [self.host[0].layer_range(k) for k in sorted(touched)]
+        else:
+            ranges = [self.host[0].brick_layer_range(bz * self.brick)
+                      for bz in sorted({k // self.brick for k in touched})]
+        flats = [h.flat() for h in self.host]
+        for a, b in ranges:
+            cl.enqueue_copy(rt.queue, self.buffer, interleave([f[a:b] for f in flats]),
+                            dst_offset=a * item)
 
     def _append(self, rt: Runtime, slices: np.ndarray) -> None:
         touched = []
@@ -323,6 +373,13 @@ class _Job:
     transfer: TransferFunction | None
     tf_table: np.ndarray
     shading: Any = None
+    #: a ChannelVolume's channels (kernels/include/channels.h), else None
+    channels: int | None = None
+
+    @property
+    def planes(self) -> int:
+        """Partial images a launch writes: one per channel in the grey modes."""
+        return self.channels if self.channels and self.mode != "alpha" else 1
 
 
 def default_preset(rt: Runtime) -> str:
@@ -387,10 +444,10 @@ class Renderer:
             raise RenderError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
         if layout not in _params.LAYOUTS + ("auto",):
             raise RenderError(f"unknown layout {layout!r}; choose from auto, {', '.join(_params.LAYOUTS)}")
-        for k in ("MODE", "VOXEL_TYPE", "LAYOUT", "PERSPECTIVE", "SHADE"):
+        for k in ("MODE", "VOXEL_TYPE", "LAYOUT", "PERSPECTIVE", "SHADE", "CHANNELS"):
             if k in build:
                 raise RenderError(f"{k} is chosen per render (mode=, the volume's dtype, "
-                                  f"layout=, the view)")
+                                  f"layout=, the view, shading=, the volume's channels)")
         self.rt = runtime or Runtime(device)
         if layout == "auto":
             layout = "linear" if self.rt.device.type & cl.device_type.CPU else "cubic"
@@ -425,6 +482,7 @@ class Renderer:
         self._skip_tables: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self._volumes: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self._thresholds: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+        self._channel_thresholds: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self.last_access: dict | None = None
 
     @staticmethod
@@ -455,11 +513,21 @@ class Renderer:
         return self.rt.info
 
     # ------------------------------------------------------------------ helpers
-    def params_for(self, mode: str, dtype, perspective: bool = False, shade: bool = False) -> dict:
+    def params_for(self, mode: str, dtype, perspective: bool = False, shade: bool = False,
+                   channels: int = 1) -> dict:
         dt = np.dtype(dtype).name
+        if channels > 1 and shade:
+            raise RenderError(f"shading takes one channel: {channels} channels would need a "
+                              f"gradient per channel, which the kernels do not build "
+                              f"(docs/channels.md); render without shading, or one channel")
+        if channels > 1 and self.base_params.get("SKIP") == 1:
+            raise RenderError(f"empty-space skipping (skip=True, SKIP=1) takes one channel: its "
+                              f"block table keys one channel's values; render {channels} "
+                              f"channels without it")
         values = _params.resolve(None, **{**self.base_params, "MODE": mode, "VOXEL_TYPE": dt,
                                           "PERSPECTIVE": int(bool(perspective)),
-                                          "SHADE": int(bool(shade))})
+                                          "SHADE": int(bool(shade)),
+                                          "CHANNELS": int(channels)})
         if self.binary is not None:
             try:
                 self.binary.check_values(values)
@@ -503,8 +571,18 @@ class Renderer:
     # ------------------------------------------------------------------ render
     def render(self, vol: Volume, view: View, mode: str = "mip", *, threshold: float | None = None,
                tf: TransferFunction | None = None, ert: float = ERT_DEFAULT,
-               shading=None, z_range: tuple | None = None) -> Frame:
+               shading=None, z_range: tuple | None = None, colours=None) -> Frame:
         """Render ``vol`` with ``view`` in ``mode``; see :class:`Frame`.
+
+        A :class:`lscem.volume.ChannelVolume` of C channels renders them all in one
+        launch (a build with ``CHANNELS = C``, kernels/include/channels.h): the grey modes
+        give ``partial`` ``(C, H, W, 4)``, ``image`` and ``depth`` ``(C, H, W)`` (each
+        channel its own extremum, average or first hit), alpha one merged ``(H, W, 4)``
+        premultiplied RGBA image (every channel classified by its own transfer function,
+        times its colour, merged per sample as :func:`lscem.colour.merge_samples`).
+        ``threshold`` and ``tf`` are then one per channel (a sequence; a single value or
+        None entries: each channel's default), ``threshold`` and ``tf`` of the Frame the
+        tuples used, and ``colours`` alpha's ``(C, 3)`` RGB in [0, 1] (default white).
 
         Parameters
         ----------
@@ -521,11 +599,13 @@ class Renderer:
             bound open if lo_open): an MPI slab rendered from its block with ghost
             slices.  Default: the volume's own slices.
         """
-        job = self.prepare(vol, view, mode, threshold=threshold, tf=tf, ert=ert, shading=shading)
+        job = self.prepare(vol, view, mode, threshold=threshold, tf=tf, ert=ert, shading=shading,
+                           colours=colours)
         if vol.nz < 2:
             raise RenderError(f"volume holds {vol.nz} slice(s); rendering needs 2 or more")
         w, h = view.size
-        out = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=w * h * 16)
+        planes = job.planes
+        out = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=planes * w * h * 16)
         z_lo, z_hi = float(vol.z_offset), float(vol.z_offset + vol.nz - 1)
         lo_open = 1 if vol.z_offset > 0 else 0
         if z_range is not None:
@@ -535,19 +615,27 @@ class Renderer:
                                   f"{z_lo:g}..{z_hi:g}")
             z_lo, z_hi = lo, hi
         ms = self.launch(job, z_lo, z_hi, lo_open, out)
-        partial = np.empty((h, w, 4), np.float32)
+        partial = np.empty((planes, h, w, 4) if job.channels else (h, w, 4), np.float32)
         cl.enqueue_copy(self.rt.queue, partial, out).wait()
-        image, depth = finish(mode, partial, shaded=job.shading is not None)
+        if job.channels and mode != "alpha":         # one partial image per channel
+            done = [finish(mode, partial[c]) for c in range(planes)]
+            image = np.stack([d[0] for d in done])
+            depth = None if done[0][1] is None else np.stack([d[1] for d in done])
+        else:
+            if job.channels:
+                partial = partial[0]
+            image, depth = finish(mode, partial, shaded=job.shading is not None)
         samples = int(sample_ranges(job.geometry, z_lo, z_hi, lo_open, _fix_bits(job.values))[1].sum())
         return Frame(mode=mode, partial=partial, image=image, depth=depth, kernel_ms=ms,
                      samples=samples, geometry=job.geometry, view=view, variant=self.variant,
                      layout=self.layout, params=job.values, access=self.last_access,
                      strategy=self.strategy.name,
-                     threshold=float(job.threshold) if job.threshold is not None else None,
+                     threshold=(job.threshold if job.channels else float(job.threshold))
+                     if job.threshold is not None else None,
                      tf=job.transfer if mode == "alpha" else None, shading=job.shading)
 
     def prepare(self, vol: Volume, view: View, mode: str, *, threshold=None, tf=None,
-                ert: float = ERT_DEFAULT, shading=None) -> "_Job":
+                ert: float = ERT_DEFAULT, shading=None, colours=None) -> "_Job":
         """Validate a request and fix everything a launch needs (geometry, mode values)."""
         if not isinstance(vol, Volume):
             raise RenderError(f"render takes a lscem.Volume, got {type(vol).__name__}")
@@ -576,8 +664,9 @@ class Renderer:
                 raise RenderError(f"shading must be a lscem.Shading, got {type(shading).__name__}")
             if mode not in SHADED_MODES:
                 raise RenderError(f"shading applies to {' and '.join(SHADED_MODES)}, not {mode}")
+        channels = vol.n_channels if isinstance(vol, ChannelVolume) else None
         values = self.params_for(mode, vol.dtype, perspective=geom.perspective,
-                                 shade=shading is not None)
+                                 shade=shading is not None, channels=channels or 1)
         if values["MARCH"] == "fixed":
             limit = 1 << (30 - values["FIX_BITS"])
             if max(gshape) >= limit:
@@ -585,6 +674,11 @@ class Renderer:
                     f"the fixed-point march (MARCH=fixed, FIX_BITS={values['FIX_BITS']}) holds "
                     f"positions up to {limit} voxels; this volume is {gshape[2]}x{gshape[1]}"
                     f"x{gshape[0]}: build with a smaller FIX_BITS or MARCH=float")
+        if channels is not None:
+            return self._prepare_channels(vol, view, mode, geom, values, threshold, tf, ert,
+                                          colours)
+        if colours is not None:
+            raise RenderError("colours= is alpha's per-channel colours of a ChannelVolume")
         cp = np.zeros(4, np.float32)
         tf_table = np.zeros((values["TF_SIZE"], 4), np.float32)
         if mode == "nearest":
@@ -605,6 +699,79 @@ class Renderer:
                     tf=tf_buf, threshold=threshold, transfer=tf, tf_table=tf_table,
                     shading=shading)
 
+    def _prepare_channels(self, vol: ChannelVolume, view, mode, geom, values, threshold, tf,
+                          ert, colours) -> "_Job":
+        """The mode values of a ChannelVolume's job: the tf buffer of C tables (alpha:
+        each channel's, its colour multiplied in; grey modes: zeros) and then C rows
+        (lo, scale, threshold, ert), kernels/include/channels.h; with one channel the
+        table and the frame's cp as for a Volume."""
+        C = vol.n_channels
+
+        def per_channel(x, what):
+            if x is None or not isinstance(x, (list, tuple)):
+                return [x] * C
+            if len(x) != C:
+                raise RenderError(f"{len(x)} {what} for {C} channels: give one per channel "
+                                  f"(or one for all)")
+            return list(x)
+
+        size = values["TF_SIZE"]
+        tables = np.zeros((C, size, 4), np.float32)
+        cps = np.zeros((C, 4), np.float32)
+        cps[:, 3] = ert
+        thresholds = transfers = None
+        if mode == "nearest":
+            thresholds = per_channel(threshold, "thresholds")
+            defaults = None
+            for c in range(C):
+                if thresholds[c] is None:
+                    defaults = defaults or self.default_thresholds(vol)
+                    thresholds[c] = defaults[c]
+                thresholds[c] = float(thresholds[c])
+                if not np.isfinite(thresholds[c]):
+                    raise RenderError(f"nearest-point threshold of channel {c} must be finite, "
+                                      f"got {thresholds[c]}")
+            cps[:, 2] = thresholds
+            thresholds = tuple(thresholds)
+        elif threshold is not None:
+            raise RenderError("threshold applies to mode nearest")
+        if mode == "alpha":
+            transfers = per_channel(tf, "transfer functions")
+            k = np.ones((C, 3)) if colours is None else np.asarray(colours, np.float64)
+            if k.shape != (C, 3) or not np.all(np.isfinite(k)) or k.min() < 0 or k.max() > 1:
+                raise RenderError(f"colours must be one RGB in [0, 1] per channel: ({C}, 3), "
+                                  f"got {np.shape(colours)}")
+            for c in range(C):
+                t = transfers[c] or default_tf_from(
+                    mode_defaults(subsample(vol.channel_data(c)), vol.spacing))
+                if not isinstance(t, TransferFunction):
+                    raise RenderError(f"tf must be a lscem.TransferFunction, got {type(t).__name__}")
+                transfers[c] = t
+                tables[c] = t.kernel_table(size, geom.dt)
+                tables[c, :, :3] *= k[c].astype(np.float32)   # emission k_c * rgb_c
+                cps[c, 0], cps[c, 1] = t.lo, t.scale
+            transfers = tuple(transfers)
+        elif tf is not None:
+            raise RenderError("tf applies to mode alpha")
+        if C == 1:
+            tf_table, cp = tables[0], cps[0]
+        else:
+            tf_table, cp = np.concatenate([tables.reshape(-1, 4), cps]), cps[0]
+        tf_buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                           hostbuf=np.ascontiguousarray(tf_table))
+        return _Job(vol=vol, view=view, mode=mode, geometry=geom, values=values, cp=cp,
+                    tf=tf_buf, threshold=thresholds, transfer=transfers, tf_table=tf_table,
+                    shading=None, channels=C)
+
+    def default_thresholds(self, vol: ChannelVolume) -> list[float]:
+        """Each channel's nearest-point threshold when none is given (Otsu's)."""
+        cached = self._channel_thresholds.get(vol)
+        if cached is None or cached[0] != vol.version:
+            cached = self._channel_thresholds[vol] = (vol.version, [
+                mode_defaults(subsample(vol.channel_data(c)), vol.spacing)["threshold"]
+                for c in range(vol.n_channels)])
+        return list(cached[1])
+
     def launch(self, job: "_Job", z_lo: float, z_hi: float, lo_open: int, out,
                prev=None, acc: int = 0, wait_for=None, volume: Volume | None = None) -> float:
         """Cast the rays of ``job`` through z in [z_lo, z_hi] (lower bound open if
@@ -620,7 +787,8 @@ class Renderer:
         ny, nx = vol.shape[1:]
         nbx = nby = 0
         if self.layout == "cubic":
-            nbx, nby = int(dv.host.nb[2]), int(dv.host.nb[1])
+            host = dv.host[0] if isinstance(dv.host, list) else dv.host   # channels: one each
+            nbx, nby = int(host.nb[2]), int(host.nb[1])
         keys, sb = self._skip_table(job) if job.values["SKIP"] else (self._dummy(), (0, 0, 0))
         # the slices actually on the device: another thread may append meanwhile
         frame = _frame.pack(

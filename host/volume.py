@@ -10,7 +10,7 @@ import numpy as np
 from .io import SUPPORTED_DTYPES  # the dtypes the kernels read (one list for reader and kernels)
 from .io import check_spacing as _io_check_spacing
 
-__all__ = ["Volume", "VolumeError", "SUPPORTED_DTYPES", "check_spacing"]
+__all__ = ["Volume", "ChannelVolume", "VolumeError", "SUPPORTED_DTYPES", "check_spacing"]
 
 class VolumeError(ValueError):
     """The array or spacing cannot be rendered."""
@@ -186,3 +186,125 @@ class Volume:
         return (f"Volume(shape={self.shape}, dtype={self.dtype}, spacing={self.spacing}"
                 + (f", z_offset={self.z_offset}, global_nz={self.global_nz}" if self.z_offset or self._global_nz else "")
                 + ")")
+
+
+class ChannelVolume(Volume):
+    """A stack of 2..4 channels ``(c, z, y, x)`` with one voxel spacing, held
+    channel-interleaved ``(z, y, x, c)``: the element a kernel built with ``CHANNELS = c``
+    reads (kernels/include/channels.h), so the linear layout uploads it as it is and one
+    fetch serves every channel.
+
+    It is a :class:`Volume` in everything but the voxel: ``shape``, ``nz``, ``capacity``,
+    ``z_offset``, ``global_shape``, growing and ring refills work as for one channel.
+    :attr:`data` is the interleaved ``(nz, ny, nx, c)`` view; :meth:`channel_data` one
+    channel's ``(nz, ny, nx)`` (a strided view); :meth:`append` takes one slice of every
+    channel, ``(c, ny, nx)``; :meth:`refill` takes interleaved slices ``(n, ny, nx, c)``
+    (what :attr:`data` slices give).
+
+    Parameters
+    ----------
+    data : array_like (c, z, y, x), or (c, y, x) for one plane
+        uint8, uint16 or float32; c in 1..4.
+    spacing, z_offset, global_nz
+        As :class:`Volume`.
+    """
+
+    MAX_CHANNELS = 4
+
+    def __init__(self, data, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
+                 z_offset: int = 0, global_nz: int | None = None):
+        a = np.asarray(data)
+        if a.ndim == 3:
+            a = a[:, None]
+        if a.ndim != 4:
+            raise VolumeError(f"a channel volume is (c, z, y, x), got a {a.ndim}-D array of "
+                              f"shape {a.shape}")
+        self._check_channels(a.shape[0])
+        super().__init__(a[0], spacing, z_offset=z_offset, global_nz=global_nz)
+        _check_array(a, "volume")
+        if a.shape[1] == 1:
+            a = np.concatenate([a, a], axis=1)
+        self._data = np.ascontiguousarray(np.moveaxis(a, 0, -1))
+
+    @classmethod
+    def _check_channels(cls, n: int) -> None:
+        if not 1 <= int(n) <= cls.MAX_CHANNELS:
+            raise VolumeError(f"a channel volume holds 1..{cls.MAX_CHANNELS} channels, got {n}")
+
+    @classmethod
+    def growing(cls, shape_yx, nz_max: int, dtype, spacing, *, channels: int = 2,
+                z_offset: int = 0, global_nz: int | None = None) -> "ChannelVolume":
+        """An empty channel volume of capacity ``nz_max`` slices of ``channels`` channels
+        (as :meth:`Volume.growing`)."""
+        cls._check_channels(channels)
+        v = Volume.growing.__func__(cls, shape_yx, nz_max, dtype, spacing, z_offset=z_offset,
+                                    global_nz=global_nz)
+        v._data = np.zeros(v._data.shape + (int(channels),), dtype=v._data.dtype)
+        return v
+
+    def like(self, nz_max: int) -> "ChannelVolume":
+        """An empty growing volume of this one's slices, channels and framing."""
+        return ChannelVolume.growing(self.shape[1:], nz_max, self.dtype, self.spacing,
+                                     channels=self.n_channels, global_nz=self.global_nz)
+
+    @property
+    def n_channels(self) -> int:
+        return int(self._data.shape[3])
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.nz,) + self._data.shape[1:3]
+
+    @property
+    def global_shape(self) -> tuple[int, int, int]:
+        return (self.global_nz,) + self._data.shape[1:3]
+
+    def channel_data(self, c: int) -> np.ndarray:
+        """Channel ``c``'s slices so far, ``(nz, ny, nx)`` (a strided view; do not write)."""
+        return self._data[: self.nz, :, :, c]
+
+    @property
+    def channels_data(self) -> np.ndarray:
+        """``(c, nz, ny, nx)`` (a view; do not write)."""
+        return np.moveaxis(self._data[: self.nz], -1, 0)
+
+    def append(self, slice_cyx) -> int:
+        """Append the next slice of every channel, ``(c, ny, nx)`` (copied); return its
+        index."""
+        s = np.asarray(slice_cyx)
+        with self.lock:
+            want = (self.n_channels,) + self._data.shape[1:3]
+            if s.shape != want:
+                raise VolumeError(f"slice {self.nz} has shape {s.shape}, the volume's slices "
+                                  f"are {want} (c, y, x)")
+            if s.dtype != self._data.dtype:
+                raise VolumeError(f"slice {self.nz} has dtype {s.dtype}, the volume's is "
+                                  f"{self._data.dtype}")
+            _check_array(s, f"slice {self.nz}")
+            if self.nz >= self._data.shape[0]:
+                raise VolumeError(f"volume is full ({self._data.shape[0]} slices)")
+            self._data[self.nz] = np.moveaxis(s, 0, -1)
+            self.nz += 1
+            self.version += 1
+            return self.nz - 1
+
+    def refill(self, slices, z_offset: int) -> None:
+        """As :meth:`Volume.refill`, with interleaved slices ``(n, ny, nx, c)``."""
+        s = np.asarray(slices)
+        with self.lock:
+            if s.ndim != 4 or s.shape[1:] != self._data.shape[1:] or s.dtype != self._data.dtype:
+                raise VolumeError(f"refill takes (n,) + {self._data.shape[1:]} {self._data.dtype} "
+                                  f"interleaved slices, got {s.shape} {s.dtype}")
+            if not 1 <= s.shape[0] <= self._data.shape[0]:
+                raise VolumeError(f"refill takes 1..{self._data.shape[0]} slices, got {s.shape[0]}")
+            if z_offset < 0:
+                raise VolumeError(f"z_offset must be >= 0, got {z_offset}")
+            self._data[: s.shape[0]] = s
+            self.nz = s.shape[0]
+            self.z_offset = int(z_offset)
+            self.version += 1
+            self.generation += 1
+
+    def __repr__(self) -> str:
+        return (f"ChannelVolume(channels={self.n_channels}, shape={self.shape}, "
+                f"dtype={self.dtype}, spacing={self.spacing})")
