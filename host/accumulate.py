@@ -53,7 +53,7 @@ import pyopencl as cl
 
 from .render import ERT_DEFAULT, Renderer, RenderError, finish
 from .view import View
-from .volume import Volume
+from .volume import ChannelVolume, Volume
 
 __all__ = ["Accumulator", "AccumUpdate"]
 
@@ -105,7 +105,8 @@ class Accumulator:
 
     def __init__(self, renderer: Renderer, volume: Volume, view: View, mode: str = "mip", *,
                  threshold: float | None = None, tf=None, ert: float = ERT_DEFAULT,
-                 shading=None, z_limits: tuple | None = None, device: str = "ring"):
+                 shading=None, z_limits: tuple | None = None, device: str = "ring",
+                 colours=None):
         if not isinstance(renderer, Renderer):
             raise RenderError("Accumulator needs a lscem.Renderer")
         if device not in ("ring", "volume"):
@@ -116,6 +117,13 @@ class Accumulator:
         self.peak_device_bytes = 0
         self.renderer, self.volume, self.mode = renderer, volume, mode
         self._kw = dict(threshold=threshold, tf=tf, ert=ert, shading=shading)
+        if colours is not None:
+            self._kw["colours"] = colours
+        #: a ChannelVolume's channels: every update composites all of them in one launch
+        #: (kernels/include/channels.h); images and partials gain a leading channel axis
+        #: in the grey modes, alpha's is the one merged RGBA image
+        self.channels = volume.n_channels if isinstance(volume, ChannelVolume) else None
+        self._planes = self.channels if self.channels and mode != "alpha" else 1
         self._zhi = None                       # global z up to which the image holds samples
         self._limits = None if z_limits is None else (int(z_limits[0]), int(z_limits[1]))
         self._job = None
@@ -138,12 +146,26 @@ class Accumulator:
     def _alloc(self, view: View) -> None:
         w, h = view.size
         ctx = self.renderer.rt.context
-        self._fb = [cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=w * h * 16) for _ in range(2)]
-        self._host = [np.zeros((h, w, 4), np.float32) for _ in range(2)]
+        p = self._planes
+        self._fb = [cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=p * w * h * 16) for _ in range(2)]
+        self._host = [np.zeros(self._partial_shape(h, w), np.float32) for _ in range(2)]
         self._readback = [None, None]
         self._pending = None
         empty = np.zeros((h, w), np.float32) if self.mode != "alpha" else np.zeros((h, w, 4), np.float32)
+        if self.channels and self.mode != "alpha":
+            empty = np.zeros((self.channels, h, w), np.float32)
         self._display = (empty, 0)
+
+    def _partial_shape(self, h: int, w: int) -> tuple:
+        return (self._planes, h, w, 4) if self.channels and self.mode != "alpha" else (h, w, 4)
+
+    def _finish(self, partial):
+        """(image, depth) of a partial image (channels: each plane finished)."""
+        if self.channels and self.mode != "alpha":
+            done = [finish(self.mode, partial[c]) for c in range(self._planes)]
+            return (np.stack([d[0] for d in done]),
+                    None if done[0][1] is None else np.stack([d[1] for d in done]))
+        return finish(self.mode, partial, shaded=self.shaded)
 
     @property
     def exact(self) -> bool:
@@ -285,7 +307,7 @@ class Accumulator:
             if ring is None or ring.capacity < n or ring.capacity > max(2 * n, 4):
                 if ring is not None:
                     self.renderer.release(ring)
-                ring = self._ring = Volume.growing(
+                ring = self._ring = vol.like(max(n, 2)) if self.channels else Volume.growing(
                     vol.shape[1:], max(n, 2), vol.dtype, vol.spacing,
                     global_nz=vol.global_nz)
             ring.refill(vol.data[a:b + 1], z_off + a)
@@ -307,12 +329,12 @@ class Accumulator:
                 self._start_readback()
             return AccumUpdate(slices=slices, kernel_ms=ms, image=None, partial=None,
                                nz=self.nz_done, full_render=full, depth=None)
-        partial = np.empty((h, w, 4), np.float32)
+        partial = np.empty(self._partial_shape(h, w), np.float32)
         if self._zhi is not None:
             cl.enqueue_copy(self.renderer.rt.queue, partial, self._fb[self._cur]).wait()
         else:
             partial[:] = 0
-        image, depth = finish(self.mode, partial, shaded=self.shaded)
+        image, depth = self._finish(partial)
         if self._zhi is not None:
             with self._display_lock:       # this read is the display's too: no second one
                 self._display, self._pending = (image, self.nz_done), None
@@ -333,7 +355,7 @@ class Accumulator:
     def _poll(self) -> None:
         p = self._pending
         if p is not None and p[0].command_execution_status == cl.command_execution_status.COMPLETE:
-            image, _ = finish(self.mode, self._host[p[1]], shaded=self.shaded)
+            image, _ = self._finish(self._host[p[1]])
             self._display = (image, p[2])
             self._pending = None
 

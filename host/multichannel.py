@@ -31,23 +31,17 @@ from .channels import ChannelSettings, ChannelSpec
 from .colour import GREY_MODES, composite
 from .render import ERT_DEFAULT, Frame, RenderError
 from .view import View
-from .volume import Volume
+from .volume import ChannelVolume, Volume
 
 __all__ = ["ChannelFrame", "ChannelUpdate", "ChannelAccumulator", "render_channels",
-           "channel_volumes", "resolve_settings", "check_mode", "replay_channels",
-           "ALPHA_NEEDS_KERNELS"]
-
-#: What alpha with several channels says until the kernels merge channels per sample.
-ALPHA_NEEDS_KERNELS = (
-    "mode alpha with {n} channels: the per-sample merge across channels (docs/channels.md, "
-    "lscem.colour) needs the kernels' multi-channel build (issue 13's kernel part), which is "
-    "not available yet; use a grey mode (mip, minip, average, nearest) or render one channel")
-
+           "channel_volumes", "channel_volume", "split_frame", "resolve_settings", "check_mode",
+           "replay_channels"]
 
 def check_mode(mode: str, n_channels: int) -> None:
-    """RenderError for a mode that cannot render ``n_channels`` channels here."""
-    if mode == "alpha" and n_channels > 1:
-        raise RenderError(ALPHA_NEEDS_KERNELS.format(n=n_channels))
+    """RenderError for a mode that cannot render ``n_channels`` channels (1..4)."""
+    if not 1 <= n_channels <= ChannelVolume.MAX_CHANNELS:
+        raise RenderError(f"{n_channels} channels: lscem renders 1..{ChannelVolume.MAX_CHANNELS} "
+                          f"together (build parameter CHANNELS)")
     if mode != "alpha" and mode not in GREY_MODES:
         raise RenderError(f"unknown mode {mode!r}")
 
@@ -195,6 +189,56 @@ def _blend(mode: str, images, settings: ChannelSettings):
     return composite(mode, np.stack(images), settings)
 
 
+def channel_volume(source, spacing=None) -> ChannelVolume:
+    """The channels as one interleaved :class:`lscem.volume.ChannelVolume` (what the
+    one-launch kernels read) from a ChannelStack, a ``(c, z, y, x)`` array, a
+    ChannelVolume (returned as it is) or a sequence of complete Volumes."""
+    from .io import ChannelStack
+
+    if isinstance(source, ChannelVolume):
+        return source
+    if isinstance(source, ChannelStack):
+        if source.spacing is None:
+            raise RenderError(f"{source.source}: no voxel size; give spacing")
+        return ChannelVolume(source.data, source.spacing)
+    if isinstance(source, np.ndarray):
+        if spacing is None:
+            raise RenderError("a (c, z, y, x) array needs spacing=(z, y, x) in µm")
+        return ChannelVolume(source, spacing)
+    vols = channel_volumes(source)
+    v0 = vols[0]
+    return ChannelVolume(np.stack([v.data for v in vols]), v0.spacing, z_offset=v0.z_offset,
+                         global_nz=v0.global_nz)
+
+
+def _channel_kw(mode: str, settings: ChannelSettings) -> dict:
+    """The per-channel mode values of a ChannelVolume render (lscem.Renderer.render)."""
+    if mode == "nearest":
+        return {"threshold": [s.threshold for s in settings]}
+    if mode == "alpha":
+        return {"tf": [s.tf for s in settings], "colours": settings.colours}
+    return {}
+
+
+def split_frame(frame: Frame, n: int) -> list[Frame]:
+    """One Frame per channel from a ChannelVolume's one-launch Frame: each channel's
+    partial, image, depth and threshold (grey modes), or the merged RGBA (alpha) in
+    every one; each holds its share of the launch's kernel time (``kernel_ms / n``), so
+    that the channels' times add up to the launch's."""
+    out = []
+    for c in range(n):
+        kw = {"kernel_ms": frame.kernel_ms / n}
+        if frame.mode != "alpha":
+            kw.update(partial=frame.partial[c], image=frame.image[c],
+                      depth=None if frame.depth is None else frame.depth[c])
+            if frame.threshold is not None:
+                kw["threshold"] = float(frame.threshold[c])
+        else:
+            kw["tf"] = frame.tf[c] if frame.tf is not None else None
+        out.append(dataclasses.replace(frame, **kw))
+    return out
+
+
 def render_channels(renderer, cstack_or_volumes, view: View, mode: str = "mip",
                     settings: ChannelSettings | None = None, *, spacing=None,
                     ert: float = ERT_DEFAULT, shading=None, z_range=None) -> ChannelFrame:
@@ -203,38 +247,51 @@ def render_channels(renderer, cstack_or_volumes, view: View, mode: str = "mip",
     Parameters
     ----------
     renderer : lscem.Renderer
-    cstack_or_volumes : ChannelStack, (c, z, y, x) array, or sequence of Volume
+    cstack_or_volumes : ChannelStack, (c, z, y, x) array, ChannelVolume, or sequence of Volume
         The channels, in ``settings`` order.
     view : lscem.View
     mode : str
-        ``mip``, ``minip``, ``average``, ``nearest``; ``alpha`` with one channel only.
+        ``mip``, ``minip``, ``average``, ``nearest`` or ``alpha``.
     settings : lscem.channels.ChannelSettings, optional
         Colours, windows (default: each channel's default window), nearest's thresholds
-        (default: each channel's Otsu threshold), alpha's transfer function (one
-        channel; default the renderer's).  Default: channels 0..C-1 in green, magenta,
-        cyan, yellow.
+        (default: each channel's Otsu threshold), alpha's transfer functions (default
+        each channel's own ramp, :meth:`lscem.Renderer.default_tf` of that channel).
+        Default: channels 0..C-1 in green, magenta, cyan, yellow.
     spacing : (z, y, x), optional
         For a bare array.
     ert, shading, z_range
-        As :meth:`lscem.Renderer.render`, for every channel.
+        As :meth:`lscem.Renderer.render`, for every channel (shading: one channel only).
 
     Returns
     -------
     ChannelFrame
-        Every channel's Frame (exactly ``renderer.render`` of that channel's volume with
-        its threshold / transfer function) and the blend.
+        Every channel's Frame and the blend.  Several channels render in one launch (a
+        ChannelVolume, kernels/include/channels.h): each grey-mode channel's Frame is
+        bit for bit ``renderer.render`` of that channel's volume with its threshold (the
+        same march, the same fetch per channel), with its share of the launch's time;
+        alpha's frames each hold the one merged RGBA image.  One channel is today's
+        ``renderer.render``.
     """
-    vols = channel_volumes(cstack_or_volumes, spacing)
+    if isinstance(cstack_or_volumes, ChannelVolume):
+        cv = cstack_or_volumes
+        vols = [Volume(cv.channel_data(c), cv.spacing) for c in range(cv.n_channels)]
+    else:
+        cv = None
+        vols = channel_volumes(cstack_or_volumes, spacing)
     check_mode(mode, len(vols))
     settings = resolve_settings(settings, vols, mode)
-    frames: list[Frame] = []
-    for s, vol in zip(settings, vols):
-        kw: dict = {"ert": ert, "shading": shading, "z_range": z_range}
+    kw: dict = {"ert": ert, "shading": shading, "z_range": z_range}
+    if len(vols) == 1:
         if mode == "nearest":
-            kw["threshold"] = s.threshold
+            kw["threshold"] = settings[0].threshold
         if mode == "alpha":
-            kw["tf"] = s.tf
-        frames.append(renderer.render(vol, view, mode, **kw))
+            kw["tf"] = settings[0].tf
+        frames = [renderer.render(vols[0], view, mode, **kw)]
+    else:
+        if cv is None:
+            cv = channel_volume(cstack_or_volumes, spacing)
+        frame = renderer.render(cv, view, mode, **kw, **_channel_kw(mode, settings))
+        frames = split_frame(frame, len(vols))
     if mode == "nearest":
         settings = resolve_settings(settings, vols, mode, [f.threshold for f in frames])
     rgb, rgb8 = _blend(mode, [f.image for f in frames], settings)
@@ -273,8 +330,14 @@ class ChannelUpdate:
 
 
 class ChannelAccumulator:
-    """Online compositing of C channels: one :class:`lscem.accumulate.Accumulator` per
-    channel over one growing :class:`lscem.Volume` per channel, blended after each update.
+    """Online compositing of C channels over one growing :class:`lscem.Volume` per
+    channel, blended after each update.
+
+    Several channels composite in one launch per update: the channels' slices are
+    mirrored into one interleaved growing :class:`lscem.volume.ChannelVolume` and a
+    single :class:`lscem.accumulate.Accumulator` composites all of them (grey modes:
+    one partial image per channel; alpha: the per-sample merge), so an update reads each
+    voxel's channels with one fetch.  One channel is today's Accumulator.
 
     The interface is the one a :class:`lscem.session.Session` uses of an Accumulator:
     :meth:`update`, :meth:`set_view`, :meth:`display`, :meth:`close`,
@@ -288,13 +351,14 @@ class ChannelAccumulator:
         One per channel, in ``settings`` order, same shape and spacing.
     view : lscem.View
     mode : str
-        A grey mode; alpha with one channel only.
+        A grey mode or alpha.
     settings : ChannelSettings, optional
         Colours, windows (unset: each channel's default window, from its slices at the
         first update), thresholds (unset: each channel's Otsu threshold from its slices
-        at the first update, then kept), alpha's transfer function (one channel).
+        at the first update, then kept), alpha's transfer functions (unset: each
+        channel's default ramp at the first update).
     ert, shading, device, z_limits
-        As :class:`Accumulator`, for every channel.
+        As :class:`Accumulator`, for every channel (shading: one channel only).
     """
 
     def __init__(self, renderer, volumes: Sequence[Volume], view: View, mode: str = "mip",
@@ -312,18 +376,36 @@ class ChannelAccumulator:
         self._settings = settings
         self._resolved: ChannelSettings | None = None
         self.accumulators = []
-        try:
-            for s, vol in zip(settings, vols):
-                kw: dict = {"ert": ert, "shading": shading, "device": device,
-                            "z_limits": z_limits}
-                if mode == "nearest":
-                    kw["threshold"] = s.threshold
-                if mode == "alpha":
-                    kw["tf"] = s.tf
-                self.accumulators.append(Accumulator(renderer, vol, view, mode, **kw))
-        except BaseException:
-            self.close()
-            raise
+        kw: dict = {"ert": ert, "shading": shading, "device": device, "z_limits": z_limits}
+        if len(vols) == 1:
+            self._mirror = None
+            source = vols[0]
+            if mode == "nearest":
+                kw["threshold"] = settings[0].threshold
+            if mode == "alpha":
+                kw["tf"] = settings[0].tf
+        else:
+            if shading is not None:
+                renderer.params_for(mode, vols[0].dtype, shade=True, channels=len(vols))
+            v0 = vols[0]
+            self._mirror = source = ChannelVolume.growing(
+                v0.shape[1:], v0.capacity, v0.dtype, v0.spacing, channels=len(vols),
+                z_offset=v0.z_offset, global_nz=v0.global_nz)
+            self._sync()
+            kw.update(_channel_kw(mode, settings))
+        self.accumulators.append(Accumulator(renderer, source, view, mode, **kw))
+
+    def _sync(self) -> None:
+        """Mirror the slices every channel's volume holds into the ChannelVolume."""
+        m = self._mirror
+        if m is None:
+            return
+        n = min(v.nz for v in self.volumes)
+        if n < m.nz or any(v.generation for v in self.volumes):
+            raise RenderError("a channel volume was refilled or shrank: ChannelAccumulator "
+                              "follows volumes that only grow")
+        for k in range(m.nz, n):
+            m.append(np.stack([v.data[k] for v in self.volumes]))
 
     # ------------------------------------------------------------------ state
     @property
@@ -369,13 +451,18 @@ class ChannelAccumulator:
         """The settings in use: windows filled in, nearest's thresholds once resolved."""
         return self._resolved if self._resolved is not None else self._settings
 
+    def _thresholds(self):
+        t = self.accumulators[0]._kw.get("threshold")
+        if self._mirror is None or t is None:
+            return [t]
+        return list(t)
+
     def _resolve(self) -> ChannelSettings:
         if self._resolved is None:
             if any(v.nz == 0 for v in self.volumes) and any(
                     s.window is None for s in self._settings) and self.mode != "alpha":
                 return resolve_settings(self._settings, self.volumes, self.mode)
-            ths = [a._kw.get("threshold") for a in self.accumulators] \
-                if self.mode == "nearest" else None
+            ths = self._thresholds() if self.mode == "nearest" else None
             if ths is not None and any(t is None for t in ths):
                 return resolve_settings(self._settings, self.volumes, self.mode)
             self._resolved = resolve_settings(self._settings, self.volumes, self.mode, ths)
@@ -383,6 +470,21 @@ class ChannelAccumulator:
 
     def _blend(self, images):
         return _blend(self.mode, list(images), self._resolve())
+
+    def _split(self, up):
+        """One AccumUpdate per channel from the one update (as split_frame)."""
+        if self._mirror is None:
+            return [up]
+        n = self.n_channels
+        out = []
+        for c in range(n):
+            kw = {"kernel_ms": up.kernel_ms / n}
+            if self.mode != "alpha":
+                kw.update(image=None if up.image is None else up.image[c],
+                          partial=None if up.partial is None else up.partial[c],
+                          depth=None if up.depth is None else up.depth[c])
+            out.append(dataclasses.replace(up, **kw))
+        return out
 
     def _combine(self, ups, read: bool) -> ChannelUpdate:
         slices = sorted(set().union(*[set(int(s) for s in u.slices) for u in ups]))
@@ -396,21 +498,23 @@ class ChannelAccumulator:
 
     # ------------------------------------------------------------------ work
     def update(self, read: bool = True) -> ChannelUpdate:
-        """Every channel's :meth:`Accumulator.update`, then the blend (``read=False``: no
-        read-back and no blend; :meth:`display` blends the channels' display images)."""
-        ups = [a.update(read=read) for a in self.accumulators]
-        return self._combine(ups, read)
+        """Composite what every channel's volume gained (one launch), then the blend
+        (``read=False``: no read-back and no blend; :meth:`display` blends the display
+        images)."""
+        self._sync()
+        return self._combine(self._split(self.accumulators[0].update(read=read)), read)
 
     def set_view(self, view: View) -> ChannelUpdate:
-        ups = [a.set_view(view) for a in self.accumulators]
-        return self._combine(ups, True)
+        self._sync()
+        return self._combine(self._split(self.accumulators[0].set_view(view)), True)
 
     def display(self) -> tuple[np.ndarray, int]:
-        """The latest completed blend and its slice count (the fewest of any channel's
-        display); never waits."""
-        shown = [a.display() for a in self.accumulators]
-        rgb, _ = self._blend([im for im, _ in shown])
-        return rgb, min(nz for _, nz in shown)
+        """The latest completed blend and its slice count; never waits."""
+        im, nz = self.accumulators[0].display()
+        images = [im] if self._mirror is None else (
+            [im] * self.n_channels if self.mode == "alpha" else list(im))
+        rgb, _ = self._blend(images)
+        return rgb, nz
 
     def close(self) -> None:
         for a in self.accumulators:

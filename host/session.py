@@ -209,12 +209,9 @@ class SessionConfig:
 
             if not isinstance(self.channels, ChannelSettings):
                 raise ValueError("channels must be a lscem.channels.ChannelSettings")
-            if len(self.channels) > 1:
-                for m in (self.mode, self.overview_mode or self.mode):
-                    if m == "alpha":
-                        from .multichannel import ALPHA_NEEDS_KERNELS
-
-                        raise ValueError(ALPHA_NEEDS_KERNELS.format(n=len(self.channels)))
+            if len(self.channels) > 1 and self.mode_kw.get("shading") is not None:
+                raise ValueError(f"shading takes one channel, not {len(self.channels)}: the "
+                                 f"kernels build no per-channel gradients (docs/channels.md)")
         if not isinstance(self.view, View) or not (
                 self.overview_view is None or isinstance(self.overview_view, View)):
             raise ValueError("view and overview_view must be lscem.View objects")

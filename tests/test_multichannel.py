@@ -103,13 +103,15 @@ def test_one_channel_is_todays_render(renderer):
                 np.testing.assert_array_equal(cf.rgb8[..., j], grey)
 
 
-def test_alpha_with_several_channels_is_a_clear_error(renderer):
+def test_shading_with_several_channels_is_a_clear_error(renderer):
+    """Alpha with several channels renders now (tests/test_multichannel_kernels.py); the
+    one refusal left is shading: the kernels build no per-channel gradients."""
     data = channels_data(2)
-    with pytest.raises(RenderError, match="kernels' multi-channel build.*grey mode"):
-        render_channels(renderer, data, VIEW, "alpha", spacing=SPACING)
+    with pytest.raises(RenderError, match="shading takes one channel"):
+        render_channels(renderer, data, VIEW, "alpha", spacing=SPACING, shading=lscem.Shading())
     vols = [lscem.Volume.growing((40, 48), 12, np.uint16, SPACING) for _ in range(2)]
-    with pytest.raises(RenderError, match="per-sample merge"):
-        ChannelAccumulator(renderer, vols, VIEW, "alpha")
+    with pytest.raises(RenderError, match="shading takes one channel"):
+        ChannelAccumulator(renderer, vols, VIEW, "alpha", shading=lscem.Shading())
 
 
 @pytest.mark.parametrize("mode", GREY)

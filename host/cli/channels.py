@@ -96,7 +96,8 @@ def render_channels_cmd(args, out) -> int:
             "n_channels": len(settings),
             "channels": channel_json(cfs),
             "settings": cf.settings.as_dict(),
-            "blend": "additive" if args.mode != "alpha" else "alpha (one channel)",
+            "blend": "additive" if args.mode != "alpha" else (
+                "alpha (merged per sample)" if len(settings) > 1 else "alpha (one channel)"),
             "params": {k: v for k, v in cf.frames[0].params.items()},
             "attenuation": attenuation if attenuation is not None else {"mode": "off"},
         }

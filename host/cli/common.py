@@ -299,15 +299,19 @@ CHANNELS_NOT_WIRED = ("--channels: rendering several channels together is not av
                       "it without --mpi")
 
 
-def check_channels_mode(args) -> None:
-    """The one mode --channels cannot take yet: alpha with several channels (CliError,
-    before any work)."""
-    from ..multichannel import ALPHA_NEEDS_KERNELS
+#: What --shade with several channels says.
+SHADE_ONE_CHANNEL = ("--shade takes one channel: {n} channels would need a gradient per "
+                     "channel, which the kernels do not build (docs/channels.md); render "
+                     "without --shade, or one channel with --channel N")
 
+
+def check_channels_mode(args) -> None:
+    """What --channels cannot take (CliError, before any work): --shade with several
+    channels (the kernels build no per-channel gradients; docs/channels.md)."""
     chans = getattr(args, "channels", None)
-    if chans is not None and args.mode == "alpha" and len(chans) > 1:
+    if chans is not None and len(chans) > 1 and getattr(args, "shade", False):
         raise CliError("--channels " + ",".join(map(str, chans)) + ": "
-                       + ALPHA_NEEDS_KERNELS.format(n=len(chans)))
+                       + SHADE_ONE_CHANNEL.format(n=len(chans)))
 
 
 def check_channel_args(args) -> None:
