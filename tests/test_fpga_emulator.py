@@ -453,3 +453,29 @@ def test_intels_cpu_runtime_renders_what_pocl_does(runtime, vol, variant):
         _assert_same(got, _reference(runtime, vol, view, mode, layout=r.layout,
                                      march=got.params["MARCH"]), vol)
 
+
+
+@pytest.mark.parametrize("mode", ["mip", "nearest", "alpha"])
+def test_two_channels_match_pocl(emu, runtime, mode):
+    """A 2-channel frame (CHANNELS=2, kernels/include/channels.h) through the device
+    pipeline: every channel's sample in one element of the samples channel, the grey
+    modes' two partial planes (with their plane stride) or alpha's merged RGBA through
+    the pixels channel; the same image as PoCL's NDRange build."""
+    from lscem.volume import ChannelVolume
+
+    data = np.stack([smooth_volume(SHAPE, np.uint16, seed=3 + k) for k in range(2)])
+    cv = ChannelVolume(data, SPACING)
+    view = lscem.View(rotate=OBLIQUE, size=SIZE)
+    kw = {"nearest": {"threshold": [2200.0, 1900.0]},
+          "alpha": {"tf": [_tf(), lscem.TransferFunction.ramp(500, 3000, opacity=0.3, unit=0.6)],
+                    "colours": [(0.0, 1.0, 0.0), (1.0, 0.0, 1.0)]}}.get(mode, {})
+    got = _emu_renderer(emu, layout="linear").render(cv, view, mode, **kw)
+    assert got.params["CHANNELS"] == 2 and got.strategy == "device-pipeline"
+    ref = lscem.Renderer(runtime=runtime, variant="ndrange", layout="linear",
+                         MARCH="fixed").render(cv, view, mode, **kw)
+    tol = 1.0 if mode == "alpha" else value_range(np.uint16)
+    np.testing.assert_allclose(got.image, ref.image, rtol=0, atol=TOL * tol)
+    if mode == "alpha":
+        assert got.image[..., 3].max() > 0.3
+    else:
+        assert got.image.shape == (2, SIZE[1], SIZE[0])
