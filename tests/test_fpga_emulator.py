@@ -469,7 +469,8 @@ def test_two_channels_match_pocl(emu, runtime, mode):
     kw = {"nearest": {"threshold": [2200.0, 1900.0]},
           "alpha": {"tf": [_tf(), lscem.TransferFunction.ramp(500, 3000, opacity=0.3, unit=0.6)],
                     "colours": [(0.0, 1.0, 0.0), (1.0, 0.0, 1.0)]}}.get(mode, {})
-    got = _emu_renderer(emu, layout="linear").render(cv, view, mode, **kw)
+    # pixels of two planes are twice as wide: 1024 deep (the preset) is a "large channel"
+    got = _emu_renderer(emu, layout="linear", CHANNEL_DEPTH=256).render(cv, view, mode, **kw)
     assert got.params["CHANNELS"] == 2 and got.strategy == "device-pipeline"
     ref = lscem.Renderer(runtime=runtime, variant="ndrange", layout="linear",
                          MARCH="fixed").render(cv, view, mode, **kw)
