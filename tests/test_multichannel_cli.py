@@ -124,16 +124,35 @@ def test_render_one_channel_unchanged(tmp_path, cli, stack2):
         assert x.tobytes() == y.tobytes()
 
 
-def test_render_alpha_several_channels_is_a_usage_error(tmp_path, cli, stack2):
-    path, _ = stack2
-    r = cli("render", path, "--channels", "0,1", "--mode", "alpha", "-o", tmp_path / "a.png")
-    assert r.returncode == 2
-    assert "per-sample merge across channels" in r.stderr and "grey mode" in r.stderr
-    assert not (tmp_path / "a.png").exists()
-    r = cli("acquire", "--source", path, "--channels", "0,1", "--mode", "alpha",
-            "--out", tmp_path / "acq")
-    assert r.returncode == 2 and "kernels' multi-channel build" in r.stderr
-    assert not (tmp_path / "acq" / "recording.tif").exists()
+def test_render_and_acquire_alpha_several_channels(tmp_path, cli, stack2):
+    """Alpha with several channels: the kernels merge them per sample (one launch);
+    --shade with several channels is the usage error that is left."""
+    path, data = stack2
+    npy = tmp_path / "a.npy"
+    tf = ["--tf", "800,3500,0.3", "--tf", "500,3000,0.2"]
+    r = cli("render", path, "--channels", "0,1", "--mode", "alpha", "--size", "48x40",
+            "--rotate", "15,10,0", *tf, "-o", npy)
+    assert r.returncode == 0, r.stderr
+    got = np.load(npy)
+    assert got.shape == (40, 48, 4) and got[..., 3].max() > 0.2
+    ramp = lscem.TransferFunction.ramp          # a ramp on the command line is grey
+    s = ChannelSettings.build([0, 1], tfs=[
+        ramp(800, 3500, opacity=0.3, unit=min(SPACING), colour="grey"),
+        ramp(500, 3000, opacity=0.2, unit=min(SPACING), colour="grey")])
+    cf = render_channels(lscem.Renderer(), data, lscem.View(rotate=(15, 10, 0), size=(48, 40)),
+                         "alpha", s, spacing=SPACING)
+    np.testing.assert_allclose(got, cf.frames[0].image, rtol=0, atol=1e-6)
+    r = cli("render", path, "--channels", "0,1", "--mode", "alpha", "--shade", "-o",
+            tmp_path / "s.png")
+    assert r.returncode == 2 and "--shade takes one channel" in r.stderr
+    assert not (tmp_path / "s.png").exists()
+    out = tmp_path / "acq"
+    r = cli("acquire", "--source", path, "--channels", "0,1", "--mode", "alpha", "--interval",
+            "0", "--size", "48x40", "--overview-size", "48x40", "--out", out, "--quiet",
+            "--no-quality")
+    assert r.returncode == 0, r.stderr
+    with Image.open(out / "slices" / "acc-0008.png") as im:
+        assert im.mode == "RGB" and np.asarray(im).any()
 
 
 @pytest.mark.parametrize("c", [2, 3])
