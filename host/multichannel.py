@@ -1,19 +1,22 @@
-"""Rendering 2-4 channels together in the grey modes: one render per channel, blended.
+"""Rendering 2-4 channels together: one launch for all channels, blended in colour.
 
-In ``mip``, ``minip``, ``average`` and ``nearest`` the channels are independent along a
-ray (each has its own extremum, average or first hit), so a multi-channel render is C
-single-channel renders -- exactly today's renderer, one channel at a time -- finished as
-today and blended additively by :func:`lscem.colour.composite` (the rule is in
-:mod:`lscem.colour`: each channel through its window, times its colour, the products
-added and clipped).  This module does that for a still render (:func:`render_channels`)
-and for the online accumulation (:class:`ChannelAccumulator`: one
-:class:`lscem.accumulate.Accumulator` per channel over one growing Volume per channel).
+The channels are interleaved in one :class:`lscem.volume.ChannelVolume` and rendered by
+the kernels' multi-channel build (build parameter ``CHANNELS``,
+kernels/include/channels.h): one fetch serves every channel of a sample.  In ``mip``,
+``minip``, ``average`` and ``nearest`` each channel composites on its own (its own
+extremum, average or first hit, nearest with its own threshold) into a partial image of
+its own -- bit for bit what :meth:`lscem.Renderer.render` gives for that channel alone
+-- finished as today and blended additively by :func:`lscem.colour.composite` (the rule
+is in :mod:`lscem.colour`).  ``alpha`` merges the channels *per sample* in the kernel
+(each through its own transfer function, times its colour; :func:`lscem.colour.merge_samples`)
+and composites the merged samples front to back: one RGBA image
+(:func:`lscem.colour.composite_rays` is its float64 reference).  This module does that
+for a still render (:func:`render_channels`) and for the online accumulation
+(:class:`ChannelAccumulator`: the channels' growing Volumes mirrored into one growing
+ChannelVolume, one :class:`lscem.accumulate.Accumulator` over it).
 
-``alpha`` with several channels merges the channels *per sample* before compositing
-(:func:`lscem.colour.composite_rays`); per-channel alpha images cannot be merged
-afterwards.  That needs the kernels' multi-channel build (issue 13's kernel part), so
-here it is a :class:`lscem.render.RenderError` that says so.  With one channel, alpha
-is today's render and its picture the premultiplied colour over black.
+Shading and empty-space skipping take one channel (no per-channel gradients or block
+keys are built): with several they are a :class:`lscem.render.RenderError`.
 
 One channel (C = 1) gives exactly today's single-channel results: its Frame (and each
 AccumUpdate) is what :meth:`lscem.Renderer.render` (and :class:`Accumulator`) return
