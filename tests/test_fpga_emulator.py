@@ -455,28 +455,53 @@ def test_intels_cpu_runtime_renders_what_pocl_does(runtime, vol, variant):
 
 
 
-@pytest.mark.parametrize("mode", ["mip", "nearest", "alpha"])
-def test_two_channels_match_pocl(emu, runtime, mode):
+_TWO_CHANNELS = textwrap.dedent("""
+    import sys, numpy as np, lscem
+    from lscem.runtime import Runtime
+    from lscem.volume import ChannelVolume
+    sys.path.insert(0, sys.argv[1])
+    from conftest import smooth_volume
+    SHAPE, SIZE, SPACING = (9, 37, 45), (43, 29), (2.0, 0.7, 0.6)
+    tf0 = lscem.TransferFunction.ramp(800, 3500, opacity=0.4, unit=0.6)
+    tf1 = lscem.TransferFunction.ramp(500, 3000, opacity=0.3, unit=0.6)
+    data = np.stack([smooth_volume(SHAPE, np.uint16, seed=3 + k) for k in range(2)])
+    cv = ChannelVolume(data, SPACING)
+    view = lscem.View(rotate=(30.0, 20.0, 0.0), size=SIZE)
+    # pixels of two planes are twice as wide: 1024 deep (the preset) is a "large channel"
+    emu = lscem.Renderer(runtime=Runtime("FPGA Emulation"), variant="pipeline",
+                         layout="linear", CHANNEL_DEPTH=256)
+    ref = lscem.Renderer(variant="ndrange", layout="linear", MARCH="fixed")
+    for mode in ("mip", "nearest", "alpha"):
+        kw = {"nearest": {"threshold": [2200.0, 1900.0]},
+              "alpha": {"tf": [tf0, tf1], "colours": [(0, 1, 0), (1, 0, 1)]}}.get(mode, {})
+        got = emu.render(cv, view, mode, **kw)
+        assert got.params["CHANNELS"] == 2 and got.strategy == "device-pipeline"
+        want = ref.render(cv, view, mode, **kw)
+        scale = 1.0 if mode == "alpha" else 4095.0
+        err = float(np.max(np.abs(got.image.astype(np.float64) - want.image))) / scale
+        assert err <= 1e-5, (mode, err)
+        if mode == "alpha":
+            assert got.image[..., 3].max() > 0.3
+        else:
+            assert got.image.shape == (2, SIZE[1], SIZE[0])
+        print(mode, "ok", err)
+""")
+
+
+def test_two_channels_match_pocl(emu):
     """A 2-channel frame (CHANNELS=2, kernels/include/channels.h) through the device
     pipeline: every channel's sample in one element of the samples channel, the grey
     modes' two partial planes (with their plane stride) or alpha's merged RGBA through
-    the pixels channel; the same image as PoCL's NDRange build."""
-    from lscem.volume import ChannelVolume
+    the pixels channel; the same image as PoCL's NDRange build, mip, nearest and alpha.
 
-    data = np.stack([smooth_volume(SHAPE, np.uint16, seed=3 + k) for k in range(2)])
-    cv = ChannelVolume(data, SPACING)
-    view = lscem.View(rotate=OBLIQUE, size=SIZE)
-    kw = {"nearest": {"threshold": [2200.0, 1900.0]},
-          "alpha": {"tf": [_tf(), lscem.TransferFunction.ramp(500, 3000, opacity=0.3, unit=0.6)],
-                    "colours": [(0.0, 1.0, 0.0), (1.0, 0.0, 1.0)]}}.get(mode, {})
-    # pixels of two planes are twice as wide: 1024 deep (the preset) is a "large channel"
-    got = _emu_renderer(emu, layout="linear", CHANNEL_DEPTH=256).render(cv, view, mode, **kw)
-    assert got.params["CHANNELS"] == 2 and got.strategy == "device-pipeline"
-    ref = lscem.Renderer(runtime=runtime, variant="ndrange", layout="linear",
-                         MARCH="fixed").render(cv, view, mode, **kw)
-    tol = 1.0 if mode == "alpha" else value_range(np.uint16)
-    np.testing.assert_allclose(got.image, ref.image, rtol=0, atol=TOL * tol)
-    if mode == "alpha":
-        assert got.image[..., 3].max() > 0.3
-    else:
-        assert got.image.shape == (2, SIZE[1], SIZE[0])
+    In a process of its own: after this file's ~40 other designs in one process, the
+    emulator left the 2-channel design's tasks unstarted (a stall with no stage
+    finished; every subset of the file passed with it in-process), an emulator resource
+    limit rather than the design's, which a fresh process does not meet."""
+    import pathlib
+
+    here = str(pathlib.Path(__file__).resolve().parent)
+    r = subprocess.run([sys.executable, "-c", _TWO_CHANNELS, here], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.count(" ok ") == 3, r.stdout
