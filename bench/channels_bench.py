@@ -5,10 +5,10 @@ The channels: channel c is the phantom generated with seed c (the same tissue mo
 its own noise and cell placement), so every channel has the phantom's statistics and
 each its own structure.  Rates count the samples of every channel (``samples`` is the
 sum; Msamples/s over the frame's whole device time).  Each row names the path the
-channels take through the device, ``channel_path``: today ``"per-channel launches"``
-(one render per channel, lscem.multichannel); a kernel that renders all channels in one
-launch gets its own rows beside these (same names with the path's tag), so the two
-compare in one record.
+channels take through the device, ``channel_path``: ``"one launch (CHANNELS=C)"`` (the
+kernels' multi-channel build renders all channels of a frame or update in one launch,
+lscem.multichannel; over MPI the ranks still launch once per channel,
+lscem.cluster.render.CHANNEL_PATH).
 
 Validation, independent of the renderer: every channel against the float64 reference
 (:func:`lscem.reference.reference_render`, exact sample positions, as the one-channel
@@ -33,9 +33,9 @@ from .lifecycle import (TOL_FLIP, TOL_REL, Benchmark, Outcome, Validation, compa
 
 __all__ = ["ChannelRenderBench", "ChannelAccumulateBench", "channel_datasets", "CHANNEL_PATH"]
 
-#: How the rows' channels are rendered today (lscem.cluster.render.CHANNEL_PATH names the
-#: same path over MPI).
-CHANNEL_PATH = "per-channel launches"
+#: How the rows' channels are rendered (lscem.cluster.render.CHANNEL_PATH names the path
+#: over MPI: per-channel launches).
+CHANNEL_PATH = "one launch (CHANNELS=C)"
 
 
 def channel_datasets(ctx, shape, dtype, n: int) -> list[Dataset]:

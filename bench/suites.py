@@ -321,7 +321,7 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
     # -- several channels (issue 13): 2- and 4-channel renders of the phantom (channel c:
     #    seed c) at the suite's size, and a 2-channel accumulative update (one slice onto
     #    the rest), each beside the one-channel rows of the same configuration; samples of
-    #    every channel; the rows name the path ("per-channel launches" today)
+    #    every channel; the rows name the path ("one launch (CHANNELS=C)")
     if cfg.name in ("full", "tiny"):
         for n in (2, 4):
             for mode in ("mip", "nearest"):

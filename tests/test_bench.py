@@ -416,7 +416,7 @@ def test_channel_rows_run_validate_and_name_their_path(ctx, monkeypatch):
     quick one): 2- and 4-channel MIP and nearest renders and a 2-channel accumulative
     update, each validated per channel against the float64 reference and its blend
     against lscem.colour's rule on those references; samples over all channels; the
-    channels and the path ("per-channel launches") named. A wrong blend fails validation."""
+    channels and the path ("one launch (CHANNELS=C)") named. A wrong blend fails validation."""
     from lscem.bench.suites import SUITES, build_suite, run_suite
 
     rec = run_suite("tiny", ctx=ctx, only=["channels/"])
@@ -432,7 +432,7 @@ def test_channel_rows_run_validate_and_name_their_path(ctx, monkeypatch):
         assert e["status"] in ("ok", "unstable") and e["validation"]["ok"], (name, e)
         n = e["params"]["n_channels"]
         assert e["params"]["channels"] == list(range(n)) and len(e["channels"]) == n
-        assert e["params"]["channel_path"] == e["channel_path"] == "per-channel launches"
+        assert e["params"]["channel_path"] == e["channel_path"] == "one launch (CHANNELS=C)"
         assert len(e["reps"]) == 2 and all(r > 0 for r in e["reps"])
         det = e["validation"]["details"]
         assert len(det["channels"]) == n and det["blend_error"] <= det["blend_tolerance"]

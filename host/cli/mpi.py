@@ -131,7 +131,13 @@ def _run(comm, args, state) -> int:
     from .common import check_channel_args, check_channels_mode
 
     check_channel_args(args)
-    check_channels_mode(args)       # alpha with several channels: a usage error, all ranks
+    check_channels_mode(args)       # --shade with several channels: a usage error, all ranks
+    chans = getattr(args, "channels", None)
+    if chans is not None and len(chans) > 1 and args.mode == "alpha":
+        from ..cluster.render import MPI_ALPHA_CHANNELS
+
+        raise CliError("--channels " + ",".join(map(str, chans)) + ": "
+                       + MPI_ALPHA_CHANNELS.format(n=len(chans)))
     if getattr(args, "attenuation", "off") != "off":
         # the whole-stack fit would need every rank's slice levels on one rank first
         raise CliError("--attenuation is not supported with render --mpi yet: compensate "

@@ -427,6 +427,13 @@ class MPIFrame:
 #: the ordinary alpha swap: then a one-launch path ("one launch, merged RGBA").
 CHANNEL_PATH = "per-channel launches"
 
+#: Alpha with several channels over MPI: the ranks render per-channel launches, which
+#: cannot merge channels per sample (one process renders it: lscem.multichannel).
+MPI_ALPHA_CHANNELS = (
+    "mode alpha with {n} channels is not available over MPI yet: the ranks render one "
+    "launch per channel, and alpha merges the channels per sample (the one-launch kernels, "
+    "docs/channels.md); render it without --mpi, or use a grey mode")
+
 
 def stack_partials(partials) -> np.ndarray:
     """C partial images ``(H, W, K)`` side by side as one ``(H, C*W, K)`` image (row y
@@ -883,6 +890,8 @@ class MPIRenderer:
                                           f"{', '.join(OPERATOR_FOR_MODE)}"))
         try:
             check_mode(mode, len(dvols))
+            if mode == "alpha" and len(dvols) > 1:
+                raise RenderError(MPI_ALPHA_CHANNELS.format(n=len(dvols)))
         except RenderError as e:
             raise _collective(e)
         ert = ERT_DEFAULT if ert is None else ert
