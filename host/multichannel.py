@@ -15,8 +15,12 @@ for a still render (:func:`render_channels`) and for the online accumulation
 (:class:`ChannelAccumulator`: the channels' growing Volumes mirrored into one growing
 ChannelVolume, one :class:`lscem.accumulate.Accumulator` over it).
 
-Shading and empty-space skipping take one channel (no per-channel gradients or block
-keys are built): with several they are a :class:`lscem.render.RenderError`.
+The kernels' multi-channel build has no per-channel gradients or block keys, so shading
+and empty-space skipping take one channel there.  In the grey modes the channels are
+independent, so with shading (nearest's shade factor) or a skipping renderer the
+channels render one launch each instead -- exactly what each channel's single-channel
+render gives; alpha merges channels per sample and cannot be split that way: shading
+or skipping with several channels in alpha is a :class:`lscem.render.RenderError`.
 
 One channel (C = 1) gives exactly today's single-channel results: its Frame (and each
 AccumUpdate) is what :meth:`lscem.Renderer.render` (and :class:`Accumulator`) return
@@ -38,7 +42,7 @@ from .volume import ChannelVolume, Volume
 
 __all__ = ["ChannelFrame", "ChannelUpdate", "ChannelAccumulator", "render_channels",
            "channel_volumes", "channel_volume", "split_frame", "resolve_settings", "check_mode",
-           "replay_channels"]
+           "per_channel_launches", "replay_channels"]
 
 def check_mode(mode: str, n_channels: int) -> None:
     """RenderError for a mode that cannot render ``n_channels`` channels (1..4)."""
@@ -242,6 +246,13 @@ def split_frame(frame: Frame, n: int) -> list[Frame]:
     return out
 
 
+def per_channel_launches(renderer, mode: str, n_channels: int, shading=None) -> bool:
+    """Whether C channels render one launch per channel (grey modes with shading or a
+    skipping renderer: what the one-launch build does not have) rather than in one."""
+    return (n_channels > 1 and mode != "alpha"
+            and (shading is not None or renderer.base_params.get("SKIP") == 1))
+
+
 def render_channels(renderer, cstack_or_volumes, view: View, mode: str = "mip",
                     settings: ChannelSettings | None = None, *, spacing=None,
                     ert: float = ERT_DEFAULT, shading=None, z_range=None) -> ChannelFrame:
@@ -290,6 +301,10 @@ def render_channels(renderer, cstack_or_volumes, view: View, mode: str = "mip",
         if mode == "alpha":
             kw["tf"] = settings[0].tf
         frames = [renderer.render(vols[0], view, mode, **kw)]
+    elif per_channel_launches(renderer, mode, len(vols), shading):
+        frames = [renderer.render(v, view, mode, **kw,
+                                  **({"threshold": st.threshold} if mode == "nearest" else {}))
+                  for v, st in zip(vols, settings)]
     else:
         if cv is None:
             cv = channel_volume(cstack_or_volumes, spacing)
@@ -380,8 +395,14 @@ class ChannelAccumulator:
         self._resolved: ChannelSettings | None = None
         self.accumulators = []
         kw: dict = {"ert": ert, "shading": shading, "device": device, "z_limits": z_limits}
+        self._mirror = None
+        if per_channel_launches(renderer, mode, len(vols), shading):
+            for v, st in zip(vols, settings):        # one Accumulator per channel
+                self.accumulators.append(Accumulator(
+                    renderer, v, view, mode, **kw,
+                    **({"threshold": st.threshold} if mode == "nearest" else {})))
+            return
         if len(vols) == 1:
-            self._mirror = None
             source = vols[0]
             if mode == "nearest":
                 kw["threshold"] = settings[0].threshold
@@ -455,6 +476,8 @@ class ChannelAccumulator:
         return self._resolved if self._resolved is not None else self._settings
 
     def _thresholds(self):
+        if len(self.accumulators) > 1:
+            return [a._kw.get("threshold") for a in self.accumulators]
         t = self.accumulators[0]._kw.get("threshold")
         if self._mirror is None or t is None:
             return [t]
@@ -476,6 +499,8 @@ class ChannelAccumulator:
 
     def _split(self, up):
         """One AccumUpdate per channel from the one update (as split_frame)."""
+        if isinstance(up, list):                 # one launch per channel already
+            return up
         if self._mirror is None:
             return [up]
         n = self.n_channels
@@ -505,14 +530,24 @@ class ChannelAccumulator:
         (``read=False``: no read-back and no blend; :meth:`display` blends the display
         images)."""
         self._sync()
-        return self._combine(self._split(self.accumulators[0].update(read=read)), read)
+        return self._combine(self._split(self._each(lambda a: a.update(read=read))), read)
 
     def set_view(self, view: View) -> ChannelUpdate:
         self._sync()
-        return self._combine(self._split(self.accumulators[0].set_view(view)), True)
+        return self._combine(self._split(self._each(lambda a: a.set_view(view))), True)
+
+    def _each(self, fn):
+        """fn of the one accumulator, or the list of fn of each (per-channel launches)."""
+        if len(self.accumulators) > 1:
+            return [fn(a) for a in self.accumulators]
+        return fn(self.accumulators[0])
 
     def display(self) -> tuple[np.ndarray, int]:
         """The latest completed blend and its slice count; never waits."""
+        if len(self.accumulators) > 1:
+            shown = [a.display() for a in self.accumulators]
+            rgb, _ = self._blend([im for im, _ in shown])
+            return rgb, min(nz for _, nz in shown)
         im, nz = self.accumulators[0].display()
         images = [im] if self._mirror is None else (
             [im] * self.n_channels if self.mode == "alpha" else list(im))

@@ -105,13 +105,52 @@ def test_one_channel_is_todays_render(renderer):
 
 def test_shading_with_several_channels_is_a_clear_error(renderer):
     """Alpha with several channels renders now (tests/test_multichannel_kernels.py); the
-    one refusal left is shading: the kernels build no per-channel gradients."""
+    one refusal left is shading in alpha: the kernels build no per-channel gradients, and
+    alpha merges the channels per sample (the grey modes render one launch per channel:
+    below)."""
     data = channels_data(2)
     with pytest.raises(RenderError, match="shading takes one channel"):
         render_channels(renderer, data, VIEW, "alpha", spacing=SPACING, shading=lscem.Shading())
     vols = [lscem.Volume.growing((40, 48), 12, np.uint16, SPACING) for _ in range(2)]
     with pytest.raises(RenderError, match="shading takes one channel"):
         ChannelAccumulator(renderer, vols, VIEW, "alpha", shading=lscem.Shading())
+
+
+@pytest.mark.parametrize("case", ["shaded nearest", "skipping mip", "skipping nearest"])
+def test_grey_modes_with_shading_or_skipping_render_one_launch_per_channel(runtime, case):
+    """The one-launch build has no per-channel gradients or block keys; the grey modes'
+    channels are independent, so shaded or skipping renders take one launch per channel:
+    each channel bit for bit its own single-channel render, still and accumulated."""
+    mode = case.split()[1]
+    shading = lscem.Shading() if case.startswith("shaded") else None
+    r = lscem.Renderer(runtime=runtime, skip=case.startswith("skipping"))
+    data = channels_data(2, shape=(10, 40, 48))
+    data[1, :, :, :20] = 0                                # empty blocks for skipping
+    vols = [lscem.Volume(d, SPACING) for d in data]
+    s = ChannelSettings.build([0, 1], windows=[(0, 4095), (200, 3000)],
+                              thresholds=[1500.0, 1800.0] if mode == "nearest" else None)
+    cf = render_channels(r, vols, VIEW, mode, s, shading=shading)
+    for c, v in enumerate(vols):
+        kw = {"threshold": s[c].threshold} if mode == "nearest" else {}
+        one = r.render(v, VIEW, mode, shading=shading, **kw)
+        np.testing.assert_array_equal(cf.frames[c].partial, one.partial)
+    np.testing.assert_allclose(cf.rgb, blend_ref([f.image for f in cf.frames], s.colours,
+                                                 [st.window for st in s]), atol=1e-6)
+    grow = [lscem.Volume.growing(data.shape[2:], data.shape[1], data.dtype, SPACING)
+            for _ in range(2)]
+    acc = ChannelAccumulator(r, grow, VIEW, mode, s, shading=shading)
+    try:
+        assert len(acc.accumulators) == 2
+        for k in range(data.shape[1]):
+            for c in range(2):
+                grow[c].append(data[c, k])
+            up = acc.update()
+        for c in range(2):
+            np.testing.assert_allclose(up.updates[c].image, cf.frames[c].image, rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(acc.display()[0], up.image)
+        assert acc.display()[1] == data.shape[1]
+    finally:
+        acc.close()
 
 
 @pytest.mark.parametrize("mode", GREY)

@@ -144,7 +144,7 @@ def test_render_and_acquire_alpha_several_channels(tmp_path, cli, stack2):
     np.testing.assert_allclose(got, cf.frames[0].image, rtol=0, atol=1e-6)
     r = cli("render", path, "--channels", "0,1", "--mode", "alpha", "--shade", "-o",
             tmp_path / "s.png")
-    assert r.returncode == 2 and "--shade takes one channel" in r.stderr
+    assert r.returncode == 2 and "--shade with --mode alpha takes one channel" in r.stderr
     assert not (tmp_path / "s.png").exists()
     out = tmp_path / "acq"
     r = cli("acquire", "--source", path, "--channels", "0,1", "--mode", "alpha", "--interval",

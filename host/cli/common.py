@@ -299,17 +299,21 @@ CHANNELS_NOT_WIRED = ("--channels: rendering several channels together is not av
                       "it without --mpi")
 
 
-#: What --shade with several channels says.
-SHADE_ONE_CHANNEL = ("--shade takes one channel: {n} channels would need a gradient per "
-                     "channel, which the kernels do not build (docs/channels.md); render "
-                     "without --shade, or one channel with --channel N")
+#: What --shade with several channels in alpha says.
+SHADE_ONE_CHANNEL = ("--shade with --mode alpha takes one channel: {n} channels merged per "
+                     "sample would need a gradient per channel, which the kernels do not "
+                     "build (docs/channels.md); render without --shade, in a grey mode, or "
+                     "one channel with --channel N")
 
 
 def check_channels_mode(args) -> None:
     """What --channels cannot take (CliError, before any work): --shade with several
-    channels (the kernels build no per-channel gradients; docs/channels.md)."""
+    channels in alpha (the kernels build no per-channel gradients, and alpha merges the
+    channels per sample; the grey modes render shaded channels one launch each;
+    docs/channels.md)."""
     chans = getattr(args, "channels", None)
-    if chans is not None and len(chans) > 1 and getattr(args, "shade", False):
+    if (chans is not None and len(chans) > 1 and getattr(args, "shade", False)
+            and getattr(args, "mode", None) == "alpha"):
         raise CliError("--channels " + ",".join(map(str, chans)) + ": "
                        + SHADE_ONE_CHANNEL.format(n=len(chans)))
 
