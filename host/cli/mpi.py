@@ -401,6 +401,12 @@ def acquire_mpi(args) -> int:
             # with several channels (a usage error until the kernels merge channels)
             check_channel_args(args)
             check_channels_mode(args)
+            chans = getattr(args, "channels", None)
+            if chans is not None and len(chans) > 1 and args.mode == "alpha":
+                from ..cluster.render import MPI_ALPHA_CHANNELS
+
+                raise CliError("--channels " + ",".join(map(str, chans)) + ": "
+                               + MPI_ALPHA_CHANNELS.format(n=len(chans)))
             timeout = mpi_timeout(args)
             idle = idle_timeout(timeout)
             device = args.device.split(",") if args.device and "," in args.device else args.device
