@@ -16,19 +16,18 @@ rows, on the same rows), then the blend -- each channel's reference image throug
 window the render used, times its colour, added and clipped (lscem.colour's rule) --
 against the blend of the channels the renderer gave.  The blend's tolerance is each
 channel's value tolerance carried through its window (``TOL_REL * range / (hi - lo)``,
-summed over the channels); nearest's hit flips (allowed per channel, ``TOL_FLIP``) are
+summed over the channels); nearest's hit flips and hits on another sample (allowed per channel, ``TOL_FLIP``) are
 left out of the blend's comparison and counted.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
 
 from .benchmarks import POCL_LABEL, Dataset, shape_name, view_name
-from .lifecycle import (TOL_FLIP, TOL_REL, Benchmark, Outcome, Validation, compare_partials,
+from .lifecycle import (TOL_FLIP, TOL_REL, Benchmark, Outcome, Validation, compare_partials, nearest_flips,
                         row_stride, value_range)
 
 __all__ = ["ChannelRenderBench", "ChannelAccumulateBench", "channel_datasets", "CHANNEL_PATH"]
@@ -94,7 +93,8 @@ def _validate_channels(ctx, mode, dtype, partials, rgb, settings, datasets, stac
         ok = ok and v.ok
         refs.append(ref_img)
         if mode == "nearest":
-            f = (partials[c][::stride][..., 2] > 0) != (ref[..., 2] > 0)
+            flipped, moved = nearest_flips(partials[c][::stride], ref)
+            f = flipped | moved                  # hit on another sample, or not at all
             flips = f if flips is None else flips | f
     want = _blend_rule(refs, settings.colours, settings.windows)
     got = np.asarray(rgb, np.float64)[::stride]
@@ -113,7 +113,7 @@ def _validate_channels(ctx, mode, dtype, partials, rgb, settings, datasets, stac
                "rows_validated": int(want.shape[0]),
                "against": "float64 reference per channel, blended by lscem.colour's rule"}
     if flips is not None:
-        details["blend_pixels_left_out_for_hit_flips"] = int(flips.sum())
+        details["blend_pixels_left_out_for_hit_flips"] = int(flips.sum())  # incl. moved hits
     return Validation(bool(ok and blend_ok), err, "fraction of value range (worst channel)",
                       TOL_REL, details, reason)
 

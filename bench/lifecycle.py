@@ -41,7 +41,7 @@ import numpy as np
 
 __all__ = ["Outcome", "Validation", "Benchmark", "run_benchmark", "compare_partials",
            "ReferenceCache", "PairedBench", "row_stride", "summarise", "TOL_REL", "TOL_REL_PERSPECTIVE",
-           "TOL_ALPHA", "TOL_FLIP", "TOL_REL_WIDE", "value_tolerance"]
+           "TOL_ALPHA", "TOL_FLIP", "TOL_REL_WIDE", "value_tolerance", "nearest_flips"]
 
 #: Value tolerance, relative to the data range.  The kernels march by float32 addition
 #: (the FPGA design's additions-only loop); on the shot-noise phantom, rays of ~1000 steps
@@ -246,6 +246,15 @@ def _finish(mode: str, p: np.ndarray) -> np.ndarray:
     return np.asarray(reference_finish(mode, p), dtype=np.float64)
 
 
+def nearest_flips(got: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest's rays that hit differently in two partial images: (hit in one only,
+    both hit but on another sample, told by the hit depth n * dt -- equal to float32
+    rounding for the same sample, a whole step apart otherwise)."""
+    hit_g, hit_r = got[..., 2] > 0, ref[..., 2] > 0
+    same = np.isclose(got[..., 1], ref[..., 1], rtol=1e-5, atol=1e-4)
+    return hit_g != hit_r, hit_g & hit_r & ~same
+
+
 def compare_partials(mode: str, got: np.ndarray, ref: np.ndarray, dtype, *,
                      strict_counts: bool = True, tol_rel: float = TOL_REL) -> Validation:
     """Validate a partial image (H, W, 4) against the reference's (same rays).
@@ -274,15 +283,12 @@ def compare_partials(mode: str, got: np.ndarray, ref: np.ndarray, dtype, *,
         # depth (n * dt: equal to float32 rounding for the same sample, a whole step
         # apart otherwise).  Flips of either kind are bounded together by TOL_FLIP;
         # values are compared on the rays that hit the same sample.
-        hit_g, hit_r = got[..., 2] > 0, ref[..., 2] > 0
-        both = hit_g & hit_r
-        same = np.isclose(got[..., 1], ref[..., 1], rtol=1e-5, atol=1e-4)
-        moved = both & ~same
-        flips = int(np.count_nonzero(hit_g != hit_r))
+        flipped, moved = nearest_flips(got, ref)
+        flips = int(np.count_nonzero(flipped))
         n_moved = int(np.count_nonzero(moved))
-        keep = both & same
+        keep = (got[..., 2] > 0) & (ref[..., 2] > 0) & ~moved
         err = float(np.max(np.abs(a[keep] - r[keep]), initial=0.0)) / vr
-        frac = (flips + n_moved) / max(hit_g.size, 1)
+        frac = (flips + n_moved) / max(flipped.size, 1)
         details.update(flips=flips, moved_hits=n_moved, flip_fraction=frac)
         ok = err <= tol_rel and frac <= TOL_FLIP
         reason = "" if ok else (f"error {err:.3g} of range (tol {tol_rel}), hit flips {flips} and "
