@@ -282,8 +282,8 @@ def test_cli_file_dependent_channel_errors(tmp_path, cli):
         ([str(mono), "--channels", "0,1"], r"mono\.tif: has no channel axis"),
         ([str(path), "--channels", "0", "--mode", "alpha", "--window", "0,9"],
          r"--window sets the grey modes' display windows"),
-        ([str(path), "--channels", "0,1", "--mode", "alpha"],
-         r"mode alpha with 2 channels: the per-sample merge .* kernels' multi-channel build"),
+        ([str(path), "--channels", "0,1", "--mode", "alpha", "--shade"],
+         r"--shade with --mode alpha takes one channel"),
         ([str(path), "--channels", "0,1", "--tf", "0,9"], r"--tf is alpha's transfer function"),
     ]:
         r = cli("render", *args, "-o", str(tmp_path / "o.png"))
