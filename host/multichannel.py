@@ -297,6 +297,11 @@ def render_channels(renderer, cstack_or_volumes, view: View, mode: str = "mip",
         frames = split_frame(frame, len(vols))
     if mode == "nearest":
         settings = resolve_settings(settings, vols, mode, [f.threshold for f in frames])
+    if mode == "alpha":
+        # the transfer functions used: given, or each channel's default ramp
+        settings = ChannelSettings(tuple(dataclasses.replace(s, tf=f.tf if f.tf is not None
+                                                             else s.tf)
+                                         for s, f in zip(settings, frames)))
     rgb, rgb8 = _blend(mode, [f.image for f in frames], settings)
     return ChannelFrame(mode=mode, frames=frames, settings=settings, rgb=rgb, rgb8=rgb8)
 

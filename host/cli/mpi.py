@@ -7,10 +7,11 @@ and each rank reads its own slices; any other file (TIFF, LSM, ...) is read by r
 with :func:`lscem.io.read_stack` and the slabs are sent to the ranks. Rank 0 writes the
 PNG (and the depth PNG of ``--mode nearest``) and, with ``--json``, prints one line
 holding what ``lscem render --json`` prints plus ``ranks``, per-rank render and
-compositing times and bytes exchanged. With ``--channels`` (grey modes) every rank
-renders its slab of each channel and the channels' partial images go through one binary
-swap side by side (lscem.cluster.stack_partials); rank 0 blends and writes what
-``lscem render --channels`` writes.
+compositing times and bytes exchanged. With ``--channels`` every rank renders its slab
+of each channel: in the grey modes one launch per channel, the channels' partial images
+through one binary swap side by side (lscem.cluster.stack_partials); in alpha one launch
+of its slab's channels interleaved (merged per sample), its one RGBA partial through the
+alpha swap. Rank 0 blends and writes what ``lscem render --channels`` writes.
 
 Acquire: rank 0 runs ``lscem acquire`` (lscem.cli.acquire) with the cluster's
 accumulator (lscem.cluster.online.OnlineRoot); the other ranks serve it.
@@ -132,12 +133,6 @@ def _run(comm, args, state) -> int:
 
     check_channel_args(args)
     check_channels_mode(args)       # --shade with several channels: a usage error, all ranks
-    chans = getattr(args, "channels", None)
-    if chans is not None and len(chans) > 1 and args.mode == "alpha":
-        from ..cluster.render import MPI_ALPHA_CHANNELS
-
-        raise CliError("--channels " + ",".join(map(str, chans)) + ": "
-                       + MPI_ALPHA_CHANNELS.format(n=len(chans)))
     if getattr(args, "attenuation", "off") != "off":
         # the whole-stack fit would need every rank's slice levels on one rank first
         raise CliError("--attenuation is not supported with render --mpi yet: compensate "
@@ -345,7 +340,8 @@ def _run_channels(comm, args, state, mr, out, view, timeout) -> int:
                           {**dv.description, "shape": [len(chans)] + list(dv.global_shape)}),
             "n_channels": len(chans), "channels": chan_rows,
             "settings": cf.settings.as_dict(), "channel_indices": list(chans),
-            "blend": "additive" if args.mode != "alpha" else "alpha (one channel)",
+            "blend": "additive" if args.mode != "alpha" else (
+                "alpha (merged per sample)" if len(chans) > 1 else "alpha (one channel)"),
             "channel_path": cf.path,
             "params": {k: v for k, v in cf.frames[0].local.params.items()},
             # MPI
@@ -369,7 +365,7 @@ def _run_channels(comm, args, state, mr, out, view, timeout) -> int:
               f"{mr.renderer.layout}) on {size} MPI ranks x {info.device} "
               f"[{info.platform_version}]: {statistics.median(frame_ms):.1f} ms/frame "
               f"(slowest rank's kernel {statistics.median(ms):.1f} ms for {len(chans)} "
-              f"channels, one swap of all channels "
+              f"channels, {'one swap of the merged RGBA' if cf.path != 'per-channel launches' else 'one swap of all channels'} "
               f"{max(p['composite_ms'] for p in cf.ranks):.1f} ms)", flush=True)
     return 0
 
@@ -397,8 +393,8 @@ def acquire_mpi(args) -> int:
         # start-up: every rank builds its renderer; errors are agreed on, printed once
         err, mr, timeout, idle = None, None, None, None
         try:
-            # every rank alike, before any work: the channel options together, and alpha
-            # with several channels (a usage error until the kernels merge channels)
+            # every rank alike, before any work: the channel options together, and what
+            # several channels cannot take (--shade)
             check_channel_args(args)
             check_channels_mode(args)
             timeout = mpi_timeout(args)

@@ -74,6 +74,8 @@ __all__ = [
     "MPIFrame",
     "MPIRenderer",
     "CHANNEL_PATH",
+    "ALPHA_CHANNEL_PATH",
+    "channel_path",
     "stack_partials",
     "unstack_partials",
     "SlabSource",
@@ -421,18 +423,22 @@ class MPIFrame:
 
 
 #: How a multi-channel frame is rendered on each rank (the JSON records and bench rows
-#: name it): the grey modes render each channel with its own launch and composite all C
-#: partial images in one binary swap.  Alpha with several channels will be one merged
-#: premultiplied RGBA partial per rank (the kernels' per-sample merge, issue 13) through
-#: the ordinary alpha swap: then a one-launch path ("one launch, merged RGBA").
+#: name it), grey modes: each channel with its own launch, all C partial images through
+#: one binary swap side by side (:func:`stack_partials`).
 CHANNEL_PATH = "per-channel launches"
 
-#: Alpha with several channels over MPI: the ranks render per-channel launches, which
-#: cannot merge channels per sample (one process renders it: lscem.multichannel).
-MPI_ALPHA_CHANNELS = (
-    "mode alpha with {n} channels is not available over MPI yet: the ranks render one "
-    "launch per channel, and alpha merges the channels per sample (the one-launch kernels, "
-    "docs/channels.md); render it without --mpi, or use a grey mode")
+#: Alpha with several channels: each rank interleaves its slab of every channel into one
+#: :class:`lscem.volume.ChannelVolume` and renders it in one launch (the kernels' build
+#: with ``CHANNELS = C``: every channel through its own transfer function and colour,
+#: merged per sample), so the rank's partial is *one* premultiplied RGBA image, which
+#: the ordinary alpha swap (``over``, front to back) composites.
+ALPHA_CHANNEL_PATH = "one launch (CHANNELS=C), merged RGBA"
+
+
+def channel_path(mode: str, n_channels: int) -> str:
+    """The path C channels of ``mode`` take over MPI (:data:`CHANNEL_PATH` or
+    :data:`ALPHA_CHANNEL_PATH`)."""
+    return ALPHA_CHANNEL_PATH if mode == "alpha" and n_channels > 1 else CHANNEL_PATH
 
 
 def stack_partials(partials) -> np.ndarray:
@@ -579,6 +585,7 @@ class MPIRenderer:
 
         self.renderer = Renderer(device, **renderer_kwargs)
         self.host = socket.gethostname()
+        self._channel_volumes: dict = {}
 
     @property
     def timeout(self) -> float | None:
@@ -840,13 +847,38 @@ class MPIRenderer:
             specs.append(ChannelSpec(s.index, s.colour, win, tf, th))
         return ChannelSettings(tuple(specs))
 
+    def channel_volume(self, dvols: Sequence[DistributedVolume]):
+        """This rank's slab of every channel interleaved in one
+        :class:`lscem.volume.ChannelVolume` (``z_offset`` and ``global_nz`` the slab's),
+        what the one-launch alpha render reads. Built once per list of channels and
+        kept (the renderer keeps its device copy with it)."""
+        from ..volume import ChannelVolume
+
+        key = tuple(id(dv) for dv in dvols)
+        got = self._channel_volumes.get(key)
+        if got is None:
+            v0 = dvols[0].volume
+            cv = ChannelVolume(np.stack([dv.volume.data for dv in dvols]), v0.spacing,
+                               z_offset=v0.z_offset, global_nz=v0.global_nz)
+            # the DistributedVolumes are held with it, so that their ids stay theirs
+            got = self._channel_volumes[key] = (list(dvols), cv)
+        return got[1]
+
     def _channel_partials(self, dvols, view, mode, settings, ert, shading) -> list:
-        """This rank's partial image(s) of its slab: the grey modes (and alpha with one
-        channel) one Frame per channel, each its own launch.  The partials that
-        travel are these, side by side (:func:`stack_partials`).  Alpha with several
-        channels, once the kernels merge channels per sample, is one Frame here whose
-        partial is the merged premultiplied RGBA, composited by the ordinary ``over``
-        swap -- :func:`lscem.multichannel.check_mode` refuses it until then."""
+        """This rank's partial image(s) of its slab.  The grey modes (and alpha with one
+        channel): one Frame per channel, each its own launch (:data:`CHANNEL_PATH`).
+        Alpha with several channels: one launch of the slab's :meth:`channel_volume`
+        with every channel's transfer function and colour (:data:`ALPHA_CHANNEL_PATH`),
+        split as :func:`lscem.multichannel.split_frame` splits it -- one Frame per
+        channel, each holding the one merged premultiplied RGBA partial and its share
+        of the launch's time.  The partials that travel are :func:`_travelling`'s."""
+        if mode == "alpha" and len(dvols) > 1:
+            from ..multichannel import split_frame
+
+            frame = self.renderer.render(self.channel_volume(dvols), view, mode, ert=ert,
+                                         tf=[s.tf for s in settings],
+                                         colours=settings.colours)
+            return split_frame(frame, len(dvols))
         frames = []
         for s, dv in zip(settings, dvols):
             kw: dict = {"ert": ert}
@@ -875,9 +907,15 @@ class MPIRenderer:
         :func:`lscem.multichannel.render_channels` does (:func:`lscem.colour.composite`
         with the same resolved settings, :meth:`channel_settings`).
 
+        Alpha with several channels: every rank renders its slab of all channels in
+        one launch (:meth:`channel_volume`, the per-channel transfer functions and
+        colours of :meth:`channel_settings`), its one merged premultiplied RGBA partial
+        goes through the ordinary alpha swap (``over``, front to back), and the root's
+        picture is :func:`lscem.colour.composite` of the merged image, as one process's
+        (:data:`ALPHA_CHANNEL_PATH`; every frame of ``frames`` holds the merged image).
+
         Parameters are those of :func:`lscem.multichannel.render_channels`; ``dvols``
-        from :meth:`distribute_channels`. Alpha takes one channel only until the
-        kernels merge channels per sample (RenderError on every rank alike).
+        from :meth:`distribute_channels`.
         """
         from ..colour import composite as blend
         from ..multichannel import check_mode
@@ -890,10 +928,13 @@ class MPIRenderer:
                                           f"{', '.join(OPERATOR_FOR_MODE)}"))
         try:
             check_mode(mode, len(dvols))
-            if mode == "alpha" and len(dvols) > 1:
-                raise RenderError(MPI_ALPHA_CHANNELS.format(n=len(dvols)))
+            if shading is not None and mode == "alpha" and len(dvols) > 1:
+                # one launch, as one process renders it: no per-channel gradients
+                self.renderer.params_for(mode, dvols[0].dtype, shade=True,
+                                         channels=len(dvols))
         except RenderError as e:
             raise _collective(e)
+        path = channel_path(mode, len(dvols))
         ert = ERT_DEFAULT if ert is None else ert
         settings = self.channel_settings(dvols, mode, settings)
         t1 = time.perf_counter()
@@ -908,7 +949,9 @@ class MPIRenderer:
         op = OPERATOR_FOR_MODE[mode]
         order = visibility_order(dvols[0].bounds, float(g.z_order))
         t2 = time.perf_counter()
-        result, cst = composite(self.comm, stack_partials([f.partial for f in locs]), op,
+        # alpha with several channels: the one merged partial; else every channel's
+        travelling = [locs[0].partial] if path == ALPHA_CHANNEL_PATH else [f.partial for f in locs]
+        result, cst = composite(self.comm, stack_partials(travelling), op,
                                 order=order, root=self.root, timeout=self.timeout,
                                 abort=self.abort, overwrite_input=True, return_stats=True)
         composite_ms = (time.perf_counter() - t2) * 1e3
@@ -924,13 +967,13 @@ class MPIRenderer:
                 "gather_bytes_received": cst.gather_bytes_received,
                 "params_ms": (t1 - t0) * 1e3}
         ranks = self.msg.to_root(mine, self.root, _TAG_STATS, "the statistics") if stats else None
-        parts = unstack_partials(result, len(locs)) if self.rank == self.root else None
+        parts = unstack_partials(result, len(travelling)) if self.rank == self.root else None
         frames = []
         for c, (s, loc) in enumerate(zip(settings, locs)):
             image = depth = partial = None
             samples = loc.samples
             if parts is not None:
-                partial = parts[c]
+                partial = parts[c if len(travelling) > 1 else 0]
                 image, depth = finish(mode, partial, shaded=shading is not None)
                 if ranks is not None:
                     samples = sum(r["channel_samples"][c] for r in ranks)
@@ -954,7 +997,7 @@ class MPIRenderer:
         return MPIChannelFrame(mode=mode, frames=frames, settings=settings, rgb=rgb, rgb8=rgb8,
                                order=order, operator=op, composite=cst, render_ms=render_ms,
                                kernel_ms=kernel_ms, composite_ms=composite_ms,
-                               frame_ms=frame_ms, ranks=ranks)
+                               frame_ms=frame_ms, ranks=ranks, path=path)
 
 
 def render_mpi(comm, data, spacing, view, mode: str = "mip", *, timeout=DEFAULT_TIMEOUT,
