@@ -2,14 +2,18 @@
 ``mpiexec ... lscem render --mpi --channels``).
 
 One ``mpiexec`` launch per rank count (2, 4) renders 2- and 3-channel stacks (uneven slabs:
-24 and 20 slices) in the grey modes and four views (``mpi_scripts/channels_check.py``); the
+24 and 20 slices) in the grey modes and alpha, four views (``mpi_scripts/channels_check.py``); the
 test renders the same in this process with :func:`lscem.multichannel.render_channels` and
 compares to the standard of tests/test_mpi_render.py: per channel 1e-5 of the value range,
 exact sample counts and hit masks (every sample taken by exactly one rank); the resolved
 settings (default windows, Otsu thresholds) exactly; the composited partial of each
 channel bit for bit that of the channel rendered alone over MPI (one swap carrying all
 channels is C swaps); the blend against a float64 blend written here from the rule in
-lscem.colour's docstring.
+lscem.colour's docstring. Alpha with several channels (each rank one launch of its slab's
+channels merged per sample, one RGBA partial through the alpha swap) against the
+single-process one-launch render to the one-channel MPI alpha standard: 1e-5 absolute
+with ``ert > 1``, plus ``1 - ert`` with early termination; the 8-bit picture within one
+level; the resolved transfer functions equal; one image's bytes in the swap.
 """
 
 from __future__ import annotations
@@ -131,16 +135,47 @@ def references(data_dir, runtime):
     return refs
 
 
+@pytest.fixture(scope="module")
+def alpha_references(data_dir, runtime):
+    """Single-process one-launch alpha renders (lscem.multichannel.render_channels of
+    the channels interleaved, merged per sample) of every alpha case: key -> ChannelFrame."""
+    r = Renderer(runtime=runtime)
+    refs = {}
+    for name in ("c2", "c3"):
+        data = np.load(data_dir / f"{name}.npy").transpose(1, 0, 2, 3)
+        vols = [lscem.Volume(np.ascontiguousarray(d), cc.SPACING[name]) for d in data]
+        for vi in range(len(cc.VIEWS)):
+            for ert in cc.ALPHA_ERTS:
+                kw = {} if ert is None else {"ert": ert}
+                refs[f"{name}/alpha/{vi}/{ert}"] = render_channels(
+                    r, vols, cc.view(vi), "alpha", cc.alpha_settings_for(name), **kw)
+    return refs
+
+
+@pytest.fixture(scope="module")
+def mpi_runs(data_dir, tmp_path_factory):
+    """channels_check.py on 2 and 4 ranks: p -> (npz, meta)."""
+    runs = {}
+
+    def run(p):
+        if p not in runs:
+            out = tmp_path_factory.mktemp(f"channels-{p}") / "out.npz"
+            code, so, se = _mpiexec(p, [sys.executable, SCRIPTS / "channels_check.py",
+                                        data_dir, out], timeout=200.0)
+            assert code == 0, f"rc={code}\nstdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
+            got = np.load(out)
+            runs[p] = (got, json.loads(str(got["meta"])))
+        return runs[p]
+
+    return run
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("p", [2, 4])
-def test_mpi_channels_equal_single_process(p, data_dir, references, tmp_path):
-    out = tmp_path / f"channels-{p}.npz"
-    code, so, se = _mpiexec(p, [sys.executable, SCRIPTS / "channels_check.py", data_dir, out],
-                            timeout=150.0)
-    assert code == 0, f"rc={code}\nstdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
-    got = np.load(out)
-    meta = json.loads(str(got["meta"]))
-    assert meta["p"] == p and set(meta["settings"]) == set(references)
+def test_mpi_channels_equal_single_process(p, references, alpha_references, mpi_runs):
+    got, meta = mpi_runs(p)
+    assert meta["p"] == p
+    assert set(meta["settings"]) == set(references) | set(alpha_references)
     # uneven slabs: 23 and 19 cells over p ranks
     for name, nz in (("c2", 24), ("c3", 20)):
         cells = [b[1] - b[0] for b in meta["bounds"][name]]
@@ -200,8 +235,98 @@ def test_mpi_channels_equal_single_process(p, data_dir, references, tmp_path):
     errs = meta["errors_all_ranks"]
     assert len(errs) == p
     for e in errs:
-        assert "mode alpha with 3 channels" in e["alpha"]
+        assert "shading takes one channel" in e["alpha_shade"]
         assert "2 channel setting(s) for 3 distributed channel(s)" in e["count"]
+
+
+@pytest.fixture(scope="module")
+def alpha_one_refs(data_dir, runtime, alpha_references):
+    """key -> each channel of the alpha case rendered alone in one process (one-channel
+    alpha with the transfer function the merged render used)."""
+    from lscem.render import ERT_DEFAULT
+
+    r = Renderer(runtime=runtime)
+    refs = {}
+    for key, ref in alpha_references.items():
+        name, _, vi, ert = key.split("/")
+        data = np.load(data_dir / f"{name}.npy").transpose(1, 0, 2, 3)
+        refs[key] = [r.render(lscem.Volume(np.ascontiguousarray(d), cc.SPACING[name]),
+                              cc.view(int(vi)), "alpha", tf=st.tf,
+                              ert=ERT_DEFAULT if ert == "None" else float(ert))
+                     for d, st in zip(data, ref.settings)]
+    return refs
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("p", [2, 4])
+def test_mpi_alpha_channels_equal_single_process(p, alpha_references, alpha_one_refs,
+                                                 mpi_runs):
+    """Alpha with 2 and 3 channels: each rank one launch of its slab's channels merged
+    per sample, the one RGBA partial through the alpha swap; the composite equals the
+    single-process one-launch render to the one-channel MPI alpha standard
+    (tests/test_mpi_render.py: 1e-5 absolute with ert > 1, plus 1 - ert with early
+    termination), the 8-bit picture within one level."""
+    from lscem.colour import composite as blend
+    from lscem.render import ERT_DEFAULT
+
+    got, meta = mpi_runs(p)
+    one_refs = alpha_one_refs
+    worst_one: dict = {}
+    for name, nz in (("c2", 24), ("c3", 20)):       # uneven slabs
+        cells = [b[1] - b[0] for b in meta["bounds"][name]]
+        assert sum(cells) == nz - 1 and len(cells) == p and len(set(cells)) == 2, cells
+    worst = {}
+    for key, ref in alpha_references.items():
+        ert = key.split("/")[3]
+        n = len(ref.frames)
+        img, par = got[key + "/img"], got[key + "/par"]
+        want = ref.frames[0].image
+        assert img.dtype == np.float32 and img.shape == want.shape == want.shape[:2] + (4,), key
+        np.testing.assert_array_equal(par, img)                  # alpha's image is its partial
+        assert int(got[key + "/n"]) == ref.samples > 0, key      # no sample lost or doubled
+        # the one-channel standard, on this case: 1e-5, or what each channel alone over
+        # MPI differs from it alone in one process where this data and view take more
+        # (float32 positions of each slab's march: c2 from view 3 reaches 1.1e-5)
+        one_err = max(float(np.max(np.abs(got[f"{key}/{c}/one"].astype(np.float64)
+                                          - one_refs[key][c].image))) for c in range(n))
+        base = max(TOL, one_err)
+        tol = base if ert == "2.0" else (1.0 - ERT_DEFAULT) + base
+        err = float(np.max(np.abs(img.astype(np.float64) - want)))
+        assert err <= tol, f"{key}: alpha max abs error {err:.3g} > {tol:.3g}"
+        worst[ert] = max(worst.get(ert, 0.0), err)
+        worst_one[ert] = max(worst_one.get(ert, 0.0), one_err)
+        # the defaults (each channel's ramp from the whole channel) are one process's
+        assert meta["settings"][key] == ref.settings.as_dict(), key
+        # the picture: the blend rule of the root's merged image, within a level of one
+        # process's
+        rgb, rgb8 = blend("alpha", img, ref.settings)
+        np.testing.assert_array_equal(got[key + "/rgb"], rgb, err_msg=key)
+        np.testing.assert_array_equal(got[key + "/rgb8"], rgb8, err_msg=key)
+        assert np.abs(got[key + "/rgb8"].astype(int) - ref.rgb8).max() <= 1, key
+        sw = meta["swap"][key]
+        assert sw["path"] == "one launch (CHANNELS=C), merged RGBA" and sw["operator"] == "over"
+        assert sw["channel_samples"] == [f.samples for f in ref.frames], key
+        # one launch per rank, its time shared by the channels
+        assert all(len(ms) == n and len(set(ms)) == 1 for ms in sw["channel_kernel_ms"]), key
+        # ONE RGBA image travels (not C side by side)
+        h, w = want.shape[:2]
+        assert sw["bytes_sent"] == [w * 16 * _rows_sent(p, r, h, meta["order"][key])
+                                    for r in range(p)], key
+    assert meta["order"]["c2/alpha/2/2.0"] == list(range(p))[::-1]      # from below
+    assert meta["order"]["c3/alpha/1/None"] == list(range(p))
+    print(f"p={p} alpha worst: merged {worst}, one channel alone {worst_one}")
+
+
+def test_alpha_channel_cases_are_not_vacuous(alpha_references):
+    for key, ref in alpha_references.items():
+        a = ref.frames[0].image[..., 3]
+        assert a.max() > 0.3 and (a < 0.99).any(), key
+        rgb8 = ref.rgb8
+        if key.startswith("c2"):                  # green and magenta both show
+            assert rgb8[..., 1].max() > 50 and rgb8[..., 0].max() > 50, key
+    # the transfer functions used are recorded: the defaults resolved, the given kept
+    assert all(t is not None for ref in alpha_references.values() for t in ref.settings.tfs)
+    assert alpha_references["c3/alpha/0/2.0"].settings.tfs[1].lo == 0.3
 
 
 # ----------------------------------------------------------------------- CLI
@@ -289,11 +414,68 @@ def test_cli_channels_npy_nearest_four_ranks(data_dir, tmp_path, capsys):
         np.testing.assert_allclose(got[1, k][hit], ref[1, k][hit], rtol=1e-6)
 
 
+@pytest.mark.mpi
+def test_cli_channels_alpha_tiff_png_json(two_tif, tmp_path, capsys):
+    """``render --mpi --channels 0,1 --mode alpha`` on 2 ranks: the picture within one
+    level of one process's (default early termination: up to 1 - ert in the floats), the
+    same record fields and settings (each channel's default ramp from the whole channel)."""
+    from skimage.io import imread
+
+    from lscem.cli import main
+
+    common = ["--channels", "0,1", "--mode", "alpha", "--size", "34x30", "--rotate",
+              "30,20,0", "--json"]
+    code, so, se = _cli(2, two_tif, "-o", tmp_path / "mpi.png", *common)
+    assert code == 0, f"stdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
+    lines = [ln for ln in so.splitlines() if ln.strip()]
+    assert len(lines) == 1, so
+    rec = json.loads(lines[0])
+    capsys.readouterr()
+    assert main(["render", str(two_tif), "-o", str(tmp_path / "one.png"), *common]) == 0
+    one = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rec["settings"] == one["settings"]
+    assert all(c["tf"] is not None for c in rec["settings"]["channels"])
+    assert rec["blend"] == one["blend"] == "alpha (merged per sample)"
+    assert rec["channel_path"] == "one launch (CHANNELS=C), merged RGBA"
+    assert rec["operator"] == "over" and rec["ranks"] == 2 and rec["n_channels"] == 2
+    assert rec["samples"] == one["samples"]
+    assert rec["params"]["CHANNELS"] == 2
+    a = imread(tmp_path / "mpi.png").astype(int)
+    b = imread(tmp_path / "one.png").astype(int)
+    assert a.shape == b.shape == (30, 34, 3) and np.abs(a - b).max() <= 1
+    assert a[..., 1].max() > 50 and a[..., 0].max() > 50       # green and magenta
+
+
+@pytest.mark.mpi
+def test_cli_channels_alpha_npy_four_ranks_from_below(data_dir, tmp_path, capsys):
+    """4 ranks, 3 memory-mapped channels, a transfer function per channel, from below:
+    the merged RGBA floats to the MPI alpha standard, the PNG within one level."""
+    from lscem.cli import main
+    from lscem.render import ERT_DEFAULT
+
+    src = data_dir / "c3.npy"
+    common = ["--channels", "2,0,1", "--mode", "alpha", "--spacing", "1.5,0.6,0.6",
+              "--tf", "0.2,0.9", "--tf", "0.3,0.8,0.2", "--tf", "0.25,0.95,0.1",
+              "--colors", "cyan,yellow,red", "--size", "40x32", "--rotate", "200,30,10"]
+    for ext in ("npy", "png"):
+        code, so, se = _cli(4, src, "-o", tmp_path / f"mpi.{ext}", *common)
+        assert code == 0, f"stdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
+        assert main(["render", str(src), "-o", str(tmp_path / f"one.{ext}"), *common]) == 0
+    got, ref = np.load(tmp_path / "mpi.npy"), np.load(tmp_path / "one.npy")
+    assert got.shape == ref.shape == (32, 40, 4) and ref[..., 3].max() > 0.3
+    assert np.max(np.abs(got.astype(np.float64) - ref)) <= (1.0 - ERT_DEFAULT) + TOL
+    from skimage.io import imread
+
+    a = imread(tmp_path / "mpi.png").astype(int)
+    b = imread(tmp_path / "one.png").astype(int)
+    assert a.shape == b.shape == (32, 40, 3) and np.abs(a - b).max() <= 1
+
+
 CLI_ERRORS = [
     # (ranks, arguments, expected in stderr)
     (2, ["TIF", "--channels", "0,5"], "channel 5 out of range"),
     (4, ["NPY", "--spacing", "1,1,1", "--channels", "0,3"], "out of range"),
-    (2, ["TIF", "--channels", "0,1", "--mode", "alpha"], "mode alpha with 2 channels"),
+    (2, ["TIF", "--channels", "0,1", "--mode", "alpha", "--shade"], "--shade"),
     (2, ["TIF", "--channels", "0,1", "--colors", "red"], "--colors gives 1 colour(s) for 2"),
     (2, ["TIF", "--channels", "0,1", "--window", "0,1", "--window", "0,2", "--window", "0,3"],
      "--window given 3 times for 2 channel(s)"),

@@ -12,8 +12,12 @@ partial (``par``), the depth (``dep``, where the mode has one) and the sample co
 (``n``), the blend (``rgb``, ``rgb8``) and the settings used (``meta``); and, to check
 that one swap of all channels is C swaps of one channel, the composited partial of each
 channel rendered alone over MPI with the same parameters (``one``). The error cases
-(alpha with 2 channels, settings for the wrong number of channels) are raised alike on
-every rank; every rank's message is gathered.
+(shaded alpha with several channels, settings for the wrong number of channels) are raised alike on
+every rank; every rank's message is gathered. Alpha with several channels (every default
+for c2; colours and one transfer function given for c3; ``ert`` 2 and the default) stores
+the merged image (``img``), its composited partial (``par``), the samples of all channels
+(``n``), the blend, the settings and the swap's path, operator and bytes, and each
+channel rendered alone over MPI with its transfer function (``C/one``).
 """
 
 import argparse
@@ -47,6 +51,21 @@ def settings_for(name):
     return ChannelSettings.build([0, 1, 2], colours=["cyan", "#ff8000", "grey"],
                                  windows=[None, (0.2, 0.7), None],
                                  thresholds=[None, 0.45, None])
+
+
+#: alpha's early termination: off (the composite equals one process's to rounding) and
+#: the default (a slab behind an opaque one renders on: up to 1 - ert)
+ALPHA_ERTS = (2.0, None)
+
+
+def alpha_settings_for(name):
+    """c2: every default (each channel's default ramp, the default colours); c3: colours
+    and one transfer function given, the others default."""
+    if name == "c2":
+        return None
+    return ChannelSettings.build([0, 1, 2], colours=["cyan", "#ff8000", "grey"],
+                                 tfs=[None, lscem.TransferFunction.ramp(0.3, 0.8, opacity=0.2,
+                                                                        colour="grey"), None])
 
 
 def view(i):
@@ -98,11 +117,40 @@ def main():
                     "bytes_sent": [r["bytes_sent"] for r in cf.ranks],
                     "path": cf.path, "samples": cf.samples,
                     "channel_samples": cf.channel_samples}
+            # alpha: every rank one launch of its slab's channels merged per sample, one
+            # RGBA partial through the alpha swap; without and with early termination
+            for ert in ALPHA_ERTS:
+                cf = mr.render_channels(dvs, view(vi), "alpha", alpha_settings_for(name),
+                                        ert=ert)
+                # each channel alone over MPI (one-channel alpha, its transfer function):
+                # the one-channel standard's own error on this case
+                ones = [mr.render(dv, view(vi), "alpha", stats=False, tf=s.tf, ert=ert)
+                        for s, dv in zip(cf.settings, dvs)]
+                key = f"{name}/alpha/{vi}/{ert}"
+                if rank != 0:
+                    assert cf.rgb is None and cf.images is None
+                    continue
+                f = cf.frames[0]
+                assert all(np.array_equal(g.partial, f.partial) for g in cf.frames)  # one merged
+                out[key + "/img"] = f.image
+                out[key + "/par"] = f.partial
+                out[key + "/n"] = np.int64(cf.samples)
+                for c, one in enumerate(ones):
+                    out[f"{key}/{c}/one"] = one.image
+                out[key + "/rgb"] = cf.rgb
+                out[key + "/rgb8"] = cf.rgb8
+                meta["settings"][key] = cf.settings.as_dict()
+                meta["order"][key] = cf.order
+                meta.setdefault("swap", {})[key] = {
+                    "bytes_sent": [r["bytes_sent"] for r in cf.ranks],
+                    "path": cf.path, "samples": cf.samples, "operator": cf.operator,
+                    "channel_samples": cf.channel_samples,
+                    "channel_kernel_ms": [r["channel_kernel_ms"] for r in cf.ranks]}
     # error cases, raised alike on every rank
     try:
-        mr.render_channels(dvs, view(0), "alpha")
+        mr.render_channels(dvs, view(0), "alpha", shading=lscem.Shading())
     except lscem.RenderError as e:
-        meta["errors"]["alpha"] = str(e)
+        meta["errors"]["alpha_shade"] = str(e)
     try:
         mr.render_channels(dvs, view(0), "mip", ChannelSettings.build([0, 1]))
     except lscem.RenderError as e:
