@@ -3,7 +3,9 @@ lscem.cluster.online.MPIChannelAccumulator).
 
 ``mpi_scripts/acquire_channels_check.py`` runs, on 2 and 4 ranks, 2-channel cases of the
 grey modes x 2 views (oblique, from below), coalesced updates, a view change, a given and
-a resolved nearest threshold, default windows and shading, growing a 9-slice 40x32
+a resolved nearest threshold, default windows, and alpha (each rank one ChannelVolume
+merged per sample, one RGBA partial through the alpha swap; ert 2 and the default, a
+view change), growing a 9-slice 40x32
 volume per channel one batch at a time. The test replays each case with a
 single-process :class:`lscem.multichannel.ChannelAccumulator` and compares, to the
 standard of tests/test_mpi_acquire.py for one channel: each channel's image within 1e-5
@@ -93,6 +95,8 @@ def _compare(name, step, ref, got):
     pars = got[f"{name}/{step}/par"]
     assert int(got[f"{name}/{step}/nz"]) == nz_ref, (name, step)
     assert imgs.shape == imgs_ref.shape and pars.shape == pars_ref.shape, (name, step)
+    if mode == "alpha":
+        return _compare_alpha(name, step, ref, got)
     worst = 0.0
     for c in range(imgs_ref.shape[0]):
         img, img_ref, par, par_ref = imgs[c], imgs_ref[c], pars[c], pars_ref[c]
@@ -117,6 +121,26 @@ def _compare(name, step, ref, got):
     return worst
 
 
+def _compare_alpha(name, step, ref, got):
+    """Alpha: every channel's update holds the one merged RGBA image; to the one-channel
+    online standard (tests/test_mpi_acquire.py): 1e-5 absolute with ert > 1, plus
+    1 - ert with the default early termination."""
+    from lscem.render import ERT_DEFAULT
+
+    imgs_ref, _, rgb8_ref, _ = ref
+    imgs = got[f"{name}/{step}/img"]
+    assert imgs.shape[-1] == 4 and imgs.shape[0] == 2, (name, step)
+    for c in range(1, imgs.shape[0]):
+        np.testing.assert_array_equal(imgs[c], imgs[0])           # one merged image
+    tol = TOL if "each" in name or "batch" in name else (1.0 - ERT_DEFAULT) + TOL
+    err = float(np.max(np.abs(imgs[0].astype(np.float64) - imgs_ref[0])))
+    assert err <= tol, f"{name} step {step}: alpha max abs error {err:.3g} > {tol:.3g}"
+    rgb8 = got[f"{name}/{step}/rgb8"]
+    assert rgb8.shape == rgb8_ref.shape and rgb8.dtype == np.uint8
+    assert np.abs(rgb8.astype(int) - rgb8_ref.astype(int)).max() <= 1, f"{name} {step} blend"
+    return err
+
+
 # ----------------------------------------------------------------------- MPI
 
 
@@ -133,17 +157,23 @@ def test_mpi_channel_accumulation_equals_single_process(p, cstack, references, t
     meta = json.loads(str(got["meta"]))
     assert meta["p"] == p and meta["spec_channels"] == 2
     assert meta["report"]["channels"] == 2
-    assert meta["report"]["channel_path"] == "per-channel launches"
+    assert meta["report"]["channel_path"] == "one launch (CHANNELS=C), merged RGBA"  # last: alpha
+    assert meta["paths"]["mip/0/each"] == "per-channel launches"
+    assert all(meta["paths"][n] == "one launch (CHANNELS=C), merged RGBA"
+               for n in refs if n.startswith("alpha"))
     worst = {}
     for name, steps in refs.items():
         assert meta["bounds"][name] == [list(b) for b in online_bounds(NZ, p)]
         assert meta["settings"][name] == settings[name], name
         for i, ref in enumerate(steps):
-            m = name.split("/")[0]
+            m = name.split("/")[0] + ("-ert" if name == "alpha/2/view" else "")
             worst[m] = max(worst.get(m, 0.0), _compare(name, i, ref, got))
         # every rank reported both channels' kernel times
         assert all(len(r["channel_kernel_ms"]) == 2 and r["error"] is None
                    for r in meta["ranks"][name])
+        # the partial that travels: one (H, W, 4) RGBA image for alpha, C side by side
+        h, w = refs[name][0][0].shape[1:3]
+        assert meta["partial_shape"][name] == [h, (1 if name.startswith("alpha") else 2) * w, 4]
     # from below the deep slab is in front
     assert meta["order"]["mip/1/each"] == list(range(p))[::-1]
     assert meta["order"]["mip/0/each"] == list(range(p))
@@ -160,6 +190,9 @@ def test_channel_cases_are_not_vacuous(references):
     for name, steps in refs.items():
         imgs, pars, rgb8, _ = steps[-1]
         assert rgb8[..., 0].max() > 0 and rgb8[..., 1].max() > 0, name  # both channels show
+        if name.startswith("alpha"):
+            assert imgs[0][..., 3].max() > 0.3, name                      # merged, opaque
+            continue
         assert not np.array_equal(imgs[0], imgs[1]), name                # and they differ
         if name.startswith("nearest"):
             assert (pars[:, ..., 2] > 0).any(), name
@@ -265,9 +298,66 @@ def test_cli_acquire_mpi_channels_coalesced_and_backfilled(two_tif, tmp_path):
         assert np.abs(_live(out, k) - _live(tmp_path / "one", k)).max() <= 1, k
 
 
+@pytest.fixture(scope="module")
+def single_alpha(two_tif, tmp_path_factory):
+    """The single-process ``lscem acquire --channels 0,1 --mode alpha``."""
+    from lscem.cli import main
+
+    out = tmp_path_factory.mktemp("one_alpha") / "one"
+    assert main(["acquire", "--source", str(two_tif), *TINY, *ALPHA, "--interval", "0.05",
+                 "--quiet", "--out", str(out)]) == 0
+    return out
+
+
+#: alpha's transfer functions given: left out, each channel's default ramp comes from the
+#: slices present at the first update, which the cadence decides (as in one process)
+ALPHA = ["--mode", "alpha", "--tf", "1700,3400", "--tf", "2100,3900,0.2"]
+
+
+@pytest.mark.mpi
+def test_cli_acquire_mpi_channels_alpha_equals_one_process(two_tif, single_alpha, cstack,
+                                                           tmp_path):
+    """``acquire --mpi --channels 0,1 --mode alpha`` on 2 ranks: each rank one
+    ChannelVolume of its slab, one merged RGBA partial per update through the alpha swap;
+    the recording voxel-equal, every live image and the final one within one level of
+    the single-process session's, the same settings."""
+    _, data = cstack
+    out = tmp_path / "mpi"
+    code, so, se = _acquire(2, out, *ALPHA, "--interval", "0.05", "--no-backfill",
+                            source=two_tif)
+    assert code == 0, f"stdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
+    assert "MPI: 2 ranks" in so and "channels 0,1" in so
+    np.testing.assert_array_equal(read_channels(out / "recording.tif").data, data)
+    np.testing.assert_array_equal(read_channels(out / "recording.tif").data,
+                                  read_channels(single_alpha / "recording.tif").data)
+    rep = json.loads((out / "session.json").read_text())
+    one = json.loads((single_alpha / "session.json").read_text())
+    assert rep["error"] is None and rep["render_error"] is None and rep["totals"]["complete"]
+    assert rep["channels"] == one["channels"]
+    m = rep["mpi"]
+    assert m["channels"] == 2 and m["operator"] == "over"
+    assert m["channel_path"] == "one launch (CHANNELS=C), merged RGBA"
+    assert m["error"] is None and not m["aborted"]
+    assert sorted(s["index"] for s in m["per_slice"]) == list(range(NZ))
+    # one RGBA image in the swap: (H, W, 4) float32, not two side by side
+    h, w = 32, 40
+    assert all(sum(r["bytes_sent"] for r in u["ranks"]) == h * w * 16 for u in m["log"]), \
+        [sum(r["bytes_sent"] for r in u["ranks"]) for u in m["log"]]
+    made = sorted(int(f.stem[4:]) for f in (out / "slices").glob("acc-*.png"))
+    assert NZ in made and len(made) >= 3, made
+    for k in made:
+        assert np.abs(_live(out, k) - _live(single_alpha, k)).max() <= 1, k
+    last = _live(out, NZ)
+    assert last[..., 1].max() > 50 and last[..., 0].max() > 50          # green and magenta
+    for name in ("overview.png", "montage.png"):
+        with Image.open(out / name) as a, Image.open(single_alpha / name) as b:
+            assert a.size == b.size
+            assert np.abs(np.asarray(a, int) - np.asarray(b, int)).max() <= 1, name
+
+
 CLI_ERRORS = [
     # checked on every rank at start-up
-    (2, ["--mode", "alpha"], "mode alpha with 2 channels"),
+    (2, ["--mode", "alpha", "--shade"], "--shade takes one channel"),
     (4, ["--colors", "green"], "--colors gives 1 colour(s) for 2 channel(s)"),
     (2, ["--window", "0,10", "--window", "0,20", "--window", "0,30"],
      "--window given 3 times for 2 channel(s)"),

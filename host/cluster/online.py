@@ -65,10 +65,11 @@ import numpy as np
 from ..accumulate import Accumulator, AccumUpdate
 from ..render import ERT_DEFAULT, RenderError, finish
 from ..view import View, ray_geometry
-from ..volume import Volume
+from ..volume import ChannelVolume, Volume
 from .compositing import ClusterError, abort_job, composite, empty_image
 from .decompose import slab_bounds, visibility_order
-from .render import CHANNEL_PATH, OPERATOR_FOR_MODE, _Messenger, stack_partials, unstack_partials
+from .render import (OPERATOR_FOR_MODE, _Messenger, channel_path, stack_partials,
+                     unstack_partials)
 
 __all__ = ["SlabAccumulator", "MPIAccumulator", "MPIChannelAccumulator", "OnlineRoot", "serve", "online_bounds",
            "DEFAULT_IDLE_TIMEOUT"]
@@ -131,7 +132,27 @@ class _Slab:
         # shaded: each slab also holds one ghost slice either side (its gradients read
         # them) and composites only its own samples, (z0, z1]
         self.shaded = spec["kw"].get("shading") is not None
-        if self.z_range is not None:
+        #: alpha with several channels: one interleaved ChannelVolume and one
+        #: accumulator for all channels (one launch, merged per sample, one RGBA partial)
+        self.merged = self.mode == "alpha" and self.n_channels > 1
+        if self.z_range is not None and self.merged:
+            z0, z1 = self.z_range
+            g0, g1 = self._held(rank)
+            try:
+                vol = ChannelVolume.growing(self.shape_yx, g1 - g0 + 1, np.dtype(spec["dtype"]),
+                                            self.spacing, channels=self.n_channels,
+                                            z_offset=g0, global_nz=self.nz_total)
+                self.volumes.append(vol)
+                self.accs.append(SlabAccumulator(
+                    renderer, vol, spec["view"], self.mode,
+                    z_limits=(z0, z1) if self.shaded else None,
+                    tf=[c.get("tf") for c in chan_kw], colours=spec["colours"],
+                    **{k: v for k, v in spec["kw"].items() if k != "tf"}))
+            except BaseException:
+                self.close()
+                raise
+            self.volume, self.acc = self.volumes[0], self.accs[0]
+        elif self.z_range is not None:
             z0, z1 = self.z_range
             g0, g1 = self._held(rank)
             try:
@@ -160,7 +181,7 @@ class _Slab:
                               "above the first slice or below the last")
         self.order = visibility_order(allb, float(g.z_order))
         w, h = view.size
-        self.empty = empty_image((h, self.n_channels * w, 4), self.op)
+        self.empty = empty_image((h, (1 if self.merged else self.n_channels) * w, 4), self.op)
         self._partial = self.empty
 
     @property
@@ -199,13 +220,20 @@ class _Slab:
             raise RenderError(f"rank {self.rank}: got slices of shape {data.shape} for "
                               f"{self.n_channels} channel(s)")
         for s in planes:
-            for vol, plane in zip(self.volumes, s):
-                vol.append(plane)
+            if self.merged:
+                self.volume.append(s)               # every channel of the slice at once
+            else:
+                for vol, plane in zip(self.volumes, s):
+                    vol.append(plane)
         return self._did([a.update() for a in self.accs])
 
     def _did(self, ups: list) -> float:
         self._keep(ups)
-        self.channel_ms = [float(u.kernel_ms) for u in ups]
+        if self.merged:
+            # one launch for all channels: each its share, as split_frame gives it
+            self.channel_ms = [float(ups[0].kernel_ms) / self.n_channels] * self.n_channels
+        else:
+            self.channel_ms = [float(u.kernel_ms) for u in ups]
         return float(sum(self.channel_ms))
 
     def set_view(self, view: View) -> float:
@@ -614,12 +642,13 @@ class MPIChannelAccumulator(MPIAccumulator):
 
     @property
     def n_images(self) -> int:
-        """Partial images per rank and update: one per channel (grey modes)."""
-        return self.n_channels
+        """Partial images per rank and update: one per channel (grey modes), one merged
+        RGBA image (alpha with several channels)."""
+        return 1 if self.mode == "alpha" and self.n_channels > 1 else self.n_channels
 
     @property
     def path(self) -> str:
-        return CHANNEL_PATH
+        return channel_path(self.mode, self.n_channels)
 
     @property
     def settings(self):
@@ -660,7 +689,7 @@ class MPIChannelAccumulator(MPIAccumulator):
     def _init_spec(self) -> dict:
         spec = super()._init_spec()
         spec.update(n_channels=self.n_channels, channel_kw=self._channel_kw,
-                    path=self.path)
+                    path=self.path, colours=np.asarray(self.settings.colours).tolist())
         return spec
 
     def _new_slices(self, k0: int, k1: int) -> np.ndarray:
@@ -675,7 +704,9 @@ class MPIChannelAccumulator(MPIAccumulator):
         parts = unstack_partials(composited, self.n_images)
         full = kind == "view" or not self.exact
         ups = []
-        for c, part in enumerate(parts):
+        for c in range(self.n_channels):
+            # alpha with several channels: every channel's update holds the merged image
+            part = parts[c if self.n_images > 1 else 0]
             image, depth = finish(self.mode, part, shaded=shading_of(self))
             ms = max(r["channel_kernel_ms"][c] for r in ranks)
             ups.append(AccumUpdate(slices=slices, kernel_ms=ms, image=image, partial=part,

@@ -47,8 +47,15 @@ def cases(nz):
                 {}, [3, 1, 4, 1], {}))
     # windows left unset: each channel's own range from the first update's slices
     out.append(("mip/0/defaultwin", "mip", 0, {}, {}, [2] + [1] * (nz - 2), {}))
-    out.append(("nearest/0/shaded", "nearest", 0, {"windows": full},
-                {"shading": lscem.Shading()}, [1] * nz, {}))
+    # (no shaded case: one process's ChannelAccumulator refuses shading with several
+    # channels -- one launch, no per-channel gradients -- so there is no reference)
+    # alpha: one ChannelVolume and one accumulator per rank, merged per sample, one RGBA
+    # partial through the alpha swap; each channel's default ramp resolved on rank 0
+    out.append(("alpha/0/each", "alpha", 0, {}, {"ert": 2.0}, [1] * nz, {}))
+    out.append(("alpha/1/batch", "alpha", 1, {"colours": ["cyan", "#ff8000"]}, {"ert": 2.0},
+                [2, 3, 1, 3][:nz], {}))
+    # the default early termination and a view change (from below to oblique)
+    out.append(("alpha/2/view", "alpha", 2, {}, {}, [1] * nz, {5: 0}))
     return out
 
 
@@ -101,6 +108,8 @@ def main():
             meta["order"][name] = root.log[-1]["order"]
             meta["settings"][name] = acc.settings.as_dict()
             meta["ranks"][name] = root.log[-1]["ranks"]
+            meta.setdefault("paths", {})[name] = acc.path
+            meta.setdefault("partial_shape", {})[name] = list(acc._partial.shape)
             meta["spec_channels"] = root.spec["n_channels"]
             acc.close()
         meta["report"] = {k: v for k, v in root.report()["mpi"].items()
