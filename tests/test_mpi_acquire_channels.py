@@ -401,11 +401,16 @@ def _kept(out, n, data):
     return rep
 
 
+#: the failures' modes: a grey mode (C partials side by side) and alpha (one merged one)
+FAIL_MODES = {"mip": ["--mode", "mip"], "alpha": ALPHA}
+
+
 @pytest.mark.mpi
-def test_cli_channels_hung_rank_clear_error_recording_intact(two_tif, cstack, tmp_path):
+@pytest.mark.parametrize("mode", list(FAIL_MODES))
+def test_cli_channels_hung_rank_clear_error_recording_intact(mode, two_tif, cstack, tmp_path):
     _, data = cstack
     out = tmp_path / "hang"
-    code, so, se = _acquire(3, out, "--mode", "mip", script=SCRIPTS / "acquire_fail.py",
+    code, so, se = _acquire(3, out, *FAIL_MODES[mode], script=SCRIPTS / "acquire_fail.py",
                             source=two_tif,
                             env_extra={"LSCEM_MPI_TIMEOUT": "3", "ACQUIRE_FAIL": "sleep:2:7"})
     assert code != 0, f"stdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
@@ -419,10 +424,12 @@ def test_cli_channels_hung_rank_clear_error_recording_intact(two_tif, cstack, tm
 
 
 @pytest.mark.mpi
-def test_cli_channels_rank_error_reported_without_hang(two_tif, cstack, tmp_path):
+@pytest.mark.parametrize("mode", list(FAIL_MODES))
+def test_cli_channels_rank_error_reported_without_hang(mode, two_tif, cstack, tmp_path):
     _, data = cstack
     out = tmp_path / "raise"
-    code, so, se = _acquire(2, out, script=SCRIPTS / "acquire_fail.py", source=two_tif,
+    code, so, se = _acquire(2, out, *FAIL_MODES[mode], script=SCRIPTS / "acquire_fail.py",
+                            source=two_tif,
                             env_extra={"LSCEM_MPI_TIMEOUT": "20", "ACQUIRE_FAIL": "raise:1:6"})
     assert code == 1, f"stdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
     assert "rank 1: RuntimeError: planted failure" in se
@@ -431,13 +438,14 @@ def test_cli_channels_rank_error_reported_without_hang(two_tif, cstack, tmp_path
 
 
 @pytest.mark.mpi
-def test_cli_channels_imager_stalls_for_good(two_tif, cstack, tmp_path):
+@pytest.mark.parametrize("mode", list(FAIL_MODES))
+def test_cli_channels_imager_stalls_for_good(mode, two_tif, cstack, tmp_path):
     """The imager's bulk endpoint stalls on frame 4 at every re-request: a clear device
     error, exit 1, the 4 slices before it kept in both channels and composited over MPI."""
     _, data = cstack
     out = tmp_path / "stall"
-    code, so, se = _acquire(2, out, "--fault", "stall=4", "--fault-repeat", "99",
-                            source=two_tif)
+    code, so, se = _acquire(2, out, *FAIL_MODES[mode], "--fault", "stall=4", "--fault-repeat",
+                            "99", source=two_tif)
     assert code == 1, f"stdout:\n{so[-3000:]}\nstderr:\n{se[-3000:]}"
     line = [ln for ln in se.splitlines() if ln.startswith("lscem: error:")]
     assert len(line) == 1 and "kept the 4 completed slice(s) of 9" in line[0], se[-3000:]
