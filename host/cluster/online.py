@@ -34,7 +34,9 @@ a Session's ``channel_accumulator_factory``): each rank holds its slab of every 
 slices of every channel ``(k, C, H, W)``, and each update's C partial images travel side
 by side through one binary swap (:func:`lscem.cluster.stack_partials`); rank 0 splits
 the composite, finishes every channel and blends them as
-:class:`lscem.multichannel.ChannelAccumulator` does.
+:class:`lscem.multichannel.ChannelAccumulator` does. Alpha with several channels: each
+rank one growing ChannelVolume of its slab and one accumulator (the channels merged per
+sample), one RGBA partial per update through the alpha swap.
 
 Alpha with early ray termination: a slab behind an opaque one renders on, so the image
 may differ from one process's by up to ``1 - ert`` (0.002 by default); ``ert > 1``
@@ -611,10 +613,13 @@ class MPIChannelAccumulator(MPIAccumulator):
 
     What travels per rank is :attr:`n_images` partial images: C in the grey modes (one
     accumulator, one launch per channel: :data:`lscem.cluster.render.CHANNEL_PATH`).
-    Alpha with several channels merges the channels per sample in the kernels: a
-    rank's slab then gives *one* merged premultiplied RGBA partial, ``n_images == 1``,
-    composited by the ordinary ``over`` swap and finished as one image -- until the
-    kernels' build exists it is refused here (:func:`lscem.multichannel.check_mode`).
+    Alpha with several channels: each rank holds its slab of every channel interleaved
+    in one growing :class:`lscem.volume.ChannelVolume` with one accumulator (one launch,
+    every channel through its own transfer function and colour, merged per sample), so
+    its slab gives *one* premultiplied RGBA partial, ``n_images == 1``, composited by the
+    ordinary ``over`` swap and finished as one image; every channel's update holds it
+    (:data:`lscem.cluster.render.ALPHA_CHANNEL_PATH`), as one process's
+    ChannelAccumulator gives it.
     """
 
     def __init__(self, root: OnlineRoot, renderer, volumes, view: View, mode: str,
