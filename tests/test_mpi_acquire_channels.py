@@ -3,7 +3,7 @@ lscem.cluster.online.MPIChannelAccumulator).
 
 ``mpi_scripts/acquire_channels_check.py`` runs, on 2 and 4 ranks, 2-channel cases of the
 grey modes x 2 views (oblique, from below), coalesced updates, a view change, a given and
-a resolved nearest threshold, default windows, and alpha (each rank one ChannelVolume
+a resolved nearest threshold, default windows, shading, and alpha (each rank one ChannelVolume
 merged per sample, one RGBA partial through the alpha swap; ert 2 and the default, a
 view change), growing a 9-slice 40x32
 volume per channel one batch at a time. The test replays each case with a
@@ -357,7 +357,7 @@ def test_cli_acquire_mpi_channels_alpha_equals_one_process(two_tif, single_alpha
 
 CLI_ERRORS = [
     # checked on every rank at start-up
-    (2, ["--mode", "alpha", "--shade"], "--shade takes one channel"),
+    (2, ["--mode", "alpha", "--shade"], "--shade with --mode alpha takes one channel"),
     (4, ["--colors", "green"], "--colors gives 1 colour(s) for 2 channel(s)"),
     (2, ["--window", "0,10", "--window", "0,20", "--window", "0,30"],
      "--window given 3 times for 2 channel(s)"),

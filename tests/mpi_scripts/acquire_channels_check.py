@@ -47,8 +47,8 @@ def cases(nz):
                 {}, [3, 1, 4, 1], {}))
     # windows left unset: each channel's own range from the first update's slices
     out.append(("mip/0/defaultwin", "mip", 0, {}, {}, [2] + [1] * (nz - 2), {}))
-    # (no shaded case: one process's ChannelAccumulator refuses shading with several
-    # channels -- one launch, no per-channel gradients -- so there is no reference)
+    out.append(("nearest/0/shaded", "nearest", 0, {"windows": full},
+                {"shading": lscem.Shading()}, [1] * nz, {}))
     # alpha: one ChannelVolume and one accumulator per rank, merged per sample, one RGBA
     # partial through the alpha swap; each channel's default ramp resolved on rank 0
     out.append(("alpha/0/each", "alpha", 0, {}, {"ert": 2.0}, [1] * nz, {}))
