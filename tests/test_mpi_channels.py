@@ -476,6 +476,7 @@ CLI_ERRORS = [
     (2, ["TIF", "--channels", "0,5"], "channel 5 out of range"),
     (4, ["NPY", "--spacing", "1,1,1", "--channels", "0,3"], "out of range"),
     (2, ["TIF", "--channels", "0,1", "--mode", "alpha", "--shade"], "--shade"),
+    (2, ["TIF", "--channels", "0,1", "--mode", "alpha", "--skip"], "empty-space skipping"),
     (2, ["TIF", "--channels", "0,1", "--colors", "red"], "--colors gives 1 colour(s) for 2"),
     (2, ["TIF", "--channels", "0,1", "--window", "0,1", "--window", "0,2", "--window", "0,3"],
      "--window given 3 times for 2 channel(s)"),

@@ -928,9 +928,10 @@ class MPIRenderer:
                                           f"{', '.join(OPERATOR_FOR_MODE)}"))
         try:
             check_mode(mode, len(dvols))
-            if shading is not None and mode == "alpha" and len(dvols) > 1:
-                # one launch, as one process renders it: no per-channel gradients
-                self.renderer.params_for(mode, dvols[0].dtype, shade=True,
+            if mode == "alpha" and len(dvols) > 1:
+                # one launch, as one process renders it: no per-channel gradients or
+                # block keys (shading, a skipping renderer: refused on every rank alike)
+                self.renderer.params_for(mode, dvols[0].dtype, shade=shading is not None,
                                          channels=len(dvols))
         except RenderError as e:
             raise _collective(e)
