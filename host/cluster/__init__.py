@@ -25,6 +25,7 @@ from .compositing import (
 )
 from .decompose import slab_bounds, visibility_order
 from .render import (
+    ALPHA_CHANNEL_PATH,
     CHANNEL_PATH,
     OPERATOR_FOR_MODE,
     DistributedVolume,
@@ -39,6 +40,7 @@ from .render import (
 
 __all__ = [
     "ALIASES",
+    "ALPHA_CHANNEL_PATH",
     "CHANNEL_PATH",
     "OPERATORS",
     "OPERATOR_FOR_MODE",
