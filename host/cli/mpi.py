@@ -394,15 +394,10 @@ def acquire_mpi(args) -> int:
         err, mr, timeout, idle = None, None, None, None
         try:
             # every rank alike, before any work: the channel options together, and what
-            # several channels cannot take (--shade)
+            # several channels cannot take (--shade in alpha). Alpha with several channels
+            # runs: each rank one ChannelVolume merged per sample (lscem.cluster.online)
             check_channel_args(args)
             check_channels_mode(args)
-            chans = getattr(args, "channels", None)
-            if chans is not None and len(chans) > 1 and args.mode == "alpha":
-                from ..cluster.render import MPI_ALPHA_CHANNELS
-
-                raise CliError("--channels " + ",".join(map(str, chans)) + ": "
-                               + MPI_ALPHA_CHANNELS.format(n=len(chans)))
             timeout = mpi_timeout(args)
             idle = idle_timeout(timeout)
             device = args.device.split(",") if args.device and "," in args.device else args.device
