@@ -130,10 +130,12 @@ def mode_defaults(sub: np.ndarray, spacing) -> dict:
             "tf_unit": float(min(spacing))}
 
 
-def default_tf_from(params: dict) -> TransferFunction:
-    """The default transfer function for :func:`mode_defaults` values."""
+def default_tf_from(params: dict, colour: str = "hot") -> TransferFunction:
+    """The default transfer function for :func:`mode_defaults` values: a hot ramp for one
+    channel; ``colour="grey"`` for each channel of several, so that the channel shows in
+    its own colour (a hot ramp's red end times a green channel's colour is black)."""
     return TransferFunction.ramp(params["tf_lo"], params["tf_hi"], opacity=DEFAULT_TF_OPACITY,
-                                 unit=params["tf_unit"])
+                                 unit=params["tf_unit"], colour=colour)
 
 
 #: The kernels' index widths (kernels/include/sample.h): the linear layout addresses
@@ -573,9 +575,10 @@ class Renderer:
         return cached[1]
 
     @staticmethod
-    def default_tf(vol: Volume) -> TransferFunction:
-        """A hot ramp over the 50th to 99.9th percentile of the data (see mode_defaults)."""
-        return default_tf_from(mode_defaults(subsample(vol.data), vol.spacing))
+    def default_tf(vol: Volume, colour: str = "hot") -> TransferFunction:
+        """A hot ramp over the 50th to 99.9th percentile of the data (see mode_defaults);
+        ``colour="grey"``: a grey one (each channel of several)."""
+        return default_tf_from(mode_defaults(subsample(vol.data), vol.spacing), colour)
 
     # ------------------------------------------------------------------ render
     def render(self, vol: Volume, view: View, mode: str = "mip", *, threshold: float | None = None,
@@ -752,7 +755,8 @@ class Renderer:
                                   f"got {np.shape(colours)}")
             for c in range(C):
                 t = transfers[c] or default_tf_from(
-                    mode_defaults(subsample(vol.channel_data(c)), vol.spacing))
+                    mode_defaults(subsample(vol.channel_data(c)), vol.spacing),
+                    "grey" if C > 1 else "hot")
                 if not isinstance(t, TransferFunction):
                     raise RenderError(f"tf must be a lscem.TransferFunction, got {type(t).__name__}")
                 transfers[c] = t

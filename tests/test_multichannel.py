@@ -250,3 +250,26 @@ def test_default_windows_are_each_channels_own_range():
     assert blo < 100 and 59000 < bhi < 60000
     flat = np.full((4, 5, 5), 7, np.uint16)
     assert channel_window(flat) == (7.0, 8.0)
+
+
+def test_default_alpha_ramps_of_several_channels_are_grey(renderer):
+    """Each channel's default transfer function (its own 50th..99.9th percentile ramp)
+    is grey with several channels, so the channel shows in its own colour (a hot ramp's
+    red end times green is black); one channel keeps today's hot ramp."""
+    data = channels_data(2)
+    vols = [lscem.Volume(d, SPACING) for d in data]
+    cf = render_channels(renderer, vols, VIEW, "alpha")
+    for st, v in zip(cf.settings, vols):
+        t = st.tf.table
+        np.testing.assert_array_equal(t[:, 0], t[:, 1])
+        np.testing.assert_array_equal(t[:, 1], t[:, 2])
+        hot = renderer.default_tf(v)
+        assert (st.tf.lo, st.tf.hi) == (hot.lo, hot.hi)
+        np.testing.assert_array_equal(st.tf.table[:, 3], hot.table[:, 3])
+    grey = ChannelSettings.build([0, 1], tfs=[renderer.default_tf(v, "grey") for v in vols])
+    np.testing.assert_array_equal(cf.frames[0].image,
+                                  render_channels(renderer, vols, VIEW, "alpha", grey).frames[0].image)
+    g = cf.rgb[..., 1]                       # the green channel shows
+    assert g.max() > 0.05
+    one = render_channels(renderer, vols[:1], VIEW, "alpha")
+    assert not np.array_equal(one.settings[0].tf.table[:, 0], one.settings[0].tf.table[:, 1])

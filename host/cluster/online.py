@@ -684,7 +684,8 @@ class MPIChannelAccumulator(MPIAccumulator):
                 c["threshold"] = (float(s.threshold) if s.threshold is not None
                                   else float(self.renderer.default_threshold(vol)))
             if self.mode == "alpha":
-                c["tf"] = s.tf if s.tf is not None else self.renderer.default_tf(vol)
+                c["tf"] = s.tf if s.tf is not None else self.renderer.default_tf(
+                    vol, "grey" if len(self.volumes) > 1 else "hot")
             chan.append(c)
         self._channel_kw = chan
         ths = [c["threshold"] for c in chan] if self.mode == "nearest" else None

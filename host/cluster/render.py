@@ -371,10 +371,10 @@ def _channel_window_of(sub) -> tuple[float, float]:
     return channel_window(np.asarray(sub))
 
 
-def _tf_from(params: dict):
+def _tf_from(params: dict, colour: str = "hot"):
     from ..render import default_tf_from
 
-    return default_tf_from(params)
+    return default_tf_from(params, colour)
 
 
 # --------------------------------------------------------------------------- results
@@ -843,7 +843,7 @@ class MPIRenderer:
             if th is None and mode == "nearest":
                 th = float(self.parameters(dv)["threshold"])
             if tf is None and mode == "alpha":
-                tf = _tf_from(self.parameters(dv))
+                tf = _tf_from(self.parameters(dv), "grey" if n > 1 else "hot")
             specs.append(ChannelSpec(s.index, s.colour, win, tf, th))
         return ChannelSettings(tuple(specs))
 
