@@ -30,11 +30,15 @@ from .benchmarks import POCL_LABEL, Dataset, shape_name, view_name
 from .lifecycle import (TOL_FLIP, TOL_REL, Benchmark, Outcome, Validation, compare_partials, nearest_flips,
                         row_stride, value_range)
 
-__all__ = ["ChannelRenderBench", "ChannelAccumulateBench", "channel_datasets", "CHANNEL_PATH"]
+__all__ = ["ChannelRenderBench", "ChannelAccumulateBench", "channel_datasets", "CHANNEL_PATH",
+           "PER_CHANNEL_PATH"]
 
 #: How the rows' channels are rendered (lscem.cluster.render.CHANNEL_PATH names the path
 #: over MPI: per-channel launches).
 CHANNEL_PATH = "one launch (CHANNELS=C)"
+#: The path of the rows that render each channel alone (C single-channel launches, the
+#: same blend): what the one launch is measured against.
+PER_CHANNEL_PATH = "per-channel launches"
 
 
 def channel_datasets(ctx, shape, dtype, n: int) -> list[Dataset]:
@@ -119,34 +123,50 @@ def _validate_channels(ctx, mode, dtype, partials, rgb, settings, datasets, stac
 
 
 class ChannelRenderBench(Benchmark):
-    """One C-channel frame: :func:`lscem.multichannel.render_channels` (each channel its
-    own render, then the blend); kernel time of all channels."""
+    """One C-channel frame: :func:`lscem.multichannel.render_channels` (one launch for
+    every channel, then the blend), or, ``per_channel=True``, each channel rendered alone
+    and the same blend (C launches: what the one launch saves or costs); kernel time of
+    all channels."""
 
     kind = "render-channels"
     group = "channels"
     label = POCL_LABEL
 
     def __init__(self, ctx, *, n_channels=2, mode="mip", variant="ndrange", layout="cubic",
-                 dtype="uint16", shape=(32, 256, 256), size=(256, 256), rotate=(30, 20, 0)):
+                 dtype="uint16", shape=(32, 256, 256), size=(256, 256), rotate=(30, 20, 0),
+                 per_channel: bool = False):
         self.ctx, self.n = ctx, int(n_channels)
         self.mode, self.variant, self.layout = mode, variant, layout
         self.dtype, self.shape, self.size = np.dtype(dtype).name, tuple(shape), tuple(size)
         self.rotate = tuple(float(a) for a in rotate)
+        self.per_channel = bool(per_channel)
+        self.path = PER_CHANNEL_PATH if self.per_channel else CHANNEL_PATH
         self.name = (f"channels/{self.n}ch/{variant}/{layout}/{mode}/{self.dtype}/"
-                     f"{shape_name(self.shape)}/{shape_name(self.size)}/{view_name(self.rotate)}")
+                     f"{shape_name(self.shape)}/{shape_name(self.size)}/{view_name(self.rotate)}"
+                     + ("/per-channel" if self.per_channel else ""))
 
     def params(self) -> dict:
         return {"n_channels": self.n, "channels": list(range(self.n)), "mode": self.mode,
                 "variant": self.variant, "layout": self.layout, "dtype": self.dtype,
                 "shape": list(self.shape), "size": list(self.size),
-                "rotate": list(self.rotate), "channel_path": CHANNEL_PATH,
+                "rotate": list(self.rotate), "channel_path": self.path,
                 "volume": f"phantom seeds 0..{self.n - 1}", "blend": "additive"}
+
+    def _per_channel(self, r, vols, view, mode, settings):
+        """Each channel alone, then the same blend (lscem.multichannel's rule)."""
+        from lscem.multichannel import ChannelFrame, _blend
+
+        frames = [r.render(v, view, mode, **({"threshold": st.threshold} if mode == "nearest"
+                                             else {}))
+                  for v, st in zip(vols, settings)]
+        rgb, rgb8 = _blend(mode, [f.image for f in frames], settings)
+        return ChannelFrame(mode=mode, frames=frames, settings=settings, rgb=rgb, rgb8=rgb8)
 
     def generate(self):
         from lscem.channels import ChannelSettings
         from lscem.multichannel import render_channels, resolve_settings
 
-        self.render_channels = render_channels
+        self.render_channels = self._per_channel if self.per_channel else render_channels
         self.dss = channel_datasets(self.ctx, self.shape, self.dtype, self.n)
         self.vols = [ds.volume for ds in self.dss]
         self.view = self.ctx.lscem.View(rotate=self.rotate, size=self.size)
@@ -179,7 +199,7 @@ class ChannelRenderBench(Benchmark):
         entry["samples"] = int(cf.samples)
         entry["channel_samples"] = [int(f.samples) for f in cf.frames]
         entry["rays"] = int(self.size[0] * self.size[1])
-        entry["channel_path"] = CHANNEL_PATH
+        entry["channel_path"] = self.path
         entry["channels"] = cf.settings.as_dict()["channels"]
         entry["launch"] = self.r.describe()
         entry["defines"] = dict(cf.frames[0].params)

@@ -327,6 +327,16 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
             for mode in ("mip", "nearest"):
                 add(ChannelRenderBench, n_channels=n, mode=mode, shape=S, size=W,
                     rotate=OBLIQUE)
+        # one launch against C single-channel launches, alternated (the ratio per pair),
+        # in the layout a CPU renders by default and the FPGA's cubic one
+        for layout in ("linear", "cubic"):
+            for n in (2, 4):
+                one = ChannelRenderBench(ctx, n_channels=n, mode="mip", layout=layout, shape=S,
+                                         size=W, rotate=OBLIQUE)
+                each = ChannelRenderBench(ctx, n_channels=n, mode="mip", layout=layout, shape=S,
+                                          size=W, rotate=OBLIQUE, per_channel=True)
+                name = f"channels/{n}ch-{layout}-mip-one-launch-vs-per-channel"
+                items.append(Item(name, make=lambda a=one, b=each, nm=name: PairedBench(a, b, nm)))
         b = ChannelAccumulateBench(ctx, n_channels=2, depth=S[0], chunk=1, shape=S, size=W)
         if features.get("accumulate"):
             items.append(Item(b.name, skip=features["accumulate"]))

@@ -421,6 +421,15 @@ def test_channel_rows_run_validate_and_name_their_path(ctx, monkeypatch):
 
     rec = run_suite("tiny", ctx=ctx, only=["channels/"])
     rows = {e["name"]: e for e in rec["results"]}
+    # one launch against per-channel launches: paired, both sides validated, the ratio
+    paired = {n: rows.pop(n) for n in list(rows) if "one-launch-vs-per-channel" in n}
+    assert set(paired) == {f"channels/{n}ch-{lay}-mip-one-launch-vs-per-channel"
+                           for n in (2, 4) for lay in ("linear", "cubic")}
+    for name, e in paired.items():
+        assert e["status"] in ("ok", "unstable") and e["validation"]["ok"], (name, e)
+        assert e["params"]["a_params"]["channel_path"] == "one launch (CHANNELS=C)"
+        assert e["params"]["b_params"]["channel_path"] == "per-channel launches"
+        assert e["median"] > 0 and e["unit"] == "A/B time ratio"
     want = {f"channels/{n}ch/ndrange/cubic/{m}/uint16/6x24x20/16x12/oblique"
             for n in (2, 4) for m in ("mip", "nearest")}
     want.add("channels/accumulate/2ch/ndrange/cubic/mip/uint16/6x24x20/16x12/oblique/"
