@@ -41,7 +41,8 @@ import numpy as np
 
 __all__ = ["OutputError", "IMAGE_EXTENSIONS", "check_output", "default_window", "channel_window", "bits_for",
            "bits_of", "float_window", "check_window", "check_writable_dir",
-           "display_u8", "write_image", "write_png_u8", "atomic_write", "write_channel_image"]
+           "display_u8", "write_image", "write_png_u8", "atomic_write", "remove_temporaries",
+           "write_channel_image"]
 
 #: extension -> what it holds
 IMAGE_EXTENSIONS = {".png": "8-bit display image", ".tif": "float32 image (ImageJ)",
@@ -190,22 +191,42 @@ def _read_umask() -> int:
 _UMASK = _read_umask()
 
 
+#: atomic_write's temporaries: ``.{stem}.XXXXXXXX.tmp{suffix}`` beside the file.
+TEMPORARY_GLOB = ".*.tmp*"
+
+
 def atomic_write(path: Path, write) -> Path:
     """Run ``write(tmp_path)`` and rename the result into place; the temporary file is
-    removed whatever happens."""
+    removed whatever happens (a KeyboardInterrupt that lands inside this function's own
+    clean-up can still leave one: :func:`remove_temporaries` sweeps a folder at the end)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
-                               dir=path.parent)
-    os.close(fd)
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
+                                   dir=path.parent)
+        os.close(fd)
         write(Path(tmp))
         os.chmod(tmp, 0o666 & ~_UMASK)   # mkstemp's 0600 -> what open() would give
         os.replace(tmp, path)
     finally:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
     return path
+
+
+def remove_temporaries(folder) -> list[Path]:
+    """Remove what :func:`atomic_write` left in ``folder`` (not below it) when a second
+    interrupt ended a write mid-way; returns the files removed."""
+    gone = []
+    for p in Path(folder).glob(TEMPORARY_GLOB):
+        if p.is_file() and ".tmp" in p.name:
+            try:
+                p.unlink()
+                gone.append(p)
+            except OSError:
+                pass
+    return gone
 
 
 def write_png_u8(path, u8: np.ndarray, text: dict | None = None) -> Path:

@@ -260,6 +260,12 @@ class SessionOutputs:
         if self._raw is not None:
             self._raw.close()
             self._raw = None
+        # a second Ctrl-C that ended a picture's write mid-way leaves its temporary
+        from .outputs import remove_temporaries
+
+        for folder in (self.out, self.slices_dir):
+            if folder.is_dir():
+                remove_temporaries(folder)
 
     def overview(self, image: np.ndarray, nz: int, depth: np.ndarray | None = None,
                  geometry=None) -> None:

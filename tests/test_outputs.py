@@ -156,3 +156,45 @@ def test_transfer_function_json_round_trip():
                      ({"unit_um": -1, "points": [[0, 0, 0, 0, 0], [1, 1, 1, 1, 1]]}, "unit")]:
         with pytest.raises(ValueError, match=msg):
             lscem.TransferFunction.from_json(bad)
+
+
+def test_remove_temporaries_takes_only_atomic_writes_leftovers(tmp_path):
+    """What a write interrupted inside atomic_write leaves is swept; the files beside it
+    stay (the session's outputs close with this, tests/test_reliability.py's two
+    interrupts)."""
+    from lscem import outputs
+
+    keep = [tmp_path / "acc-0003.png", tmp_path / ".hidden", tmp_path / "tmp.png"]
+    for p in keep:
+        p.write_bytes(b"x")
+    left = tmp_path / ".acc-0003.4oehw8ou.tmp.png"
+    left.write_bytes(b"partial")
+    (tmp_path / "sub").mkdir()
+    deeper = tmp_path / "sub" / ".x.abc.tmp.png"
+    deeper.write_bytes(b"x")
+    assert outputs.remove_temporaries(tmp_path) == [left]
+    assert not left.exists() and deeper.exists() and all(p.exists() for p in keep)
+
+
+def test_atomic_write_leaves_nothing_when_the_writer_fails(tmp_path):
+    from lscem import outputs
+
+    def boom(tmp):
+        tmp.write_bytes(b"half")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        outputs.atomic_write(tmp_path / "a.png", boom)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_session_outputs_close_sweeps_interrupted_writes(tmp_path):
+    from lscem.session_outputs import SessionOutputs
+
+    outs = SessionOutputs(tmp_path / "o", window=(0, 4095), image_shape=(8, 8), slices=3,
+                          slice_bytes=128, recorded=lambda: 1, mode="mip")
+    outs.live(np.zeros((8, 8), np.float32), 1)
+    left = outs.slices_dir / ".acc-0002.k2j3h4g5.tmp.png"
+    left.write_bytes(b"half a png")
+    outs.close()
+    assert not left.exists() and (outs.slices_dir / "acc-0001.png").is_file()
