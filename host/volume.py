@@ -140,9 +140,10 @@ class Volume:
         (:attr:`generation` changes)."""
         s = np.asarray(slices)
         with self.lock:
-            if s.ndim != 3 or s.shape[1:] != self._data.shape[1:] or s.dtype != self._data.dtype:
-                raise VolumeError(f"refill takes (n, {self._data.shape[1]}, {self._data.shape[2]}) "
-                                  f"{self._data.dtype} slices, got {s.shape} {s.dtype}")
+            if s.ndim != self._data.ndim or s.shape[1:] != self._data.shape[1:] \
+                    or s.dtype != self._data.dtype:
+                raise VolumeError(f"refill takes {self._refill_form()} {self._data.dtype} "
+                                  f"slices, got {s.shape} {s.dtype}")
             if not 1 <= s.shape[0] <= self._data.shape[0]:
                 raise VolumeError(f"refill takes 1..{self._data.shape[0]} slices, got {s.shape[0]}")
             if z_offset < 0:
@@ -152,6 +153,9 @@ class Volume:
             self.z_offset = int(z_offset)
             self.version += 1
             self.generation += 1
+
+    def _refill_form(self) -> str:
+        return f"(n, {self._data.shape[1]}, {self._data.shape[2]})"
 
     @property
     def data(self) -> np.ndarray:
@@ -288,22 +292,9 @@ class ChannelVolume(Volume):
             self.version += 1
             return self.nz - 1
 
-    def refill(self, slices, z_offset: int) -> None:
-        """As :meth:`Volume.refill`, with interleaved slices ``(n, ny, nx, c)``."""
-        s = np.asarray(slices)
-        with self.lock:
-            if s.ndim != 4 or s.shape[1:] != self._data.shape[1:] or s.dtype != self._data.dtype:
-                raise VolumeError(f"refill takes (n,) + {self._data.shape[1:]} {self._data.dtype} "
-                                  f"interleaved slices, got {s.shape} {s.dtype}")
-            if not 1 <= s.shape[0] <= self._data.shape[0]:
-                raise VolumeError(f"refill takes 1..{self._data.shape[0]} slices, got {s.shape[0]}")
-            if z_offset < 0:
-                raise VolumeError(f"z_offset must be >= 0, got {z_offset}")
-            self._data[: s.shape[0]] = s
-            self.nz = s.shape[0]
-            self.z_offset = int(z_offset)
-            self.version += 1
-            self.generation += 1
+    def _refill_form(self) -> str:
+        """:meth:`Volume.refill` of a ChannelVolume takes interleaved slices (n, ny, nx, c)."""
+        return f"(n,) + {self._data.shape[1:]} interleaved"
 
     def __repr__(self) -> str:
         return (f"ChannelVolume(channels={self.n_channels}, shape={self.shape}, "

@@ -4,7 +4,6 @@ compare, table and plots.  Tiny sizes; no timing is asserted (the machine is sha
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from lscem import params as lscem_params
 
 from lscem.bench import lifecycle, model, records
 from lscem.bench.benchmarks import Context, NativeBench, RenderBench
-from lscem.bench.lifecycle import Outcome, PairedBench, run_benchmark
+from lscem.bench.lifecycle import PairedBench, run_benchmark
 from lscem.bench.native import cpu_flags
 
 TINY = dict(shape=(6, 24, 20), size=(16, 12))

@@ -20,7 +20,6 @@ Skipped, with the reason, where the emulator cannot load.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import textwrap

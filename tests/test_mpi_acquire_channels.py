@@ -33,7 +33,6 @@ import pytest
 from PIL import Image
 
 import lscem
-from lscem.channels import ChannelSettings
 from lscem.cluster.online import online_bounds
 from lscem.io import read_channels
 from lscem.multichannel import ChannelAccumulator

@@ -26,7 +26,6 @@ import numpy as np
 import pytest
 
 import lscem
-from lscem.channels import ChannelSettings
 from lscem.cluster import simulate_composite, stack_partials, unstack_partials
 from lscem.multichannel import render_channels
 from lscem.render import Renderer

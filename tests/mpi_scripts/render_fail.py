@@ -19,7 +19,6 @@ a generous deadline, the rest with ``--timeout`` (default 2 s). Every healthy ra
 """
 
 import argparse
-import os
 import sys
 import time
 
