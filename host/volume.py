@@ -119,19 +119,29 @@ class Volume:
         """Append the next slice (copied); return its index."""
         s = np.asarray(slice_yx)
         with self.lock:
-            if s.shape != self._data.shape[1:]:
+            want, form = self._slice_form()
+            if s.shape != want:
                 raise VolumeError(f"slice {self.nz} has shape {s.shape}, the volume's slices "
-                                  f"are {self._data.shape[1:]}")
+                                  f"are {want}{form}")
             if s.dtype != self._data.dtype:
                 raise VolumeError(f"slice {self.nz} has dtype {s.dtype}, the volume's is "
                                   f"{self._data.dtype}")
             _check_array(s, f"slice {self.nz}")
             if self.nz >= self._data.shape[0]:
                 raise VolumeError(f"volume is full ({self._data.shape[0]} slices)")
-            self._data[self.nz] = s
+            self._data[self.nz] = self._stored(s)
             self.nz += 1
             self.version += 1
             return self.nz - 1
+
+    def _slice_form(self) -> tuple[tuple, str]:
+        """(shape, description) of the slices :meth:`append` takes."""
+        return self._data.shape[1:], ""
+
+    @staticmethod
+    def _stored(s: np.ndarray) -> np.ndarray:
+        """An appended slice as the buffer holds it."""
+        return s
 
     def refill(self, slices, z_offset: int) -> None:
         """Replace the contents with ``slices`` (at most the capacity), now global slices
@@ -272,25 +282,14 @@ class ChannelVolume(Volume):
         """``(c, nz, ny, nx)`` (a view; do not write)."""
         return np.moveaxis(self._data[: self.nz], -1, 0)
 
-    def append(self, slice_cyx) -> int:
-        """Append the next slice of every channel, ``(c, ny, nx)`` (copied); return its
-        index."""
-        s = np.asarray(slice_cyx)
-        with self.lock:
-            want = (self.n_channels,) + self._data.shape[1:3]
-            if s.shape != want:
-                raise VolumeError(f"slice {self.nz} has shape {s.shape}, the volume's slices "
-                                  f"are {want} (c, y, x)")
-            if s.dtype != self._data.dtype:
-                raise VolumeError(f"slice {self.nz} has dtype {s.dtype}, the volume's is "
-                                  f"{self._data.dtype}")
-            _check_array(s, f"slice {self.nz}")
-            if self.nz >= self._data.shape[0]:
-                raise VolumeError(f"volume is full ({self._data.shape[0]} slices)")
-            self._data[self.nz] = np.moveaxis(s, 0, -1)
-            self.nz += 1
-            self.version += 1
-            return self.nz - 1
+    def _slice_form(self) -> tuple[tuple, str]:
+        """:meth:`Volume.append` of a ChannelVolume takes the next slice of every channel,
+        ``(c, ny, nx)`` (copied, interleaved)."""
+        return (self.n_channels,) + self._data.shape[1:3], " (c, y, x)"
+
+    @staticmethod
+    def _stored(s: np.ndarray) -> np.ndarray:
+        return np.moveaxis(s, 0, -1)
 
     def _refill_form(self) -> str:
         """:meth:`Volume.refill` of a ChannelVolume takes interleaved slices (n, ny, nx, c)."""

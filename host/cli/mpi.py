@@ -39,6 +39,21 @@ from .common import CliError, idle_timeout, mpi_timeout
 __all__ = ["render_mpi", "acquire_mpi"]
 
 
+def _mpi_fields(f, mr, size, timeout, frame_ms, per_rank) -> dict:
+    """The MPI part of a ``render --mpi --json`` record (one channel or several): ranks,
+    compositing, timings and bytes per rank of frame ``f``."""
+    return {
+        "ranks": size, "operator": f.operator, "order": f.order,
+        "threads_per_rank": mr.threads, "timeout_s": timeout,
+        "frame_ms": {"median": statistics.median(frame_ms), "all": frame_ms},
+        "render_ms": [p["kernel_ms"] for p in per_rank],
+        "render_wall_ms": [p["render_ms"] for p in per_rank],
+        "composite_ms": [p["composite_ms"] for p in per_rank],
+        "bytes_per_rank": [p["bytes_sent"] + p["gather_bytes_sent"] for p in per_rank],
+        "per_rank": per_rank,
+        "parameters": f.parameters,
+    }
+
 def _source(args, rank, msg):
     """(data for MPIRenderer.distribute, spacing, description); errors alike on all ranks."""
     from ..io import StackError
@@ -184,16 +199,7 @@ def _run(comm, args, state) -> int:
                      "step": view.step},
             "params": {k: v for k, v in f.local.params.items()},
             "window": list(window) if window else None,
-            # MPI
-            "ranks": size, "operator": f.operator, "order": f.order,
-            "threads_per_rank": mr.threads, "timeout_s": timeout,
-            "frame_ms": {"median": statistics.median(frame_ms), "all": frame_ms},
-            "render_ms": [p["kernel_ms"] for p in per_rank],
-            "render_wall_ms": [p["render_ms"] for p in per_rank],
-            "composite_ms": [p["composite_ms"] for p in per_rank],
-            "bytes_per_rank": [p["bytes_sent"] + p["gather_bytes_sent"] for p in per_rank],
-            "per_rank": per_rank,
-            "parameters": f.parameters,
+            **_mpi_fields(f, mr, size, timeout, frame_ms, per_rank),
         }
         print(json.dumps(rec), flush=True)
     else:
@@ -344,16 +350,7 @@ def _run_channels(comm, args, state, mr, out, view, timeout) -> int:
                 "alpha (merged per sample)" if len(chans) > 1 else "alpha (one channel)"),
             "channel_path": cf.path,
             "params": {k: v for k, v in cf.frames[0].local.params.items()},
-            # MPI
-            "ranks": size, "operator": cf.operator, "order": cf.order,
-            "threads_per_rank": mr.threads, "timeout_s": timeout,
-            "frame_ms": {"median": statistics.median(frame_ms), "all": frame_ms},
-            "render_ms": [p["kernel_ms"] for p in per_rank],
-            "render_wall_ms": [p["render_ms"] for p in per_rank],
-            "composite_ms": [p["composite_ms"] for p in per_rank],
-            "bytes_per_rank": [p["bytes_sent"] + p["gather_bytes_sent"] for p in per_rank],
-            "per_rank": per_rank,
-            "parameters": cf.parameters,
+            **_mpi_fields(cf, mr, size, timeout, frame_ms, per_rank),
         }
         print(json.dumps(rec, default=float), flush=True)
     else:
