@@ -391,6 +391,28 @@ def default_preset(rt: Runtime) -> str:
     return "intel-fpga-emu" if rt.target == "INTEL_FPGA" else "pocl"
 
 
+
+def _check_z_range(z_range) -> tuple[float, float, int]:
+    """(z_lo, z_hi, lo_open) of a render's z_range argument, or a RenderError naming
+    what is wrong with it."""
+    try:
+        vals = tuple(z_range)
+    except TypeError:
+        raise RenderError(f"z_range must be (z_lo, z_hi) or (z_lo, z_hi, lo_open), "
+                          f"got {z_range!r}") from None
+    if len(vals) not in (2, 3):
+        raise RenderError(f"z_range must be (z_lo, z_hi) or (z_lo, z_hi, lo_open): "
+                          f"2 or 3 values, got {len(vals)} ({z_range!r})")
+    try:
+        lo, hi = float(vals[0]), float(vals[1])
+        lo_open = int(vals[2]) if len(vals) == 3 else 0
+    except (TypeError, ValueError):
+        raise RenderError(f"z_range values must be numbers, got {z_range!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo_open not in (0, 1):
+        raise RenderError(f"z_range must be finite slice positions with lo_open 0 or 1, "
+                          f"got {z_range!r}")
+    return lo, hi, lo_open
+
 class Renderer:
     """Ray casting of :class:`Volume` objects on one OpenCL device.
 
@@ -606,11 +628,13 @@ class Renderer:
             Alpha mode's early-termination opacity (> 1 disables it).
         shading : lscem.Shading, optional
             Gradient shading (alpha and nearest; lscem.shading).
-        z_range : (z_lo, z_hi, lo_open), optional
+        z_range : (z_lo, z_hi[, lo_open]), optional
             Take only the samples with z_lo (<) <= z <= z_hi (global slices; the lower
-            bound open if lo_open): an MPI slab rendered from its block with ghost
-            slices.  Default: the volume's own slices.
+            bound open if lo_open, closed when left out): an MPI slab rendered from its
+            block with ghost slices.  Default: the volume's own slices.
         """
+        if z_range is not None:
+            z_range = _check_z_range(z_range)
         job = self.prepare(vol, view, mode, threshold=threshold, tf=tf, ert=ert, shading=shading,
                            colours=colours)
         if vol.nz < 2:
@@ -621,7 +645,7 @@ class Renderer:
         z_lo, z_hi = float(vol.z_offset), float(vol.z_offset + vol.nz - 1)
         lo_open = 1 if vol.z_offset > 0 else 0
         if z_range is not None:
-            lo, hi, lo_open = float(z_range[0]), float(z_range[1]), int(z_range[2])
+            lo, hi, lo_open = z_range
             if not (z_lo <= lo <= hi <= z_hi):
                 raise RenderError(f"z_range {lo:g}..{hi:g} lies outside the volume's slices "
                                   f"{z_lo:g}..{z_hi:g}")

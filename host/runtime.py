@@ -8,8 +8,11 @@ Device choice, the pyopencl way:
 2. else the ``PYOPENCL_CTX`` environment variable, handed to pyopencl;
 3. else the PoCL CPU device.  Two PoCL builds can be installed at once (the
    ``pocl-binary-distribution`` wheel, PoCL 3.0, and Debian's ``pocl-opencl-icd``,
-   PoCL 3.1); the highest PoCL version wins, ties going to the first platform listed,
-   so the choice is deterministic.
+   PoCL 3.1); the highest PoCL version that can compile here wins, ties going to the
+   first platform listed, so the choice is deterministic.  A PoCL whose LLVM is older
+   than the CPU lists a device but fails every build ("unknown target CPU 'generic'":
+   the wheel's LLVM 14 on AMD Zen 5); a one-line probe build (:func:`build_failure`)
+   passes over it, and when no PoCL can build, the error says why and what to install.
 
 The device's platform decides the build target (:func:`platform_target`): Intel's FPGA
 platforms (the FPGA emulator from ``lscem[intel]``, a board's runtime) build the kernels
@@ -50,6 +53,7 @@ __all__ = [
     "DeviceInfo",
     "list_devices",
     "select_device",
+    "build_failure",
     "Runtime",
     "kernel_dir",
 ]
@@ -261,8 +265,47 @@ def select_device(spec: str | None = None):
             pocl.append((v, -order, info, d))
     if pocl:
         pocl.sort(key=lambda t: (t[0], t[1]), reverse=True)
-        return pocl[0][2], pocl[0][3]
+        failed = []
+        for _v, _o, info, d in pocl:
+            why = build_failure(d)
+            if why is None:
+                return info, d
+            failed.append(f"{info}: {why}")
+        raise NoDeviceError(
+            "no PoCL CPU device here can compile a kernel: " + "; ".join(failed)
+            + ". " + _POCL_CPU_HELP)
     return devs[0]
+
+
+_POCL_CPU_HELP = (
+    "A PoCL built on an LLVM older than the CPU cannot name it ('unknown target CPU "
+    "generic': the pocl-binary-distribution wheel's LLVM 14 on AMD Zen 4/5, say); "
+    "Debian's `apt-get install pocl-opencl-icd` (PoCL 3.1) names such a CPU by its "
+    "features, or choose another device with --device / PYOPENCL_CTX (`lscem devices`)")
+
+_BUILD_PROBE = "__kernel void lscem_probe(__global float* a) { a[get_global_id(0)] += 1.0f; }"
+_build_failures: dict[tuple, str | None] = {}
+
+
+def build_failure(device) -> str | None:
+    """None if ``device`` compiles a one-line kernel, else the first line of why not
+    (cached per process).  A PoCL whose LLVM does not know the CPU lists the device
+    and then fails every build; the default choice passes over it."""
+    p = device.platform
+    key = (p.name, p.version, device.name)
+    if key not in _build_failures:
+        why = None
+        try:
+            ctx = cl.Context([device])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                cl.Program(ctx, _BUILD_PROBE).build()
+        except cl.Error as e:
+            lines = [ln.strip() for ln in str(e).splitlines()]
+            errs = [ln for ln in lines if ln.startswith("error:")]
+            why = errs[0] if errs else (lines[0] if lines else type(e).__name__)
+        _build_failures[key] = why
+    return _build_failures[key]
 
 
 class Runtime:
@@ -280,6 +323,11 @@ class Runtime:
 
     def __init__(self, device: str | None = None):
         self.info, self.device = select_device(device)
+        if _pocl_version(self.device.platform) is not None:
+            why = build_failure(self.device)      # cached: the default choice probed it
+            if why is not None:
+                raise NoDeviceError(f"{self.info} cannot compile a kernel on this machine "
+                                    f"({why}). {_POCL_CPU_HELP}")
         self.target = platform_target(self.device.platform.name)
         self.context = cl.Context([self.device])
         self.queue = cl.CommandQueue(

@@ -68,6 +68,35 @@ def test_bad_render_requests(runtime):
         r.render(vol, lscem.View(size=(4, 4)), "nearest", threshold=float("nan"))
 
 
+@pytest.mark.parametrize("z_range,message", [
+    ((1.0,), "2 or 3 values, got 1"),
+    ((0.0, 1.0, 0, 5), "2 or 3 values, got 4"),
+    (3.0, "must be \\(z_lo, z_hi\\)"),
+    (("a", 1.0), "must be numbers"),
+    ((0.0, float("nan")), "finite"),
+    ((0.0, 1.0, 2), "lo_open 0 or 1"),
+    ((0.0, 5.0), "outside the volume's slices 0..2"),
+])
+def test_bad_z_ranges_are_named(runtime, z_range, message):
+    r = Renderer(runtime=runtime)
+    vol = lscem.Volume(np.zeros((3, 4, 4), np.uint8))
+    with pytest.raises(RenderError, match=message):
+        r.render(vol, lscem.View(size=(4, 4)), z_range=z_range)
+
+
+def test_a_two_value_z_range_is_closed_below(runtime):
+    """(lo, hi) means (lo, hi, 0): the same image as the three-value form."""
+    r = Renderer(runtime=runtime)
+    data = np.random.default_rng(3).integers(0, 255, (5, 8, 8), dtype=np.uint8)
+    vol = lscem.Volume(data)
+    view = lscem.View(size=(8, 8), rotate=(10, 20, 0))
+    two = r.render(vol, view, "average", z_range=(1, 3))
+    three = r.render(vol, view, "average", z_range=(1.0, 3.0, 0))
+    whole = r.render(vol, view, "average")
+    np.testing.assert_array_equal(two.partial, three.partial)
+    assert two.samples < whole.samples
+
+
 def test_volume_larger_than_device_memory_is_refused_before_allocating(runtime, monkeypatch):
     """The check uses the device's limits; shrink them rather than allocate gigabytes."""
     r = Renderer(runtime=runtime, layout="cubic")
@@ -150,6 +179,55 @@ def test_no_opencl_platform_says_how_to_get_pocl(monkeypatch):
     monkeypatch.setattr(cl, "get_platforms", none)
     with pytest.raises(NoDeviceError, match="pip install pocl-binary-distribution"):
         select_device()
+
+
+def _fake_pocl_devices(monkeypatch, failures):
+    """list_devices gives two PoCL CPU devices, 3.1 then 3.0, and build_failure the
+    given reasons (None: builds)."""
+    from lscem import runtime as rtm
+
+    class Plat:
+        def __init__(self, version):
+            self.name, self.version = "Portable Computing Language", version
+
+    class Dev:
+        type = cl.device_type.CPU
+
+        def __init__(self, version, name):
+            self.platform, self.name = Plat(version), name
+
+    devs = [Dev("OpenCL 3.0 PoCL 3.1+debian", "pthread-skylake-avx512"),
+            Dev("OpenCL 3.0 PoCL 3.0-rc2", "pthread-generic")]
+    infos = [rtm.DeviceInfo(d.platform.name, d.platform.version, d.name, "", "", 2, 1, 1, f"{i}:0")
+             for i, d in enumerate(devs)]
+    monkeypatch.setattr(rtm, "list_devices", lambda: list(zip(infos, devs)))
+    monkeypatch.setattr(rtm, "build_failure", lambda d: failures[d.name])
+
+
+def test_default_device_passes_over_a_pocl_that_cannot_compile(monkeypatch):
+    """A PoCL whose LLVM does not know the CPU lists a device and fails every build: the
+    default is the next PoCL that builds, whatever the version order says."""
+    _fake_pocl_devices(monkeypatch, {"pthread-skylake-avx512": "error: unknown target CPU 'generic'",
+                                     "pthread-generic": None})
+    info, _ = select_device()
+    assert info.device == "pthread-generic"
+    _fake_pocl_devices(monkeypatch, {"pthread-skylake-avx512": None, "pthread-generic": None})
+    assert select_device()[0].device == "pthread-skylake-avx512"      # the highest version
+
+
+def test_no_pocl_that_compiles_says_why_and_what_to_install(monkeypatch):
+    _fake_pocl_devices(monkeypatch, {"pthread-skylake-avx512": "error: x",
+                                     "pthread-generic": "error: unknown target CPU 'generic'"})
+    with pytest.raises(NoDeviceError, match=r"no PoCL CPU device here can compile a kernel: "
+                       r".*pthread-skylake-avx512.*error: x.*unknown target CPU 'generic'.*"
+                       r"apt-get install pocl-opencl-icd"):
+        select_device()
+
+
+def test_build_failure_names_the_compiler_error(runtime):
+    from lscem.runtime import build_failure
+
+    assert build_failure(runtime.device) is None      # the device the suite runs on builds
 
 
 def test_unknown_device_lists_what_is_visible():

@@ -23,17 +23,28 @@ __all__ = ["add_parsers", "cmd_devices", "cmd_render", "cmd_build", "cmd_emit"]
 
 
 def cmd_devices(args) -> int:
-    from ..runtime import list_devices, select_device
+    from ..runtime import NoDeviceError, _pocl_version, build_failure, list_devices, select_device
 
     devs = list_devices()
-    default, _ = select_device(args.device) if devs else (None, None)
     if not devs:
         print("no OpenCL devices")
         return 1
-    for info, _ in devs:
+    try:
+        default, _ = select_device(args.device)
+    except NoDeviceError as e:
+        default, problem = None, str(e)
+    else:
+        problem = None
+    for info, d in devs:
         mark = "*" if default is not None and info.index == default.index else " "
+        # a PoCL whose LLVM does not know this CPU lists a device that cannot build
+        why = build_failure(d) if _pocl_version(d.platform) is not None else None
+        note = f"; cannot compile here: {why}" if why else ""
         print(f"{mark} {info.index}  {info.platform} [{info.platform_version}] / {info.device} "
-              f"({info.compute_units} CU, {info.global_mem >> 20} MiB)")
+              f"({info.compute_units} CU, {info.global_mem >> 20} MiB{note})")
+    if problem:
+        print(f"no default device: {problem}")
+        return 1
     print("* = the device lscem uses by default (PYOPENCL_CTX or --device choose another)")
     return 0
 
