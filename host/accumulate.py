@@ -23,10 +23,18 @@ dstep_z < 0):
 A view with no z component (rays parallel to the slices) cannot accumulate: each update
 then re-renders the volume so far, and :attr:`Accumulator.exact` is False.
 
-Four framebuffers, as in the seed system: two on the device for compositing (read the
-previous image, write the next, swap) and two on the host for display (the display
+The live image on the device.  One channel, NDRange (the default on CPUs and GPUs):
+one image in the planar form, updated in place (``PARTIAL_PLANAR=1``, composite.h): an
+update reads only what its mode continues from (MIP: the maximum, 4 bytes a pixel) and
+writes only the pixels it changed, instead of reading one float4 image and writing
+another.  MIP/minIP leave the sample count out of that traffic; the host rebuilds it from
+the geometry (:func:`lscem.render.sample_ranges`) when it hands out a partial image, and
+the display tells a pixel with a sample by its finite maximum.  Otherwise (several
+channels, the pipeline variant) two float4 images, as in the seed system: read the
+previous one, write the next, swap.  On the host, two display buffers: the display
 reads the last completed one while the next is produced; read-back runs on a queue of
-its own and never blocks compositing).
+its own, after the update it shows, and the next update waits for it only when it is
+still in flight on the image it writes.
 
 Device ring (``device="ring"``, the default), as in the seed system's accumulative mode:
 an update reads only the slices its slab touches (the newest two; with shading one more
@@ -51,7 +59,7 @@ import threading
 import numpy as np
 import pyopencl as cl
 
-from .render import ERT_DEFAULT, Renderer, RenderError, finish
+from .render import ERT_DEFAULT, Renderer, RenderError, _fix_bits, finish, sample_ranges
 from .view import View
 from .volume import ChannelVolume, Volume
 
@@ -124,6 +132,9 @@ class Accumulator:
         #: in the grey modes, alpha's is the one merged RGBA image
         self.channels = volume.n_channels if isinstance(volume, ChannelVolume) else None
         self._planes = self.channels if self.channels and mode != "alpha" else 1
+        #: the live image is one planar image updated in place (module text)
+        self.planar = self.channels is None and renderer.variant == "ndrange"
+        self._count = None                     # (zhi, counts) rebuilt for MIP/minIP
         self._zhi = None                       # global z up to which the image holds samples
         self._limits = None if z_limits is None else (int(z_limits[0]), int(z_limits[1]))
         self._job = None
@@ -147,8 +158,10 @@ class Accumulator:
         w, h = view.size
         ctx = self.renderer.rt.context
         p = self._planes
-        self._fb = [cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=p * w * h * 16) for _ in range(2)]
-        self._host = [np.zeros(self._partial_shape(h, w), np.float32) for _ in range(2)]
+        n_fb = 1 if self.planar else 2
+        self._fb = [cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=p * w * h * 16) for _ in range(n_fb)]
+        self._host = [np.zeros(self._device_shape(h, w), np.float32) for _ in range(2)]
+        self._count = None
         self._readback = [None, None]
         self._pending = None
         empty = np.zeros((h, w), np.float32) if self.mode != "alpha" else np.zeros((h, w, 4), np.float32)
@@ -158,6 +171,36 @@ class Accumulator:
 
     def _partial_shape(self, h: int, w: int) -> tuple:
         return (self._planes, h, w, 4) if self.channels and self.mode != "alpha" else (h, w, 4)
+
+    def _device_shape(self, h: int, w: int) -> tuple:
+        """The live image as the device holds it: four planes, or the partial form."""
+        return (4, h, w) if self.planar else self._partial_shape(h, w)
+
+    def _as_partial(self, planes: np.ndarray, exact_counts: bool) -> np.ndarray:
+        """The partial form (h, w, 4) of the planar image: a view of the planes, or a
+        copy with MIP/minIP's count, which updates do not keep (composite.h): rebuilt
+        from the geometry (``exact_counts``), else 1 where the extremum is finite (all
+        the display needs: with SKIP=0 a pixel has a sample exactly where it is)."""
+        p = np.moveaxis(planes, 0, -1)
+        if self.mode not in ("mip", "minip"):
+            return np.ascontiguousarray(p) if exact_counts else p
+        p = p.copy()
+        if exact_counts:
+            p[..., 1] = self._counts()
+        else:
+            p[..., 1] = np.isfinite(p[..., 0])
+        return p
+
+    def _counts(self) -> np.ndarray:
+        """Samples per ray over the z range the image holds (sample_ranges, the model
+        the kernels' ray set-up follows: exact for MARCH=fixed)."""
+        zhi = self._zhi
+        if self._count is None or self._count[0] != zhi:
+            lo, lo_open, _ = self._bounds(self.nz_done)
+            cnt = sample_ranges(self._job.geometry, lo, zhi, lo_open,
+                                _fix_bits(self._job.values))[1]
+            self._count = (zhi, cnt.astype(np.float32))
+        return self._count[1]
 
     def _finish(self, partial):
         """(image, depth) of a partial image (channels: each plane finished)."""
@@ -190,7 +233,8 @@ class Accumulator:
                     f"rotate=, or render the volume in full)")
             self._job = job
             # the block table would change with every slice: accumulate without skipping
-            self._job.values = {**self._job.values, "SKIP": 0}
+            self._job.values = {**self._job.values, "SKIP": 0,
+                                "PARTIAL_PLANAR": int(self.planar)}
             # keep what defaults resolved to, for view changes
             self._kw["threshold"] = self._job.threshold
             self._kw["tf"] = self._job.transfer
@@ -262,6 +306,7 @@ class Accumulator:
                 self._alloc(view)
             self.view = view
             self._job = None
+            self._count = None
             nz = self.volume.nz
             if not self._renderable(nz):
                 self.nz_done, self._zhi = 0, None
@@ -277,11 +322,12 @@ class Accumulator:
             return self._result([z0 + k for k in range(nz)], ms, True)
 
     def _launch(self, z_lo, z_hi, lo_open, acc) -> float:
-        nxt = 1 - self._cur
+        nxt = 0 if self.planar else 1 - self._cur      # planar: in place (prev unread)
         # the buffer about to be written may still be read back for display
         wait = [e for e in (self._readback[nxt],) if e is not None]
+        prev = self._fb[self._cur] if acc and not self.planar else None
         ms = self.renderer.launch(self._job, z_lo, z_hi, lo_open, self._fb[nxt],
-                                  prev=self._fb[self._cur] if acc else None, acc=acc,
+                                  prev=prev, acc=acc,
                                   wait_for=wait or None, volume=self._source(z_lo, z_hi))
         self._cur = nxt
         self.updates += 1
@@ -329,11 +375,12 @@ class Accumulator:
                 self._start_readback()
             return AccumUpdate(slices=slices, kernel_ms=ms, image=None, partial=None,
                                nz=self.nz_done, full_render=full, depth=None)
-        partial = np.empty(self._partial_shape(h, w), np.float32)
         if self._zhi is not None:
-            cl.enqueue_copy(self.renderer.rt.queue, partial, self._fb[self._cur]).wait()
+            dev = np.empty(self._device_shape(h, w), np.float32)
+            cl.enqueue_copy(self.renderer.rt.queue, dev, self._fb[self._cur]).wait()
+            partial = self._as_partial(dev, exact_counts=True) if self.planar else dev
         else:
-            partial[:] = 0
+            partial = np.zeros(self._partial_shape(h, w), np.float32)
         image, depth = self._finish(partial)
         if self._zhi is not None:
             with self._display_lock:       # this read is the display's too: no second one
@@ -355,7 +402,9 @@ class Accumulator:
     def _poll(self) -> None:
         p = self._pending
         if p is not None and p[0].command_execution_status == cl.command_execution_status.COMPLETE:
-            image, _ = self._finish(self._host[p[1]])
+            host = self._host[p[1]]
+            image, _ = self._finish(self._as_partial(host, exact_counts=False)
+                                    if self.planar else host)
             self._display = (image, p[2])
             self._pending = None
 

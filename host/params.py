@@ -201,6 +201,15 @@ PARAMS: dict[str, Param] = {
             "power of two, 2..64",
         ),
         Param(
+            "PARTIAL_PLANAR", 0,
+            "Form of the partial image in device memory: 0, one float4 per pixel (what "
+            "renders, slabs and MPI ranks exchange); 1, four planes updated in place, "
+            "each update reading only what its mode continues from and writing only the "
+            "pixels it changed (the one-channel accumulator's live image, NDRange; "
+            "kernels/include/composite.h).",
+            lambda v: v in (0, 1), "0 or 1",
+        ),
+        Param(
             "PAIR_READS", 0,
             "Linear layout, integer voxels: read the two x-neighbours of a row with one "
             "misaligned read of twice the width (CPU builds; x86 tolerates it).",

@@ -30,7 +30,7 @@
  *
  * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, CHANNELS, LANES,
  * WG_X, WG_Y, PERSPECTIVE, SHADE,
- * COUNT_ACCESS, SKIP, SKIP_BLOCK (and, checked but unused here, NUM_CU, CHANNEL_DEPTH).
+ * COUNT_ACCESS, SKIP, SKIP_BLOCK, PARTIAL_PLANAR (and, checked but unused here, NUM_CU, CHANNEL_DEPTH).
  *
  * Arguments:
  *   vol                     the volume buffer (sample.h: linear, pair or cubic layout)
@@ -40,7 +40,10 @@
  *   keys                    SKIP=1: the block table (skip.h)
  *   prev                    accumulation (frame.acc = 1 or 2): the image so far
  *   out                     width * height float4, partial form (composite.h); grey
- *                           modes with CHANNELS > 1: CHANNELS such planes
+ *                           modes with CHANNELS > 1: CHANNELS such planes;
+ *                           PARTIAL_PLANAR=1: four planes of width * height floats,
+ *                           and an update (acc = 1, 2) continues them in place (prev
+ *                           unread): reading what its mode needs, writing what changed
  *   counts                  COUNT_ACCESS=1: per work-item (volume words, volume reads,
  *                           transfer-function words, framebuffer words) read
  */
@@ -67,14 +70,22 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
     const int px0 = (int)get_global_id(0) * LANES, py = (int)get_global_id(1);
     if (px0 >= f.width || py >= f.height)
         return;
+#if PARTIAL_PLANAR
+    /* the accumulator's planar image, continued in place: prev is out (composite.h) */
+    __global const float4* src = out;
+    (void)prev;
+#else
+    __global const float4* src = prev;
+#endif
     partialC q;
-    packet_t pk = packet_setup(&f, px0, py, prev, &q);
+    packet_t pk = packet_setup(&f, px0, py, src, &q);
     compC s;
     compc_init(&s);
     if (f.acc == 1)
         compc_init_from(&s, q);
     ulong fetched = 0;
-    COUNTED(ulong tf_words = 0; ulong fb_words = f.acc != 0 ? 4 * PARTIAL_PLANES * pk.nvalid : 0;)
+    COUNTED(ulong tf_words = 0;
+            ulong fb_words = f.acc != 0 ? PARTIAL_READ_WORDS * PARTIAL_PLANES * pk.nvalid : 0;)
     mpos3L at = packet_start(&pk);
     const mstep_t d0 = march_step(&f);
     (void)d0;
@@ -92,7 +103,13 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
         march_advance(&at, d);
         n += 1;
     }
-    partialc_store(out, pk.pixel, f.width * f.height, packet_result(&s, &pk, &f, prev), pk.nvalid);
+    const partialC r = packet_result(&s, &pk, &f, src, &q);
+#if PARTIAL_PLANAR
+    partial_store_planar((__global float*)out + pk.pixel, f.width * f.height, r, q, pk.nvalid,
+                         f.acc == 0);
+#else
+    partialc_store(out, pk.pixel, f.width * f.height, r, pk.nvalid);
+#endif
 #if COUNT_ACCESS
     size_t wi = (size_t)get_global_id(1) * get_global_size(0) + get_global_id(0);
     counts[4 * wi + 0] = fetched * VOL_WORDS_PER_SAMPLE;

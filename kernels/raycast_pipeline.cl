@@ -86,6 +86,10 @@
 #include "skip.h"
 #include "march.h"
 
+#if PARTIAL_PLANAR
+#error "PARTIAL_PLANAR=1 is the NDRange accumulator's form; the pipeline writes float4 pixels"
+#endif
+
 /* A composited packet: the lanes' partial pixels (composite.h), where they go; grey
  * modes with CHANNELS > 1, every channel's and the plane stride (channels.h). */
 #if CHANNELS > 1 && !defined(MODE_ALPHA)
@@ -276,7 +280,8 @@ STAGE_INLINE void composite_body(const uint cu, composite_PARAMS)
         }
         if (left == 0) {                     /* done: its pixels go out */
             pixels_t px;
-            px.value = packet_result(&s, &pk, &f, prev);
+            partialC q_;
+            px.value = packet_result(&s, &pk, &f, prev, &q_);
             px.pixel = pk.pixel;
             px.nvalid = pk.nvalid;
 #if PIXELS_PLANE

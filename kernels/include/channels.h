@@ -73,7 +73,16 @@ typedef float4 cpC;
 #define compc_is_final comp_is_final_packet
 #define compc_result comp_result_packet
 #define compc_over comp_over_packet
+#if PARTIAL_PLANAR
+/* the accumulator's planar image, read in place (composite.h); _all: every plane */
+#define partialc_load(p, pixel, npix, nvalid) \
+    partial_load_planar((__global const float*)(p) + (pixel), (npix), (nvalid), 0)
+#define partialc_load_all(p, pixel, npix, nvalid) \
+    partial_load_planar((__global const float*)(p) + (pixel), (npix), (nvalid), 1)
+#else
 #define partialc_load(p, pixel, npix, nvalid) partial_load((p) + (pixel), (nvalid))
+#define partialc_load_all partialc_load
+#endif
 #define partialc_store(p, pixel, npix, q, nvalid) partial_store((p) + (pixel), (q), (nvalid))
 #define fetch_channels fetch_sample
 #define VOL_WORDS_PER_SAMPLE WORDS_PER_SAMPLE
@@ -111,6 +120,7 @@ typedef partialL partialC;
 #define compc_result comp_result_packet
 #define compc_over comp_over_packet
 #define partialc_load(p, pixel, npix, nvalid) partial_load((p) + (pixel), (nvalid))
+#define partialc_load_all partialc_load
 #define partialc_store(p, pixel, npix, q, nvalid) partial_store((p) + (pixel), (q), (nvalid))
 
 static inline void compc_step(compC* s, sampleL smp, intL upd, intL n, float dt, cpC cp,
@@ -184,6 +194,8 @@ static inline partialC partialc_load(__global const float4* restrict p, int pixe
         q.ch[c] = partial_load(p + c * npix + pixel, nvalid);
     return q;
 }
+
+#define partialc_load_all partialc_load
 
 static inline void partialc_store(__global float4* restrict p, int pixel, int npix,
                                   partialC q, int nvalid)

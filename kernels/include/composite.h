@@ -263,6 +263,139 @@ static inline void partial_store(__global float4* restrict p, partialL q, int nv
             p[l] = (float4)(LF(q.x, l), LF(q.y, l), LF(q.z, l), LF(q.w, l));
 }
 
+/*
+ * PARTIAL_PLANAR=1: the accumulator's own image (host/accumulate.py), four planes --
+ * every pixel's x, then every pixel's y, z, w (plane k at p + k * npix) -- updated in
+ * place: an update reads what it continues from and writes a packet's plane only where
+ * one of its pixels changed.  What the modes read and write:
+ *
+ *   mode            read at set-up (acc = 1)     written where it changed
+ *   mip, minip      x (the extremum)             x; z (read then, merged by lane)
+ *   average         x, y                         x, y
+ *   nearest, alpha  x, y, z, w                   x, y, z, w
+ *
+ * MIP/minIP leave their count (y) as the first render wrote it: it changes with every
+ * sample, so keeping it would read and write one more plane per update; the host
+ * rebuilds it from the geometry (lscem.view.sample_ranges), as it counts samples anyway.
+ * Composited over (acc = 2, looking from below) an update reads every plane it merges
+ * with.  An update of a 1024^2 MIP image thus reads 4 MiB of it instead of 16 and
+ * writes only the pixels whose maximum moved, instead of 16 MiB.
+ */
+#if PARTIAL_PLANAR
+#if defined(LSCEM_EMULATION) && LANES > 1
+/* a packet's LANES floats in a plane start at any float (the width need not be a
+ * multiple of LANES): one unaligned vector access (x86) */
+typedef floatL __attribute__((aligned(4))) floatL_u;
+#define PLANE_LOAD_FULL(p) (*(__global const floatL_u*)(p))
+#define PLANE_STORE_FULL(p, v) (*(__global floatL_u*)(p) = (v))
+#endif
+
+static inline floatL plane_load(__global const float* restrict p, int nvalid)
+{
+#ifdef PLANE_LOAD_FULL
+    if (nvalid == LANES)
+        return PLANE_LOAD_FULL(p);
+#endif
+    floatL v = (floatL)(0.0f);
+    UNROLL
+    for (int l = 0; l < LANES; l++)
+        if (l < nvalid)
+            LF(v, l) = p[l];
+    return v;
+}
+
+static inline void plane_store(__global float* restrict p, floatL v, int nvalid)
+{
+#ifdef PLANE_STORE_FULL
+    if (nvalid == LANES) {
+        PLANE_STORE_FULL(p, v);
+        return;
+    }
+#endif
+    UNROLL
+    for (int l = 0; l < LANES; l++)
+        if (l < nvalid)
+            p[l] = LF(v, l);
+}
+
+/* The image so far as an update reads it (the table above); `all`: every plane (the
+ * image a slab in front is composited over).  Planes not read hold the empty ray's
+ * values, which compositing never reads (mip's count restarts at 0, see above). */
+static inline partialL partial_load_planar(__global const float* restrict p, int npix,
+                                           int nvalid, int all)
+{
+    partialL q;
+    q.x = plane_load(p, nvalid);
+#if (defined(MODE_MIP) || defined(MODE_MINIP)) && defined(KEEP_COUNT)
+    q.y = plane_load(p + npix, nvalid);
+    q.z = all ? plane_load(p + 2 * npix, nvalid) : (floatL)(INFINITY);
+    q.w = (floatL)(0.0f);
+#elif defined(MODE_MIP) || defined(MODE_MINIP)
+    q.y = (floatL)(0.0f);
+    q.z = all ? plane_load(p + 2 * npix, nvalid) : (floatL)(INFINITY);
+    q.w = (floatL)(0.0f);
+#elif defined(MODE_AVERAGE)
+    q.y = plane_load(p + npix, nvalid);
+    q.z = q.w = (floatL)(0.0f);
+#else
+    (void)all;
+    q.y = plane_load(p + npix, nvalid);
+    q.z = plane_load(p + 2 * npix, nvalid);
+    q.w = plane_load(p + 3 * npix, nvalid);
+#endif
+    return q;
+}
+
+/* r into the planes: every plane when `fresh` (acc = 0), else only where r differs from
+ * q, the image as read (unchanged lanes of r equal q in what was read). */
+static inline void partial_store_planar(__global float* restrict p, int npix, partialL r,
+                                        partialL q, int nvalid, int fresh)
+{
+    if (fresh) {
+        plane_store(p, r.x, nvalid);
+        plane_store(p + npix, r.y, nvalid);
+        plane_store(p + 2 * npix, r.z, nvalid);
+        plane_store(p + 3 * npix, r.w, nvalid);
+        return;
+    }
+#if defined(MODE_MIP) || defined(MODE_MINIP)
+    intL moved = (r.x != q.x) || (r.z != q.z);
+    if (ANY(moved)) {
+        floatL z = plane_load(p + 2 * npix, nvalid);
+        plane_store(p, r.x, nvalid);
+        plane_store(p + 2 * npix, LSEL(z, r.z, moved), nvalid);
+    }
+#ifdef KEEP_COUNT
+    if (ANY(r.y != q.y))
+        plane_store(p + npix, r.y, nvalid);
+#endif
+#elif defined(MODE_AVERAGE)
+    if (ANY((r.x != q.x) || (r.y != q.y))) {
+        plane_store(p, r.x, nvalid);
+        plane_store(p + npix, r.y, nvalid);
+    }
+#else
+    if (ANY((r.x != q.x) || (r.y != q.y) || (r.z != q.z) || (r.w != q.w))) {
+        plane_store(p, r.x, nvalid);
+        plane_store(p + npix, r.y, nvalid);
+        plane_store(p + 2 * npix, r.z, nvalid);
+        plane_store(p + 3 * npix, r.w, nvalid);
+    }
+#endif
+}
+
+/* Words of the image an update reads per pixel at set-up (COUNT_ACCESS=1). */
+#if defined(MODE_MIP) || defined(MODE_MINIP)
+#define PARTIAL_READ_WORDS 1
+#elif defined(MODE_AVERAGE)
+#define PARTIAL_READ_WORDS 2
+#else
+#define PARTIAL_READ_WORDS 4
+#endif
+#else
+#define PARTIAL_READ_WORDS 4
+#endif /* PARTIAL_PLANAR */
+
 /* Every lane continues from its partial pixel (comp_init_from, lane-wise). */
 static inline void comp_init_from_packet(comp_t* s, partialL q)
 {

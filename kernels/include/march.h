@@ -29,9 +29,10 @@
  *                          and not finished (nearest: first hit found; alpha: opacity
  *                          past early termination); live: some lane can still take a
  *                          later sample (the NDRange loop stops when none can)
- *   packet_result(s, pk, f, prev)
+ *   packet_result(s, pk, f, prev, &q)
  *                          the lanes' partial pixels; accumulation in front (acc = 2)
- *                          composites them over the image so far
+ *                          composites them over the image so far (q: its pixels as
+ *                          read, which an in-place store compares with)
  *
  * CHANNELS > 1 (channels.h): the state, the partial pixels and the sample are every
  * channel's; the march itself is the same.
@@ -236,11 +237,13 @@ static inline intL march_takes(const packet_t* pk, intL n, const compC* s, const
 }
 
 static inline partialC packet_result(const compC* s, const packet_t* pk, const frame_t* f,
-                                     __global const float4* restrict prev)
+                                     __global const float4* restrict prev, partialC* q)
 {
     partialC r = compc_result(s);
-    if (f->acc == 2)
-        r = compc_over(r, partialc_load(prev, pk->pixel, f->width * f->height, pk->nvalid));
+    if (f->acc == 2) {
+        *q = partialc_load_all(prev, pk->pixel, f->width * f->height, pk->nvalid);
+        r = compc_over(r, *q);
+    }
     return r;
 }
 

@@ -63,6 +63,8 @@
 #error "CHANNELS (channels of the volume, interleaved) is required"
 #elif CHANNELS < 1 || CHANNELS > 4
 #error "CHANNELS must be in 1..4"
+#elif CHANNELS > 1 && PARTIAL_PLANAR
+#error "PARTIAL_PLANAR=1 takes CHANNELS=1: the planar image is the one-channel accumulator's"
 #elif CHANNELS > 1 && SHADE
 #error "SHADE=1 takes CHANNELS=1: per-channel gradients are not built"
 #elif CHANNELS > 1 && SKIP
@@ -103,6 +105,12 @@
 #error "SKIP_BLOCK (cells per skip-table block edge) is required"
 #elif SKIP_BLOCK < 2 || SKIP_BLOCK > 64 || (SKIP_BLOCK & (SKIP_BLOCK - 1)) != 0
 #error "SKIP_BLOCK must be a power of two in 2..64"
+#endif
+
+#ifndef PARTIAL_PLANAR
+#error "PARTIAL_PLANAR (0: float4 per pixel, 1: the accumulator's four planes) is required"
+#elif PARTIAL_PLANAR != 0 && PARTIAL_PLANAR != 1
+#error "PARTIAL_PLANAR must be 0 or 1"
 #endif
 
 #ifndef PAIR_READS
