@@ -19,6 +19,14 @@ from . import icd as _icd  # noqa: E402
 
 _icd.register()
 
+# pyopencl 2026.1 reads PYOPENCL_CACHE_FAILURE_FATAL with os.environ[...] when a build
+# from its binary cache fails for a reason other than a build failure, so an unset
+# variable turns that failure into a KeyError.  Empty: warn and build from source (a
+# value set outside wins).
+import os as _os  # noqa: E402
+
+_os.environ.setdefault("PYOPENCL_CACHE_FAILURE_FATAL", "")
+
 from .params import PARAMS, PRESETS, MODES  # noqa: E402
 from .view import View, ray_geometry, rotation_matrix  # noqa: E402
 from .volume import Volume, VolumeError  # noqa: E402

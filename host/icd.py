@@ -24,6 +24,14 @@ A board's runtime is used the same way: its BSP installs an ``.icd`` file in
 ``OCL_ICD_FILENAMES`` yourself; then ``lscem devices`` lists it and ``--device NAME``
 picks it (with ``--binary`` for the design compiled for it, see docs/fpga.md).
 
+Intel's runtimes know Intel CPUs by name; on others ("SYCL CPU RT Warning: Unknown host
+CPU") they guess the instruction set from CPUID, and on AMD Zen 5 the FPGA emulator's
+compiler then aborts the whole process on the kernels ("Internal compiler error: Do not
+know how to split the result of this operator!").  So :func:`register` names the target
+itself on a non-Intel x86 CPU, by its features, through the runtimes' own variable
+``CL_CONFIG_CPU_TARGET_ARCH`` (:func:`cpu_target_arch`): ``skx`` (AVX-512 F/CD/BW/DQ/VL)
+or ``core-avx2``.  A value already set wins.
+
 The loader reads these variables once, at the process's first OpenCL call, so
 :func:`register` runs when ``lscem`` is imported, before anything asks pyopencl for a
 platform: import lscem before making OpenCL calls of your own.  ``LSCEM_NO_INTEL_ICD=1``
@@ -35,7 +43,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["INTEL_RUNTIMES", "intel_libraries", "register"]
+__all__ = ["INTEL_RUNTIMES", "intel_libraries", "cpu_target_arch", "register"]
 
 #: distribution -> the ICD library it ships
 INTEL_RUNTIMES = {
@@ -63,11 +71,44 @@ def intel_libraries() -> list[Path]:
     return found
 
 
+_SKX = {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"}
+
+
+def cpu_target_arch(cpuinfo: str | None = None) -> str | None:
+    """The ``CL_CONFIG_CPU_TARGET_ARCH`` Intel's runtimes get on this CPU: None on Intel
+    CPUs (they know them) and where /proc/cpuinfo cannot be read, else ``skx`` or
+    ``core-avx2`` by the first CPU's flags (None below AVX2)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text(errors="replace")
+        except OSError:
+            return None
+    vendor, flags = None, set()
+    for line in cpuinfo.splitlines():
+        key, _, val = line.partition(":")
+        key = key.strip()
+        if key == "vendor_id" and vendor is None:
+            vendor = val.strip()
+        elif key == "flags" and not flags:
+            flags = set(val.split())
+    if vendor in (None, "GenuineIntel"):
+        return None
+    if _SKX <= flags:
+        return "skx"
+    if "avx2" in flags:
+        return "core-avx2"
+    return None
+
+
 def register(environ=os.environ) -> list[str]:
-    """Append the installed Intel runtimes to ``OCL_ICD_FILENAMES`` (once); returns the
-    libraries added."""
+    """Append the installed Intel runtimes to ``OCL_ICD_FILENAMES`` (once), and name
+    their target on a CPU they do not know (module text); returns the libraries added."""
     if environ.get("LSCEM_NO_INTEL_ICD", "") not in ("", "0"):
         return []
+    if intel_libraries() and "CL_CONFIG_CPU_TARGET_ARCH" not in environ:
+        arch = cpu_target_arch()
+        if arch is not None:
+            environ["CL_CONFIG_CPU_TARGET_ARCH"] = arch
     current = [p for p in environ.get("OCL_ICD_FILENAMES", "").split(":") if p]
     have = {os.path.realpath(p) for p in current}
     added = [str(p) for p in intel_libraries() if os.path.realpath(p) not in have]

@@ -256,6 +256,38 @@ def test_register_appends_and_keeps_what_the_user_set(monkeypatch):
     assert icd.register(off) == [] and "OCL_ICD_FILENAMES" not in off
 
 
+_AMD_ZEN5 = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\n"
+             "flags\t\t: fpu sse2 avx avx2 fma avx512f avx512dq avx512cd avx512bw avx512vl "
+             "avx512_bf16 avx512_vp2intersect\n\nprocessor\t: 1\nvendor_id\t: AuthenticAMD\n")
+
+
+@pytest.mark.parametrize("cpuinfo,arch", [
+    (_AMD_ZEN5, "skx"),
+    (_AMD_ZEN5.replace("avx512bw ", ""), "core-avx2"),     # AVX-512 without BW: not skx
+    ("vendor_id\t: AuthenticAMD\nflags\t\t: sse2 avx\n", None),
+    ("vendor_id\t: GenuineIntel\nflags\t\t: avx2 avx512f avx512dq avx512cd avx512bw avx512vl\n",
+     None),                                                 # Intel's runtimes know it
+    ("", None),
+])
+def test_intel_runtime_target_on_cpus_it_does_not_know(cpuinfo, arch):
+    assert icd.cpu_target_arch(cpuinfo) == arch
+
+
+def test_register_names_the_target_unless_the_user_did(monkeypatch):
+    monkeypatch.setattr(icd, "intel_libraries", lambda: [Path("/opt/x/libintelocl_emu.so")])
+    monkeypatch.setattr(icd, "cpu_target_arch", lambda: "skx")
+    env = {}
+    icd.register(env)
+    assert env["CL_CONFIG_CPU_TARGET_ARCH"] == "skx"
+    mine = {"CL_CONFIG_CPU_TARGET_ARCH": "core-avx2"}
+    icd.register(mine)
+    assert mine["CL_CONFIG_CPU_TARGET_ARCH"] == "core-avx2"
+    monkeypatch.setattr(icd, "intel_libraries", lambda: [])
+    none = {}
+    icd.register(none)                     # no Intel runtime: the environment is left alone
+    assert "CL_CONFIG_CPU_TARGET_ARCH" not in none
+
+
 def test_vendors_folder_entries_stay_listed(tmp_path):
     """An ICD in OCL_ICD_VENDORS (here: a second registration of pyopencl's PoCL, as
     Debian's pocl-opencl-icd would be in /etc/OpenCL/vendors) is still listed after
