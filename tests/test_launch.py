@@ -297,6 +297,10 @@ def test_vendors_folder_entries_stay_listed(tmp_path):
     if pocl is None:
         pytest.skip("pyopencl's wheel bundles no PoCL here")
     (tmp_path / "extra-pocl.icd").write_text(str(pocl) + "\n")
+    # the folder replaces the system's: what that lists (Debian's PoCL, say) stays listed
+    system = Path(os.environ.get("OCL_ICD_VENDORS", "/etc/OpenCL/vendors"))
+    for icd_file in (system.glob("*.icd") if system.is_dir() else ()):
+        (tmp_path / icd_file.name).write_text(icd_file.read_text())
     code = ("import lscem, pyopencl as cl; "
             "print(sum('Portable' in p.name for p in cl.get_platforms()))")
     env = dict(os.environ, OCL_ICD_VENDORS=str(tmp_path))

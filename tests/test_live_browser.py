@@ -241,7 +241,9 @@ def test_page_follows_a_session(browser, shots):
             wait(drv, lambda d: attr(d, "live-img", "data-version") == str(k),
                  what=f"live image version {k}")
             assert attr(drv, "live-img", "data-nz") == str(k)
-            assert drv.find_element(By.ID, "p-slice").text == str(k)
+            # the progress line comes in the state message, which may follow the image
+            wait(drv, lambda d: d.find_element(By.ID, "p-slice").text == str(k),
+                 what=f"progress at slice {k}")
             levels.append(mean_level(drv, "live-img"))
         assert all(b >= a for a, b in zip(levels, levels[1:])), levels   # a MIP only grows
         assert levels[-1] > levels[0] + 1.0, levels

@@ -60,8 +60,14 @@ def oclgrind():
     return info
 
 
+# what Intel's CPU runtime (lscem[intel], loaded beside Oclgrind by the ICD loader) prints
+# when it loads on a CPU it does not know, such as AMD's: not an Oclgrind report
+INTEL_LOAD_NOTE = "SYCL CPU RT Warning: Unknown host CPU."
+
+
 def _reports(stderr: str) -> list[str]:
-    blocks = [b.strip("\n") for b in stderr.replace("\r", "").split("\n\n")]
+    text = "\n".join(ln for ln in stderr.replace("\r", "").split("\n") if ln.strip() != INTEL_LOAD_NOTE)
+    blocks = [b.strip("\n") for b in text.split("\n\n")]
     return [b for b in blocks if b.strip() and b.strip() != PROBE]
 
 
@@ -91,3 +97,4 @@ def test_the_filter_keeps_real_reports():
             "\tKernel: raycast\n\tEntity: Global(0,4,0) Local(0,0,0) Group(0,1,0)")
     assert _reports(f"{PROBE}\n\n{real}\n\n{PROBE}\n") == [real]
     assert _reports(f"\n{PROBE}\n\n") == []
+    assert _reports(f"{INTEL_LOAD_NOTE}\n{INTEL_LOAD_NOTE}\n{real}\n") == [real]
