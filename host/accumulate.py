@@ -25,11 +25,9 @@ then re-renders the volume so far, and :attr:`Accumulator.exact` is False.
 
 The live image on the device.  One channel, NDRange (the default on CPUs and GPUs):
 one image in the planar form, updated in place (``PARTIAL_PLANAR=1``, composite.h): an
-update reads only what its mode continues from (MIP: the maximum, 4 bytes a pixel) and
-writes only the pixels it changed, instead of reading one float4 image and writing
-another.  MIP/minIP leave the sample count out of that traffic; the host rebuilds it from
-the geometry (:func:`lscem.render.sample_ranges`) when it hands out a partial image, and
-the display tells a pixel with a sample by its finite maximum.  Otherwise (several
+update reads only what its mode continues from (MIP: the maximum and the count, 8 bytes
+a pixel) and writes only what changed (MIP: the count, and maximum and depth where the
+maximum moved), instead of reading one float4 image and writing another.  Otherwise (several
 channels, the pipeline variant) two float4 images, as in the seed system: read the
 previous one, write the next, swap.  On the host, two display buffers: the display
 reads the last completed one while the next is produced; read-back runs on a queue of
@@ -59,7 +57,7 @@ import threading
 import numpy as np
 import pyopencl as cl
 
-from .render import ERT_DEFAULT, Renderer, RenderError, _fix_bits, finish, sample_ranges
+from .render import ERT_DEFAULT, Renderer, RenderError, finish
 from .view import View
 from .volume import ChannelVolume, Volume
 
@@ -134,7 +132,6 @@ class Accumulator:
         self._planes = self.channels if self.channels and mode != "alpha" else 1
         #: the live image is one planar image updated in place (module text)
         self.planar = self.channels is None and renderer.variant == "ndrange"
-        self._count = None                     # (zhi, counts) rebuilt for MIP/minIP
         self._zhi = None                       # global z up to which the image holds samples
         self._limits = None if z_limits is None else (int(z_limits[0]), int(z_limits[1]))
         self._job = None
@@ -161,7 +158,6 @@ class Accumulator:
         n_fb = 1 if self.planar else 2
         self._fb = [cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=p * w * h * 16) for _ in range(n_fb)]
         self._host = [np.zeros(self._device_shape(h, w), np.float32) for _ in range(2)]
-        self._count = None
         self._readback = [None, None]
         self._pending = None
         empty = np.zeros((h, w), np.float32) if self.mode != "alpha" else np.zeros((h, w, 4), np.float32)
@@ -176,31 +172,11 @@ class Accumulator:
         """The live image as the device holds it: four planes, or the partial form."""
         return (4, h, w) if self.planar else self._partial_shape(h, w)
 
-    def _as_partial(self, planes: np.ndarray, exact_counts: bool) -> np.ndarray:
-        """The partial form (h, w, 4) of the planar image: a view of the planes, or a
-        copy with MIP/minIP's count, which updates do not keep (composite.h): rebuilt
-        from the geometry (``exact_counts``), else 1 where the extremum is finite (all
-        the display needs: with SKIP=0 a pixel has a sample exactly where it is)."""
+    def _as_partial(self, planes: np.ndarray, copy: bool = True) -> np.ndarray:
+        """The partial form (h, w, 4) of the planar image: a copy, or a view of the
+        planes (``copy=False``, for finishing a display image)."""
         p = np.moveaxis(planes, 0, -1)
-        if self.mode not in ("mip", "minip"):
-            return np.ascontiguousarray(p) if exact_counts else p
-        p = p.copy()
-        if exact_counts:
-            p[..., 1] = self._counts()
-        else:
-            p[..., 1] = np.isfinite(p[..., 0])
-        return p
-
-    def _counts(self) -> np.ndarray:
-        """Samples per ray over the z range the image holds (sample_ranges, the model
-        the kernels' ray set-up follows: exact for MARCH=fixed)."""
-        zhi = self._zhi
-        if self._count is None or self._count[0] != zhi:
-            lo, lo_open, _ = self._bounds(self.nz_done)
-            cnt = sample_ranges(self._job.geometry, lo, zhi, lo_open,
-                                _fix_bits(self._job.values))[1]
-            self._count = (zhi, cnt.astype(np.float32))
-        return self._count[1]
+        return np.ascontiguousarray(p) if copy else p
 
     def _finish(self, partial):
         """(image, depth) of a partial image (channels: each plane finished)."""
@@ -306,7 +282,6 @@ class Accumulator:
                 self._alloc(view)
             self.view = view
             self._job = None
-            self._count = None
             nz = self.volume.nz
             if not self._renderable(nz):
                 self.nz_done, self._zhi = 0, None
@@ -378,7 +353,7 @@ class Accumulator:
         if self._zhi is not None:
             dev = np.empty(self._device_shape(h, w), np.float32)
             cl.enqueue_copy(self.renderer.rt.queue, dev, self._fb[self._cur]).wait()
-            partial = self._as_partial(dev, exact_counts=True) if self.planar else dev
+            partial = self._as_partial(dev) if self.planar else dev
         else:
             partial = np.zeros(self._partial_shape(h, w), np.float32)
         image, depth = self._finish(partial)
@@ -403,7 +378,7 @@ class Accumulator:
         p = self._pending
         if p is not None and p[0].command_execution_status == cl.command_execution_status.COMPLETE:
             host = self._host[p[1]]
-            image, _ = self._finish(self._as_partial(host, exact_counts=False)
+            image, _ = self._finish(self._as_partial(host, copy=False)
                                     if self.planar else host)
             self._display = (image, p[2])
             self._pending = None

@@ -31,7 +31,7 @@ def _kw(mode):
 def test_the_live_image_is_planar_only_where_it_can_be(runtime):
     stack = smooth_volume((4, 12, 14), np.uint16, seed=1)
     view = lscem.View(size=(16, 12))
-    vol = lscem.Volume.growing(stack.shape[1:], 4, stack.dtype)
+    vol = lscem.Volume.growing(stack.shape[1:], 4, stack.dtype, (1.0, 1.0, 1.0))
     acc = Accumulator(Renderer(runtime=runtime), vol, view, "mip")
     assert acc.planar and len(acc._fb) == 1                  # one image, in place
     acc.close()
@@ -40,15 +40,15 @@ def test_the_live_image_is_planar_only_where_it_can_be(runtime):
     acc.close()
 
 
-@pytest.mark.parametrize("mode,words", [("mip", 1), ("minip", 1), ("average", 2),
+@pytest.mark.parametrize("mode,words", [("mip", 2), ("minip", 2), ("average", 2),
                                         ("nearest", 4), ("alpha", 4)])
 def test_an_update_reads_what_its_mode_continues_from(runtime, mode, words):
     """COUNT_ACCESS=1: framebuffer words read per pixel by an update looking into the
-    tissue -- MIP one (its maximum), not the float4 it read before."""
+    tissue -- MIP two (its maximum and count), not the float4 it read before."""
     stack = smooth_volume((5, 20, 24), np.uint16, seed=2)
     view = lscem.View(size=(32, 16))
     r = Renderer(runtime=runtime, COUNT_ACCESS=1)
-    vol = lscem.Volume.growing(stack.shape[1:], 5, stack.dtype)
+    vol = lscem.Volume.growing(stack.shape[1:], 5, stack.dtype, (1.0, 1.0, 1.0))
     acc = Accumulator(r, vol, view, mode, **_kw(mode))
     vol.append(stack[0])
     vol.append(stack[1])
@@ -78,7 +78,7 @@ def test_an_update_writes_only_the_pixels_it_changes(runtime):
     stack[2, :, :26] = 0                                  # the left part cannot move,
     stack[2, :, 30:] = 4095                               # the right part must
     view = lscem.View(size=(40, 24))
-    vol = lscem.Volume.growing(stack.shape[1:], 4, stack.dtype)
+    vol = lscem.Volume.growing(stack.shape[1:], 4, stack.dtype, (1.0, 1.0, 1.0))
     acc = Accumulator(Renderer(runtime=runtime), vol, view, "mip")
     vol.append(stack[0])
     vol.append(stack[1])
@@ -109,7 +109,7 @@ def test_planar_updates_at_every_packet_and_image_width(runtime, lanes, width, m
     view = lscem.View(rotate=(20, 15, 0), size=(width, 11))
     r = Renderer(runtime=runtime, LANES=lanes, GATHER=int(lanes in (8, 16)), WG_X=1)
     kw = _kw(mode)
-    vol = lscem.Volume.growing(stack.shape[1:], 6, stack.dtype)
+    vol = lscem.Volume.growing(stack.shape[1:], 6, stack.dtype, (1.0, 1.0, 1.0))
     acc = Accumulator(r, vol, view, mode, **kw)
     for k in range(6):
         vol.append(stack[k])

@@ -270,16 +270,16 @@ static inline void partial_store(__global float4* restrict p, partialL q, int nv
  * one of its pixels changed.  What the modes read and write:
  *
  *   mode            read at set-up (acc = 1)     written where it changed
- *   mip, minip      x (the extremum)             x; z (read then, merged by lane)
+ *   mip, minip      x, y (extremum, count)       x and z where the extremum moved (z
+ *                                                read then, merged by lane); y
  *   average         x, y                         x, y
  *   nearest, alpha  x, y, z, w                   x, y, z, w
  *
- * MIP/minIP leave their count (y) as the first render wrote it: it changes with every
- * sample, so keeping it would read and write one more plane per update; the host
- * rebuilds it from the geometry (lscem.view.sample_ranges), as it counts samples anyway.
  * Composited over (acc = 2, looking from below) an update reads every plane it merges
- * with.  An update of a 1024^2 MIP image thus reads 4 MiB of it instead of 16 and
- * writes only the pixels whose maximum moved, instead of 16 MiB.
+ * with.  A 1024^2 MIP update thus reads 8 MiB of the image instead of 16, writes the
+ * count plane and only the pixels whose maximum moved, instead of a 16 MiB image (and
+ * never touches w).  (Leaving the count out, for the host to rebuild from the geometry,
+ * saved nothing measurable and is not exact with MARCH=float.)
  */
 #if PARTIAL_PLANAR
 #if defined(LSCEM_EMULATION) && LANES > 1
@@ -319,19 +319,15 @@ static inline void plane_store(__global float* restrict p, floatL v, int nvalid)
 }
 
 /* The image so far as an update reads it (the table above); `all`: every plane (the
- * image a slab in front is composited over).  Planes not read hold the empty ray's
- * values, which compositing never reads (mip's count restarts at 0, see above). */
+ * image a slab in front is composited over).  MIP's depth, unread, holds +inf: the
+ * state's depth is written only where the extremum moves, and then it is the new one. */
 static inline partialL partial_load_planar(__global const float* restrict p, int npix,
                                            int nvalid, int all)
 {
     partialL q;
     q.x = plane_load(p, nvalid);
-#if (defined(MODE_MIP) || defined(MODE_MINIP)) && defined(KEEP_COUNT)
+#if defined(MODE_MIP) || defined(MODE_MINIP)
     q.y = plane_load(p + npix, nvalid);
-    q.z = all ? plane_load(p + 2 * npix, nvalid) : (floatL)(INFINITY);
-    q.w = (floatL)(0.0f);
-#elif defined(MODE_MIP) || defined(MODE_MINIP)
-    q.y = (floatL)(0.0f);
     q.z = all ? plane_load(p + 2 * npix, nvalid) : (floatL)(INFINITY);
     q.w = (floatL)(0.0f);
 #elif defined(MODE_AVERAGE)
@@ -365,10 +361,8 @@ static inline void partial_store_planar(__global float* restrict p, int npix, pa
         plane_store(p, r.x, nvalid);
         plane_store(p + 2 * npix, LSEL(z, r.z, moved), nvalid);
     }
-#ifdef KEEP_COUNT
     if (ANY(r.y != q.y))
         plane_store(p + npix, r.y, nvalid);
-#endif
 #elif defined(MODE_AVERAGE)
     if (ANY((r.x != q.x) || (r.y != q.y))) {
         plane_store(p, r.x, nvalid);
@@ -385,9 +379,7 @@ static inline void partial_store_planar(__global float* restrict p, int npix, pa
 }
 
 /* Words of the image an update reads per pixel at set-up (COUNT_ACCESS=1). */
-#if defined(MODE_MIP) || defined(MODE_MINIP)
-#define PARTIAL_READ_WORDS 1
-#elif defined(MODE_AVERAGE)
+#if defined(MODE_MIP) || defined(MODE_MINIP) || defined(MODE_AVERAGE)
 #define PARTIAL_READ_WORDS 2
 #else
 #define PARTIAL_READ_WORDS 4
