@@ -91,7 +91,7 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
     (void)d0;
     const step_t d = PACKET_STEP(&f, pk, d0);
     const light3L L = packet_light(&f, d);
-    intL n = (intL)(pk.first);
+    intL n = march_first(&pk);          /* the lanes' first samples (march.h) */
     for (int i = 0; i < pk.steps; i++) {                /* MARCH */
         int live;
         intL upd = march_takes(&pk, n, &s, &f, &live);

@@ -263,7 +263,7 @@ STAGE_INLINE void composite_body(const uint cu, composite_PARAMS)
             if (f.acc == 1)
                 compc_init_from(&s, partialc_load(prev, pk.pixel, f.width * f.height, pk.nvalid));
             COUNTED(fb_words += f.acc != 0 ? 4 * PARTIAL_PLANES * pk.nvalid : 0;)
-            n = (intL)(pk.first);
+            n = march_first(&pk);       /* the lanes' first samples (march.h) */
             left = pk.steps;
             open = 1;
             r += NUM_CU;

@@ -10,9 +10,11 @@
  *                          the packet_t of pixels px0 .. px0 + LANES - 1 of row py: each
  *                          lane's sample range (ray.h), with accumulation behind
  *                          (acc = 1) the lanes that the image so far finalises emptied
- *                          (q: their partial pixels, loaded for that test), the union
- *                          range [first, first + steps) the packet steps through, and
- *                          the position of sample `first` in the buffer's frame
+ *                          (q: their partial pixels, loaded for that test), the
+ *                          samples the lanes start at (march_first: the union's first,
+ *                          or each lane's own where that saves a quarter of the steps)
+ *                          and `steps`, and each lane's position there in the buffer's
+ *                          frame
  *   march_fetch(vol, q, f, keys, s, need, &fetched)
  *                          the packet's samples at positions q.  SKIP=1: lanes whose
  *                          block cannot change their result get NaN (skip.h), and the
@@ -46,9 +48,10 @@
 /* A ray packet as set up: what the MARCH loop needs, and where its pixels go.  Also
  * the element of the pipeline's rays and meta channels. */
 typedef struct {
-    marchL x, y, z;      /* sample `first`, in the buffer's frame (z relative to z0) */
+    marchL x, y, z;      /* each lane's first sample (march_first), in the buffer's frame
+                          * (z relative to z0) */
     intL n0, nend;       /* each lane's samples [n0, nend), global sample indices */
-    int first, steps;    /* the union of the lanes' ranges: [first, first + steps) */
+    int first, steps;    /* the common first sample, or LANE_OWN_START; steps to take */
     int pixel, nvalid;   /* the pixel of lane 0; lanes inside the image */
 #if LANES_TAIL_PAD
     int pad[LANES_TAIL_PAD];   /* zeroed (lanes.h) */
@@ -56,6 +59,15 @@ typedef struct {
 } packet_t;
 
 #define NO_STATE ((const compC*)0)
+
+/* packet_t.first when every lane starts at its own first sample (packet_setup). */
+#define LANE_OWN_START INT_MIN
+
+/* Each lane's first global sample index: the packet's common one, or its own. */
+static inline intL march_first(const packet_t* pk)
+{
+    return pk->first == LANE_OWN_START ? pk->n0 : (intL)(pk->first);
+}
 
 static inline packet_t packet_setup(const frame_t* f, int px0, int py,
                                     __global const float4* restrict prev, partialC* q)
@@ -85,21 +97,36 @@ static inline packet_t packet_setup(const frame_t* f, int px0, int py,
         *q = partialc_load(prev, pk.pixel, f->width * f->height, pk.nvalid);   /* channels.h */
         cnt = LSEL(cnt, (intL)(0), compc_is_final(*q, f->cp));
     }
+    cnt = LMAX(cnt, (intL)(0));
     int lo = lanes_min(LSEL(n0, (intL)(INT_MAX), cnt <= 0));     /* LSEL: lanes.h */
     int hi = lanes_max(LSEL(n0 + cnt, (intL)(INT_MIN), cnt <= 0));
-    pk.first = hi > lo ? lo : 0;
-    pk.steps = hi > lo ? hi - lo : 0;
-    pk.n0 = n0;
-    pk.nend = n0 + cnt;
+    const int span = hi > lo ? hi - lo : 0, longest = lanes_max(cnt);
+    /* The lanes enter their ranges at different samples; they march together from the
+     * first of them (the union of their ranges: at each step every lane at the same
+     * sample index, so about the same depth -- the same slices' rows for one gather),
+     * unless that would waste more than a quarter of the steps: then each lane starts
+     * at its own first sample and the packet steps as often as its longest lane.  That
+     * is the thin slab seen obliquely (an accumulative update, an MPI slab): a few
+     * samples along each ray, entered up to LANES * |du.z / dstep.z| samples apart
+     * across a packet, where it halves the steps; a full render's rays, a hundred
+     * samples long, keep the union and its locality.  pk.first = LANE_OWN_START marks
+     * the lanes' own starts (march_first). */
+    const int own = 4 * (span - longest) > span;
+    pk.first = own ? LANE_OWN_START : (span > 0 ? lo : 0);
+    pk.steps = own ? longest : span;
+    const intL start = own ? LSEL(n0, (intL)(lo), cnt <= 0) : (intL)(pk.first);
+    pk.n0 = LSEL(n0, start, cnt <= 0);
+    pk.nend = pk.n0 + cnt;
 #if defined(MARCH_FIXED)
     /* sample n at P0 + n*D exactly (ray.h): the same integers in every slab */
-    pk.x = p0.x + (intL)(pk.first) * d.x;
-    pk.y = p0.y + (intL)(pk.first) * d.y;
-    pk.z = p0.z + (intL)(pk.first) * d.z - (intL)(f->z0 << FIX_BITS);   /* buffer's frame */
+    pk.x = p0.x + start * d.x;
+    pk.y = p0.y + start * d.y;
+    pk.z = p0.z + start * d.z - (intL)(f->z0 << FIX_BITS);   /* buffer's frame */
 #else
-    pk.x = p.x + (float)pk.first * d.x;
-    pk.y = p.y + (float)pk.first * d.y;
-    pk.z = p.z + (float)pk.first * d.z - (float)f->z0;   /* into the buffer's frame */
+    const floatL sf = cvt_floatL(start);
+    pk.x = p.x + sf * d.x;
+    pk.y = p.y + sf * d.y;
+    pk.z = p.z + sf * d.z - (float)f->z0;   /* into the buffer's frame */
 #endif
 
 #if LANES_TAIL_PAD
