@@ -23,10 +23,16 @@ dstep_z < 0):
 A view with no z component (rays parallel to the slices) cannot accumulate: each update
 then re-renders the volume so far, and :attr:`Accumulator.exact` is False.
 
-Four framebuffers, as in the seed system: two on the device for compositing (read the
-previous image, write the next, swap) and two on the host for display (the display
+The live image on the device.  One channel, NDRange (the default on CPUs and GPUs):
+one image in the planar form, updated in place (``PARTIAL_PLANAR=1``, composite.h): an
+update reads only what its mode continues from (MIP: the maximum and the count, 8 bytes
+a pixel) and writes only what changed (MIP: the count, and maximum and depth where the
+maximum moved), instead of reading one float4 image and writing another.  Otherwise (several
+channels, the pipeline variant) two float4 images, as in the seed system: read the
+previous one, write the next, swap.  On the host, two display buffers: the display
 reads the last completed one while the next is produced; read-back runs on a queue of
-its own and never blocks compositing).
+its own, after the update it shows, and the next update waits for it only when it is
+still in flight on the image it writes.
 
 Device ring (``device="ring"``, the default), as in the seed system's accumulative mode:
 an update reads only the slices its slab touches (the newest two; with shading one more
@@ -124,6 +130,8 @@ class Accumulator:
         #: in the grey modes, alpha's is the one merged RGBA image
         self.channels = volume.n_channels if isinstance(volume, ChannelVolume) else None
         self._planes = self.channels if self.channels and mode != "alpha" else 1
+        #: the live image is one planar image updated in place (module text)
+        self.planar = self.channels is None and renderer.variant == "ndrange"
         self._zhi = None                       # global z up to which the image holds samples
         self._limits = None if z_limits is None else (int(z_limits[0]), int(z_limits[1]))
         self._job = None
@@ -147,8 +155,9 @@ class Accumulator:
         w, h = view.size
         ctx = self.renderer.rt.context
         p = self._planes
-        self._fb = [cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=p * w * h * 16) for _ in range(2)]
-        self._host = [np.zeros(self._partial_shape(h, w), np.float32) for _ in range(2)]
+        n_fb = 1 if self.planar else 2
+        self._fb = [cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=p * w * h * 16) for _ in range(n_fb)]
+        self._host = [np.zeros(self._device_shape(h, w), np.float32) for _ in range(2)]
         self._readback = [None, None]
         self._pending = None
         empty = np.zeros((h, w), np.float32) if self.mode != "alpha" else np.zeros((h, w, 4), np.float32)
@@ -158,6 +167,16 @@ class Accumulator:
 
     def _partial_shape(self, h: int, w: int) -> tuple:
         return (self._planes, h, w, 4) if self.channels and self.mode != "alpha" else (h, w, 4)
+
+    def _device_shape(self, h: int, w: int) -> tuple:
+        """The live image as the device holds it: four planes, or the partial form."""
+        return (4, h, w) if self.planar else self._partial_shape(h, w)
+
+    def _as_partial(self, planes: np.ndarray, copy: bool = True) -> np.ndarray:
+        """The partial form (h, w, 4) of the planar image: a copy, or a view of the
+        planes (``copy=False``, for finishing a display image)."""
+        p = np.moveaxis(planes, 0, -1)
+        return np.ascontiguousarray(p) if copy else p
 
     def _finish(self, partial):
         """(image, depth) of a partial image (channels: each plane finished)."""
@@ -190,7 +209,8 @@ class Accumulator:
                     f"rotate=, or render the volume in full)")
             self._job = job
             # the block table would change with every slice: accumulate without skipping
-            self._job.values = {**self._job.values, "SKIP": 0}
+            self._job.values = {**self._job.values, "SKIP": 0,
+                                "PARTIAL_PLANAR": int(self.planar)}
             # keep what defaults resolved to, for view changes
             self._kw["threshold"] = self._job.threshold
             self._kw["tf"] = self._job.transfer
@@ -277,11 +297,12 @@ class Accumulator:
             return self._result([z0 + k for k in range(nz)], ms, True)
 
     def _launch(self, z_lo, z_hi, lo_open, acc) -> float:
-        nxt = 1 - self._cur
+        nxt = 0 if self.planar else 1 - self._cur      # planar: in place (prev unread)
         # the buffer about to be written may still be read back for display
         wait = [e for e in (self._readback[nxt],) if e is not None]
+        prev = self._fb[self._cur] if acc and not self.planar else None
         ms = self.renderer.launch(self._job, z_lo, z_hi, lo_open, self._fb[nxt],
-                                  prev=self._fb[self._cur] if acc else None, acc=acc,
+                                  prev=prev, acc=acc,
                                   wait_for=wait or None, volume=self._source(z_lo, z_hi))
         self._cur = nxt
         self.updates += 1
@@ -329,11 +350,12 @@ class Accumulator:
                 self._start_readback()
             return AccumUpdate(slices=slices, kernel_ms=ms, image=None, partial=None,
                                nz=self.nz_done, full_render=full, depth=None)
-        partial = np.empty(self._partial_shape(h, w), np.float32)
         if self._zhi is not None:
-            cl.enqueue_copy(self.renderer.rt.queue, partial, self._fb[self._cur]).wait()
+            dev = np.empty(self._device_shape(h, w), np.float32)
+            cl.enqueue_copy(self.renderer.rt.queue, dev, self._fb[self._cur]).wait()
+            partial = self._as_partial(dev) if self.planar else dev
         else:
-            partial[:] = 0
+            partial = np.zeros(self._partial_shape(h, w), np.float32)
         image, depth = self._finish(partial)
         if self._zhi is not None:
             with self._display_lock:       # this read is the display's too: no second one
@@ -355,7 +377,9 @@ class Accumulator:
     def _poll(self) -> None:
         p = self._pending
         if p is not None and p[0].command_execution_status == cl.command_execution_status.COMPLETE:
-            image, _ = self._finish(self._host[p[1]])
+            host = self._host[p[1]]
+            image, _ = self._finish(self._as_partial(host, copy=False)
+                                    if self.planar else host)
             self._display = (image, p[2])
             self._pending = None
 

@@ -86,6 +86,10 @@
 #include "skip.h"
 #include "march.h"
 
+#if PARTIAL_PLANAR
+#error "PARTIAL_PLANAR=1 is the NDRange accumulator's form; the pipeline writes float4 pixels"
+#endif
+
 /* A composited packet: the lanes' partial pixels (composite.h), where they go; grey
  * modes with CHANNELS > 1, every channel's and the plane stride (channels.h). */
 #if CHANNELS > 1 && !defined(MODE_ALPHA)
@@ -259,7 +263,7 @@ STAGE_INLINE void composite_body(const uint cu, composite_PARAMS)
             if (f.acc == 1)
                 compc_init_from(&s, partialc_load(prev, pk.pixel, f.width * f.height, pk.nvalid));
             COUNTED(fb_words += f.acc != 0 ? 4 * PARTIAL_PLANES * pk.nvalid : 0;)
-            n = (intL)(pk.first);
+            n = march_first(&pk);       /* the lanes' first samples (march.h) */
             left = pk.steps;
             open = 1;
             r += NUM_CU;
@@ -276,7 +280,8 @@ STAGE_INLINE void composite_body(const uint cu, composite_PARAMS)
         }
         if (left == 0) {                     /* done: its pixels go out */
             pixels_t px;
-            px.value = packet_result(&s, &pk, &f, prev);
+            partialC q_;
+            px.value = packet_result(&s, &pk, &f, prev, &q_);
             px.pixel = pk.pixel;
             px.nvalid = pk.nvalid;
 #if PIXELS_PLANE
