@@ -234,6 +234,14 @@ PARAMS: dict[str, Param] = {
             lambda v: v in (0, 1), "0 or 1",
         ),
         Param(
+            "GATHER_TF", 1,
+            "With GATHER=1: read alpha's transfer-function rows with gathers (1) or one "
+            "load per lane (0). Gathers pay for the voxels on every x86 CPU measured; for "
+            "the table's eight per sample they lose on AMD Zen 5, whose CPUs get 0 "
+            "(lscem.runtime.CPU_PARAMS).",
+            lambda v: v in (0, 1), "0 or 1",
+        ),
+        Param(
             "COUNT_ACCESS", 0,
             "Instrumented build: count words read per buffer (1) or not (0).",
             lambda v: v in (0, 1), "0 or 1",

@@ -49,6 +49,7 @@ __all__ = [
     "BENIGN_LOG",
     "PLATFORM_OPTIONS",
     "PLATFORM_PARAMS",
+    "CPU_PARAMS",
     "platform_target",
     "DeviceInfo",
     "list_devices",
@@ -106,6 +107,15 @@ PLATFORM_PARAMS = {
     # Oclgrind 21.10 cannot execute the vector intrinsics (llvm.floor.v8f32, ...) that
     # the compiler built-ins of kernels/include/builtins.h lower to
     r"^Oclgrind$": {"INLINE_BUILTINS": 0},
+}
+
+#: Build-parameter defaults for a CPU, by the device's vendor (a value the caller gives
+#: wins), each measured on such a CPU.
+CPU_PARAMS = {
+    # AMD Zen 5 (2-core EPYC, Debian PoCL 3.1): alpha's transfer-function rows read by
+    # eight 16-lane gathers per sample took 80 ms for the bench's 512^2 oblique alpha frame,
+    # one load per lane 65 ms; the voxel gathers still pay there (MIP 34.4 vs 36.1 ms)
+    r"AMD|AuthenticAMD": {"GATHER_TF": 0},
 }
 
 # pyopencl's own framing of build logs in its warnings
@@ -360,11 +370,16 @@ class Runtime:
                 if re.search(plat, self.device.platform.name) for o in extra]
 
     def platform_params(self) -> dict:
-        """The build-parameter defaults this device's platform needs (:data:`PLATFORM_PARAMS`)."""
+        """The build-parameter defaults this device's platform needs (:data:`PLATFORM_PARAMS`)
+        and, on a CPU in emulation, those measured for its vendor's CPUs (:data:`CPU_PARAMS`)."""
         out = {}
         for plat, values in PLATFORM_PARAMS.items():
             if re.search(plat, self.device.platform.name):
                 out.update(values)
+        if self.target is None and self.device.type & cl.device_type.CPU:
+            for vendor, values in CPU_PARAMS.items():
+                if re.search(vendor, f"{self.device.vendor} {self.device.name}"):
+                    out.update(values)
         return out
 
     def check_usable(self) -> None:

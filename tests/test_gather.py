@@ -10,7 +10,10 @@ it with itself; the bench's `codegen` rows show whether the gathered build ran."
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
+import pyopencl as cl
 import pytest
 
 import lscem
@@ -35,7 +38,10 @@ def _renderers(runtime, layout="linear", skip=False):
     """GATHER=1 and GATHER=0 renderers of one layout (cached for the module)."""
     key = (layout, skip)
     if key not in _CACHE:
-        _CACHE[key] = [Renderer(runtime=runtime, GATHER=g, layout=layout, skip=skip) for g in (1, 0)]
+        # GATHER_TF=1 explicitly: the table's gathers are tested on every CPU, also where
+        # the device's default leaves them out (lscem.runtime.CPU_PARAMS)
+        _CACHE[key] = [Renderer(runtime=runtime, GATHER=g, GATHER_TF=1, layout=layout, skip=skip)
+                       for g in (1, 0)]
     return _CACHE[key]
 
 
@@ -43,6 +49,29 @@ def test_the_parameter_reaches_the_build(runtime):
     on, off = _renderers(runtime)
     assert on.base_params["GATHER"] == 1 and off.base_params["GATHER"] == 0
     assert "-DGATHER=0" in runtime.options(off.base_params)
+
+
+def test_the_table_without_gathers_is_the_same_image(runtime):
+    """GATHER_TF=0 (AMD CPUs' default): alpha's table by one load per lane, the voxels
+    still gathered; the image of GATHER_TF=1 bit for bit."""
+    stack = smooth_volume((15, 27, 37), np.uint16, seed=7)
+    vol = lscem.Volume(stack, spacing=(1.4, 0.6, 0.6))
+    view = lscem.View(rotate=(30, -20, 15), size=(37, 21), zoom=0.9)
+    a, b = (Renderer(runtime=runtime, GATHER=1, GATHER_TF=t).render(
+        vol, view, "alpha", **_kw("alpha", np.uint16)) for t in (1, 0))
+    np.testing.assert_array_equal(a.partial, b.partial)
+
+
+def test_amd_cpus_default_to_the_tables_lane_loads(runtime, monkeypatch):
+    from lscem import runtime as rtm
+
+    if runtime.target is not None or not runtime.device.type & cl.device_type.CPU:
+        pytest.skip("vendor defaults are for CPU devices in emulation")
+    amd = bool(re.search("AMD", f"{runtime.device.vendor} {runtime.device.name}"))
+    assert runtime.platform_params().get("GATHER_TF", 1) == (0 if amd else 1)
+    monkeypatch.setitem(rtm.CPU_PARAMS, re.escape(runtime.device.name), {"GATHER_TF": 0})
+    assert runtime.platform_params()["GATHER_TF"] == 0
+    assert Renderer(runtime=runtime, GATHER_TF=1).base_params["GATHER_TF"] == 1   # asked: wins
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])

@@ -126,7 +126,7 @@ static inline void tf_classify(floatL v, float4 cp, TF_PTR tf, floatL* r, floatL
     floatL u = LCLAMP((v - cp.x) * cp.y, 0.0f, 1.0f) * (float)(TF_SIZE - 1);
     intL i = LMIN(cvt_intL(u), (intL)(TF_SIZE - 2));     /* (intL): see locate() */
     floatL f = u - cvt_floatL(i);
-#if LANES_GATHER
+#if LANES_GATHER && GATHER_TF
     /* GATHER=1 (lanes.h): each component of the two rows in one gather, then the same
      * arithmetic lane-wise */
     {

@@ -113,6 +113,12 @@
 #error "PARTIAL_PLANAR must be 0 or 1"
 #endif
 
+#ifndef GATHER_TF
+#error "GATHER_TF (0 or 1: alpha's table by gathers where GATHER=1) is required"
+#elif GATHER_TF != 0 && GATHER_TF != 1
+#error "GATHER_TF must be 0 or 1"
+#endif
+
 #ifndef PAIR_READS
 #error "PAIR_READS (0 or 1) is required"
 #elif PAIR_READS != 0 && PAIR_READS != 1
