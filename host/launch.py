@@ -92,7 +92,7 @@ class Launch:
     buffers: dict              #: vol, frame, tf, keys, prev, out (cl.Buffer)
     width: int
     height: int
-    steps: int                 #: bound of any packet's union sample range
+    steps: int                 #: bound of the steps any packet takes (march.h)
     samples: int               #: samples inside the volume (the watchdog's work estimate)
     wait_for: Any = None
 

@@ -1033,8 +1033,10 @@ def _fixed_sample_ranges(geom: RayGeometry, z_lo, z_hi, lo_open, fix_bits):
 
 def packet_steps(geom: RayGeometry, z_lo: float, z_hi: float, lo_open: int, lanes: int,
                  fix_bits: int | None = None) -> int:
-    """Upper bound of the union sample range of any packet of ``lanes`` adjacent pixels
-    (sizes the emulated sample channel; a wrong bound raises ChannelError, never more)."""
+    """Upper bound of the steps any packet of ``lanes`` adjacent pixels takes: the span
+    of the union of its lanes' sample ranges, which also bounds a packet whose lanes
+    start each at its own sample (kernels/include/march.h).  Sizes the emulated sample
+    channel; a wrong bound raises ChannelError, never more."""
     n0, cnt = sample_ranges(geom, z_lo, z_hi, lo_open, fix_bits)
     h, w = cnt.shape
     pw = -(-w // lanes) * lanes
