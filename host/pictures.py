@@ -188,14 +188,28 @@ def side_view(data: np.ndarray, nz: int, spacing, window, *, total: int | None =
     return out
 
 
+#: A side view shorter than this is enlarged (whole pixels) before its axis is drawn.
+SIDE_MIN_ROWS = 160
+
+
 def with_depth_axis(section: np.ndarray, dz_um: float, rows_per_slice: int, nz: int
                     ) -> np.ndarray:
     """A side view (:func:`side_view`) with a depth axis: a margin on the left with ticks
     in µm at the slices' centres, and a marker at the newest of the ``nz`` slices.
-    Returns (Z, margin + W) uint8 grey."""
+    Returns (Z, margin + W) uint8 grey.
+
+    A section under :data:`SIDE_MIN_ROWS` rows (a thin or small stack: 25 slices of 147
+    pixels make 50 rows) is first enlarged by a whole factor, each pixel a block, so that
+    the labels are drawn at a size the picture can carry, not scaled up with it later
+    (the montage); ticks closer than a label's height are left out."""
     from PIL import Image, ImageDraw
 
     sec = np.asarray(section, np.uint8)
+    k = max(1, -(-SIDE_MIN_ROWS // max(1, sec.shape[0])))
+    k = min(k, max(1, 2048 // max(1, sec.shape[1])))         # and at most 2048 wide
+    if k > 1:
+        sec = np.repeat(np.repeat(sec, k, axis=0), k, axis=1)
+        rows_per_slice *= k
     h, w = sec.shape
     total = h // max(1, rows_per_slice)
     fs = int(np.clip(round(w / 60), 10, 18))
@@ -206,8 +220,12 @@ def with_depth_axis(section: np.ndarray, dz_um: float, rows_per_slice: int, nz: 
     font = caption_font(fs)
     draw.text((margin, 1), "depth (um)", fill=220, font=font)
     z_end = max(dz_um, (total - 1) * dz_um)
+    last_y = None
     for t in _ticks(0.0, z_end):
         y = fs + 4 + (t / dz_um + 0.5) * rows_per_slice
+        if last_y is not None and y - last_y < fs + 2:
+            continue                                  # would overlap the label above
+        last_y = y
         draw.line([(margin - 5, y), (margin - 1, y)], fill=220)
         draw.text((margin - 7, y), f"{t:g}", fill=220, font=font, anchor="rm")
     if nz:

@@ -80,6 +80,22 @@ def test_side_view_is_the_thin_slab_max_per_slice():
         side_view(data, 8, (3.0, 0.5, 0.5), (0, 4095))
 
 
+def test_a_thin_side_view_is_enlarged_before_its_axis_is_drawn():
+    """25 slices of 147 pixels, 2 rows each: the axis is drawn on the section enlarged by
+    whole pixels, which the picture shows as blocks of the section's own pixels."""
+    from lscem.pictures import SIDE_MIN_ROWS
+
+    rng = np.random.default_rng(2)
+    sec = rng.integers(1, 255, (50, 147)).astype(np.uint8)
+    axis = with_depth_axis(sec, 0.39, 2, 25)
+    k = -(-SIDE_MIN_ROWS // 50)                      # 4
+    assert axis.shape[0] >= SIDE_MIN_ROWS and axis.shape[1] >= 147 * k
+    body = axis[axis.shape[0] - 50 * k:, axis.shape[1] - 147 * k:]
+    np.testing.assert_array_equal(body, np.repeat(np.repeat(sec, k, axis=0), k, axis=1))
+    big = rng.integers(1, 255, (240, 1024)).astype(np.uint8)     # the demo's: as it was
+    assert with_depth_axis(big, 3.0, 6, 40).shape[0] < 240 + 40
+
+
 def test_montage_lays_rows_to_one_width():
     a = np.zeros((100, 100), np.uint8)
     b = np.full((50, 200, 3), 255, np.uint8)
