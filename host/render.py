@@ -391,7 +391,6 @@ def default_preset(rt: Runtime) -> str:
     return "intel-fpga-emu" if rt.target == "INTEL_FPGA" else "pocl"
 
 
-
 def _check_z_range(z_range) -> tuple[float, float, int]:
     """(z_lo, z_hi, lo_open) of a render's z_range argument, or a RenderError naming
     what is wrong with it."""
@@ -412,6 +411,7 @@ def _check_z_range(z_range) -> tuple[float, float, int]:
         raise RenderError(f"z_range must be finite slice positions with lo_open 0 or 1, "
                           f"got {z_range!r}")
     return lo, hi, lo_open
+
 
 class Renderer:
     """Ray casting of :class:`Volume` objects on one OpenCL device.

@@ -81,7 +81,6 @@ typedef float4 cpC;
     partial_load_planar((__global const float*)(p) + (pixel), (npix), (nvalid), 1)
 #else
 #define partialc_load(p, pixel, npix, nvalid) partial_load((p) + (pixel), (nvalid))
-#define partialc_load_all partialc_load
 #endif
 #define partialc_store(p, pixel, npix, q, nvalid) partial_store((p) + (pixel), (q), (nvalid))
 #define fetch_channels fetch_sample
@@ -120,7 +119,6 @@ typedef partialL partialC;
 #define compc_result comp_result_packet
 #define compc_over comp_over_packet
 #define partialc_load(p, pixel, npix, nvalid) partial_load((p) + (pixel), (nvalid))
-#define partialc_load_all partialc_load
 #define partialc_store(p, pixel, npix, q, nvalid) partial_store((p) + (pixel), (q), (nvalid))
 
 static inline void compc_step(compC* s, sampleL smp, intL upd, intL n, float dt, cpC cp,
@@ -194,8 +192,6 @@ static inline partialC partialc_load(__global const float4* restrict p, int pixe
         q.ch[c] = partial_load(p + c * npix + pixel, nvalid);
     return q;
 }
-
-#define partialc_load_all partialc_load
 
 static inline void partialc_store(__global float4* restrict p, int pixel, int npix,
                                   partialC q, int nvalid)
@@ -369,5 +365,11 @@ static inline sampleL fetch_channels(VOLUME_ARG, mpos3L q, const frame_t* f)
 }
 
 #endif /* CHANNELS */
+
+/* What an update composited in front reads of the image: every plane; only the planar
+ * image (one channel) reads less at set-up, so elsewhere it is partialc_load. */
+#ifndef partialc_load_all
+#define partialc_load_all partialc_load
+#endif
 
 #endif /* LSCEM_CHANNELS_H */

@@ -342,16 +342,22 @@ static inline partialL partial_load_planar(__global const float* restrict p, int
     return q;
 }
 
+static inline void planes_store_all(__global float* restrict p, int npix, partialL r,
+                                    int nvalid)
+{
+    plane_store(p, r.x, nvalid);
+    plane_store(p + npix, r.y, nvalid);
+    plane_store(p + 2 * npix, r.z, nvalid);
+    plane_store(p + 3 * npix, r.w, nvalid);
+}
+
 /* r into the planes: every plane when `fresh` (acc = 0), else only where r differs from
  * q, the image as read (unchanged lanes of r equal q in what was read). */
 static inline void partial_store_planar(__global float* restrict p, int npix, partialL r,
                                         partialL q, int nvalid, int fresh)
 {
     if (fresh) {
-        plane_store(p, r.x, nvalid);
-        plane_store(p + npix, r.y, nvalid);
-        plane_store(p + 2 * npix, r.z, nvalid);
-        plane_store(p + 3 * npix, r.w, nvalid);
+        planes_store_all(p, npix, r, nvalid);
         return;
     }
 #if defined(MODE_MIP) || defined(MODE_MINIP)
@@ -369,12 +375,8 @@ static inline void partial_store_planar(__global float* restrict p, int npix, pa
         plane_store(p + npix, r.y, nvalid);
     }
 #else
-    if (ANY((r.x != q.x) || (r.y != q.y) || (r.z != q.z) || (r.w != q.w))) {
-        plane_store(p, r.x, nvalid);
-        plane_store(p + npix, r.y, nvalid);
-        plane_store(p + 2 * npix, r.z, nvalid);
-        plane_store(p + 3 * npix, r.w, nvalid);
-    }
+    if (ANY((r.x != q.x) || (r.y != q.y) || (r.z != q.z) || (r.w != q.w)))
+        planes_store_all(p, npix, r, nvalid);
 #endif
 }
 
