@@ -64,6 +64,34 @@ from .volume import ChannelVolume, Volume
 __all__ = ["Accumulator", "AccumUpdate"]
 
 
+class _Deferred:
+    """A value computed on first use: ``AccumUpdate(partial=_Deferred(f))``."""
+
+    __slots__ = ("make",)
+
+    def __init__(self, make):
+        self.make = make
+
+
+class _OnFirstUse:
+    """Descriptor of a dataclass field that may be given as a :class:`_Deferred`: the
+    value is made when the field is first read, and kept."""
+
+    def __set_name__(self, owner, name):
+        self._slot = "_" + name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            raise AttributeError(self._slot)       # dataclasses: the field has no default
+        v = obj.__dict__[self._slot]
+        if isinstance(v, _Deferred):
+            v = obj.__dict__[self._slot] = v.make()
+        return v
+
+    def __set__(self, obj, value):
+        obj.__dict__[self._slot] = value
+
+
 @dataclasses.dataclass
 class AccumUpdate:
     """What one :meth:`Accumulator.update` did."""
@@ -71,7 +99,10 @@ class AccumUpdate:
     slices: list          #: slice indices absorbed by this update (empty: nothing new)
     kernel_ms: float      #: device time of the composite (profiling events)
     image: np.ndarray | None     #: finished display image after the update (None: update(read=False))
-    partial: np.ndarray | None   #: partial form (composite.h) (None: update(read=False))
+    #: partial form (composite.h) (None: update(read=False)); the one-channel planar image's
+    #: is made from its planes when first read (a 16 MB transpose at 1024^2 that a live
+    #: display does not need)
+    partial: np.ndarray | None = _OnFirstUse()
     nz: int               #: slices in the image
     full_render: bool     #: True when the update re-rendered instead of accumulating
     #: depth along the ray (µm) of the hit / extremum, as Frame.depth (nearest, mip,
@@ -353,10 +384,15 @@ class Accumulator:
         if self._zhi is not None:
             dev = np.empty(self._device_shape(h, w), np.float32)
             cl.enqueue_copy(self.renderer.rt.queue, dev, self._fb[self._cur]).wait()
-            partial = self._as_partial(dev) if self.planar else dev
+            if self.planar:
+                image, depth = self._finish(self._as_partial(dev, copy=False))
+                partial = _Deferred(lambda: self._as_partial(dev))
+            else:
+                image, depth = self._finish(dev)
+                partial = dev
         else:
             partial = np.zeros(self._partial_shape(h, w), np.float32)
-        image, depth = self._finish(partial)
+            image, depth = self._finish(partial)
         if self._zhi is not None:
             with self._display_lock:       # this read is the display's too: no second one
                 self._display, self._pending = (image, self.nz_done), None

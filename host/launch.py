@@ -132,7 +132,7 @@ def wait_interruptibly(events) -> None:
                 ev.wait()                       # raises the OpenCL error
                 break
             time.sleep(nap)
-            nap = min(nap * 2, 5e-4)        # a late wake-up costs at most ~0.5 ms
+            nap = min(nap * 2, 2.5e-4)      # a late wake-up costs at most ~0.25 ms
 
 
 def _ms(events) -> float:

@@ -82,19 +82,20 @@ def finish(mode: str, partial: np.ndarray, shaded: bool = False):
     for average and alpha) from a partial image; shaded nearest: the hit's value times
     its shade factor (the partial's w)."""
     p = partial
+    f32 = dict(dtype=np.float32, copy=False)
     if mode in ("mip", "minip"):
         some = p[..., 1] > 0
-        img = np.where(some, p[..., 0], 0.0).astype(np.float32)
-        return img, np.where(some, p[..., 2], np.nan).astype(np.float32)
+        img = np.where(some, p[..., 0], 0.0).astype(**f32)
+        return img, np.where(some, p[..., 2], np.nan).astype(**f32)
     if mode == "average":
         with np.errstate(invalid="ignore", divide="ignore"):
             img = np.where(p[..., 1] > 0, p[..., 0] / np.maximum(p[..., 1], 1), 0.0)
-        return img.astype(np.float32), None
+        return img.astype(**f32), None
     if mode == "nearest":
         hit = p[..., 2] > 0
         val = p[..., 0] * p[..., 3] if shaded else p[..., 0]
-        return (np.where(hit, val, 0.0).astype(np.float32),
-                np.where(hit, p[..., 1], np.nan).astype(np.float32))
+        return (np.where(hit, val, 0.0).astype(**f32),
+                np.where(hit, p[..., 1], np.nan).astype(**f32))
     return p.copy(), None
 
 

@@ -123,3 +123,27 @@ def test_planar_updates_at_every_packet_and_image_width(runtime, lanes, width, m
     if mode in ("mip", "average"):
         np.testing.assert_array_equal(up.partial[..., 1], full.partial[..., 1])
     acc.close()
+
+
+def test_an_updates_partial_is_its_own_after_later_updates(runtime):
+    """The planar image's partial form is made from the planes when first read: what an
+    update returned stays that update's after the image has moved on in place, and is
+    the partial form (h, w, 4) of a full render of the slices it held."""
+    stack = smooth_volume((5, 20, 24), np.uint16, seed=5)
+    view = lscem.View(rotate=(15, -10, 0), size=(28, 22))
+    r = Renderer(runtime=runtime)
+    vol = lscem.Volume.growing(stack.shape[1:], 5, stack.dtype, (1.0, 1.0, 1.0))
+    acc = Accumulator(r, vol, view, "mip")
+    ups = []
+    for k in range(5):
+        vol.append(stack[k])
+        ups.append(acc.update())
+    acc.close()
+    for k in (1, 3):
+        full = r.render(lscem.Volume(stack[:k + 1], (1.0, 1.0, 1.0), global_nz=5), view, "mip")
+        part = ups[k].partial
+        assert part.shape == (22, 28, 4) and part.flags.c_contiguous
+        np.testing.assert_array_equal(part[..., 1], full.partial[..., 1])     # counts
+        np.testing.assert_allclose(part[..., 0], full.partial[..., 0], rtol=1e-5)   # float march
+        np.testing.assert_array_equal(ups[k].image, np.where(part[..., 1] > 0, part[..., 0], 0))
+    assert not np.array_equal(ups[1].partial[..., 0], ups[3].partial[..., 0])
