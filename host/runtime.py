@@ -318,6 +318,40 @@ def build_failure(device) -> str | None:
     return _build_failures[key]
 
 
+#: The Intel CPU runtime's context made before the process's first FPGA-emulator one
+#: (:func:`intel_cpu_runtime_first`), kept for the process's life.
+_intel_cpu_context: list = []
+
+
+def _is_fpga_emulator(device) -> bool:
+    return "FPGA Emulation" in device.platform.name
+
+
+def intel_cpu_runtime_first(device) -> None:
+    """Before the first context on Intel's FPGA emulator, make one on Intel's CPU runtime
+    (when it is installed) and keep it.
+
+    The two runtimes load into one process with shared libraries (TBB among them).
+    Measured with the 2025.0.5 wheels (libraries 2024.18): once the emulator has run,
+    the CPU runtime's first context leaves every later multi-task emulator design
+    stalled -- its stages never start, and the watchdog reports a PipelineStall with
+    none finished -- while the other order (the CPU runtime first) runs both any number
+    of times.  Which shared state breaks is not known.  A process that uses both (a
+    bench over devices, the test suite) therefore makes the CPU runtime's context
+    first."""
+    if _intel_cpu_context or not _is_fpga_emulator(device):
+        return
+    for p in _platforms():
+        if p.name.startswith("Intel(R) OpenCL") and "FPGA" not in p.name:
+            try:
+                cpus = p.get_devices(cl.device_type.CPU)
+                if cpus:
+                    _intel_cpu_context.append(cl.Context(cpus[:1]))
+            except cl.Error:
+                pass
+            return
+
+
 class Runtime:
     """A context and in-order profiling queue on one device, with a program cache.
 
@@ -339,6 +373,7 @@ class Runtime:
                 raise NoDeviceError(f"{self.info} cannot compile a kernel on this machine "
                                     f"({why}). {_POCL_CPU_HELP}")
         self.target = platform_target(self.device.platform.name)
+        intel_cpu_runtime_first(self.device)
         self.context = cl.Context([self.device])
         self.queue = cl.CommandQueue(
             self.context, properties=cl.command_queue_properties.PROFILING_ENABLE)

@@ -270,7 +270,9 @@ def test_shaded_view_on_the_emulator(emu, runtime, vol, mode):
 # In-process device-pipeline renders come before the tests that run the emulator in
 # subprocesses (stalls, CLI): measured, an in-process render placed after those stalls
 # (every stage still running at the watchdog, even a plain MIP) although each pair alone
-# passes -- not understood yet; see the session notes.
+# passed.  One cause found since: Intel's CPU runtime first used after the emulator
+# (test_intels_cpu_runtime_after_the_emulator, lscem.runtime.intel_cpu_runtime_first);
+# the order is kept.
 _STALL = textwrap.dedent("""
     import sys, time, os
     import numpy as np
@@ -452,6 +454,54 @@ def test_intels_cpu_runtime_renders_what_pocl_does(runtime, vol, variant):
         _assert_same(got, _reference(runtime, vol, view, mode, layout=r.layout,
                                      march=got.params["MARCH"]), vol)
 
+
+_CPU_AFTER_EMULATOR = textwrap.dedent("""
+    import os, sys, time, numpy as np, pyopencl as cl, lscem
+    from lscem import runtime as R
+    sys.path.insert(0, sys.argv[1])
+    from conftest import smooth_volume
+    vol = lscem.Volume(smooth_volume((6, 20, 24), np.uint16, seed=3), (2.0, 0.7, 0.6))
+    view = lscem.View(rotate=(30, 20, 0), size=(24, 16))
+    if sys.argv[2] == "unguarded":           # what a process did before the guard
+        R.intel_cpu_runtime_first = lambda device: None
+    def emu(num_cu):
+        r = lscem.Renderer("FPGA Emulation", variant="pipeline", watchdog_s=20, NUM_CU=num_cu)
+        return r.render(vol, view, "mip").image
+    a = emu(1)
+    R.Runtime("Intel(R) OpenCL")             # the CPU runtime's first context, after
+    try:
+        b = emu(2)                               # eight concurrent tasks
+        print("SAME" if np.array_equal(a, b) else "DIFFERENT", flush=True)
+    except lscem.launch.PipelineStall as e:
+        print("STALL", e, flush=True)
+    os._exit(0)                              # blocked tasks: no normal exit
+""")
+
+
+@pytest.mark.parametrize("guard", ["guarded", "unguarded"])
+def test_intels_cpu_runtime_after_the_emulator(emu, guard):
+    """Intel's CPU runtime first used after the emulator has run: the emulator's
+    multi-task designs still run (lscem.runtime.intel_cpu_runtime_first made the CPU
+    runtime's context before the emulator's).  Without that guard the same process
+    stalls with no stage finished (measured with the 2025.0.5 wheels; skipped where a
+    runtime does not), so the guard is what makes the difference, not luck."""
+    try:
+        Runtime("Intel(R) OpenCL")
+    except NoDeviceError as e:
+        pytest.skip(f"Intel's CPU runtime is not available: pip install 'lscem[intel]' ({e})")
+    import pathlib
+
+    here = str(pathlib.Path(__file__).resolve().parent)
+    r = subprocess.run([sys.executable, "-c", _CPU_AFTER_EMULATOR, here, guard],
+                       capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stdout + r.stderr[-2000:]
+    if guard == "guarded":
+        assert "SAME" in r.stdout, r.stdout
+    elif "STALL" not in r.stdout:
+        pytest.skip("these runtimes do not stall in that order here: the guard is not "
+                    f"needed with them ({r.stdout.strip()})")
+    else:
+        assert "finished: none" in r.stdout, r.stdout
 
 
 _TWO_CHANNELS = textwrap.dedent("""
