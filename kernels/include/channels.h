@@ -300,18 +300,23 @@ static inline sampleL fetch_cell_channels(VOLUME_ARG, cellL c, const frame_t* f)
     const int off[8] = {0, 1, sy, sy + 1, sz, sz + 1, sz + sy, sz + sy + 1};
 #if LANES_GATHER && defined(VOXEL_TYPE_UINT16) && (CHANNELS == 2 || CHANNELS == 4)
     /* GATHER=1: a corner's two uint16 channels in one 32-bit word per lane (four: two
-     * words, 8-byte voxels) */
+     * words, 8-byte voxels), one channel pair at a time -- its eight gathers, then its
+     * two interpolations -- so that sixteen corner vectors are live, not thirty-two */
+    (void)g;
+    sampleL sp;
     UNROLL
-    for (int k = 0; k < 8; k++) {
-        uintL w0 = GATHER_U32(vol, b + off[k], 2 * CHANNELS);
-        g[0][k] = as_intL(w0 & 0xffffu);
-        g[1][k] = as_intL(w0 >> 16);
-#if CHANNELS == 4
-        uintL w1 = GATHER_U32(vol + 2, b + off[k], 8);
-        g[2][k] = as_intL(w1 & 0xffffu);
-        g[3][k] = as_intL(w1 >> 16);
-#endif
+    for (int h = 0; h < CHANNELS / 2; h++) {
+        gatherL lo[8], hi[8];
+        UNROLL
+        for (int k = 0; k < 8; k++) {
+            uintL w = GATHER_U32(vol + 2 * h, b + off[k], 2 * CHANNELS);
+            lo[k] = as_intL(w & 0xffffu);
+            hi[k] = as_intL(w >> 16);
+        }
+        sp.v[2 * h] = channel_lerp(lo, c);
+        sp.v[2 * h + 1] = channel_lerp(hi, c);
     }
+    return sp;
 #elif LANES_GATHER && defined(VOXEL_TYPE_UINT8) && CHANNELS == 4
     /* GATHER=1: a corner's four uint8 channels in one 32-bit word per lane */
     UNROLL
