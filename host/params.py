@@ -242,6 +242,15 @@ PARAMS: dict[str, Param] = {
             lambda v: v in (0, 1), "0 or 1",
         ),
         Param(
+            "GATHER_CELLS", 1,
+            "With GATHER=1: read the pair layout's entries and the cubic layout's cells "
+            "with gathers of 32-bit words (1) or one wide load per lane (0). Gathers "
+            "doubled cubic MIP on an Intel Xeon with the PoCL 3.0 wheel; on AMD Zen 5 "
+            "with PoCL 3.1 the lane loads are faster in both layouts, so AMD CPUs get 0 "
+            "(lscem.runtime.CPU_PARAMS). The linear layout's gathers stay.",
+            lambda v: v in (0, 1), "0 or 1",
+        ),
+        Param(
             "COUNT_ACCESS", 0,
             "Instrumented build: count words read per buffer (1) or not (0).",
             lambda v: v in (0, 1), "0 or 1",

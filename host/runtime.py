@@ -114,8 +114,10 @@ PLATFORM_PARAMS = {
 CPU_PARAMS = {
     # AMD Zen 5 (2-core EPYC, Debian PoCL 3.1): alpha's transfer-function rows read by
     # eight 16-lane gathers per sample took 80 ms for the bench's 512^2 oblique alpha frame,
-    # one load per lane 65 ms; the voxel gathers still pay there (MIP 34.4 vs 36.1 ms)
-    r"AMD|AuthenticAMD": {"GATHER_TF": 0},
+    # one load per lane 65 ms; the linear layout's voxel gathers still pay there (MIP 34.4
+    # vs 36.1 ms), the pair entries' and cubic cells' do not (MIP 46 vs 41 ms pair, 140
+    # vs 94 ms cubic; alpha 74 vs 64, 170 vs 110)
+    r"AMD|AuthenticAMD": {"GATHER_TF": 0, "GATHER_CELLS": 0},
 }
 
 # pyopencl's own framing of build logs in its warnings

@@ -38,9 +38,11 @@ def _renderers(runtime, layout="linear", skip=False):
     """GATHER=1 and GATHER=0 renderers of one layout (cached for the module)."""
     key = (layout, skip)
     if key not in _CACHE:
-        # GATHER_TF=1 explicitly: the table's gathers are tested on every CPU, also where
-        # the device's default leaves them out (lscem.runtime.CPU_PARAMS)
-        _CACHE[key] = [Renderer(runtime=runtime, GATHER=g, GATHER_TF=1, layout=layout, skip=skip)
+        # GATHER_TF=1, GATHER_CELLS=1 explicitly: the table's and the pair / cubic
+        # layouts' gathers are tested on every CPU, also where the device's defaults
+        # leave them out (lscem.runtime.CPU_PARAMS)
+        _CACHE[key] = [Renderer(runtime=runtime, GATHER=g, GATHER_TF=1, GATHER_CELLS=1,
+                                layout=layout, skip=skip)
                        for g in (1, 0)]
     return _CACHE[key]
 
@@ -62,6 +64,21 @@ def test_the_table_without_gathers_is_the_same_image(runtime):
     np.testing.assert_array_equal(a.partial, b.partial)
 
 
+@pytest.mark.parametrize("layout", ["pair", "cubic"])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
+def test_cells_without_gathers_are_the_same_image(runtime, layout, dtype):
+    """GATHER_CELLS=0 (AMD CPUs' default): the pair entries and cubic cells by one wide
+    load per lane, the rest still gathered; the image of GATHER_CELLS=1 bit for bit."""
+    stack = smooth_volume((11, 23, 29), dtype, seed=8)
+    vol = lscem.Volume(stack, spacing=(1.4, 0.6, 0.6))
+    view = lscem.View(rotate=(25, 35, -10), size=(33, 19), zoom=0.9)
+    for mode in ("mip", "alpha"):
+        a, b = (Renderer(runtime=runtime, GATHER=1, GATHER_CELLS=g, layout=layout).render(
+            vol, view, mode, **_kw(mode, dtype)) for g in (1, 0))
+        np.testing.assert_array_equal(a.partial, b.partial)
+        assert b.params["GATHER_CELLS"] == 0
+
+
 def test_amd_cpus_default_to_the_tables_lane_loads(runtime, monkeypatch):
     from lscem import runtime as rtm
 
@@ -69,6 +86,8 @@ def test_amd_cpus_default_to_the_tables_lane_loads(runtime, monkeypatch):
         pytest.skip("vendor defaults are for CPU devices in emulation")
     amd = bool(re.search("AMD", f"{runtime.device.vendor} {runtime.device.name}"))
     assert runtime.platform_params().get("GATHER_TF", 1) == (0 if amd else 1)
+    assert runtime.platform_params().get("GATHER_CELLS", 1) == (0 if amd else 1)
+    assert Renderer(runtime=runtime, GATHER_CELLS=1).base_params["GATHER_CELLS"] == 1
     monkeypatch.setitem(rtm.CPU_PARAMS, re.escape(runtime.device.name), {"GATHER_TF": 0})
     assert runtime.platform_params()["GATHER_TF"] == 0
     assert Renderer(runtime=runtime, GATHER_TF=1).base_params["GATHER_TF"] == 1   # asked: wins

@@ -119,6 +119,12 @@
 #error "GATHER_TF must be 0 or 1"
 #endif
 
+#ifndef GATHER_CELLS
+#error "GATHER_CELLS (0 or 1: pair entries and cubic cells by gathers where GATHER=1) is required"
+#elif GATHER_CELLS != 0 && GATHER_CELLS != 1
+#error "GATHER_CELLS must be 0 or 1"
+#endif
+
 #ifndef PAIR_READS
 #error "PAIR_READS (0 or 1) is required"
 #elif PAIR_READS != 0 && PAIR_READS != 1

@@ -34,7 +34,10 @@
  *
  * A packet of LANES samples is fetched at once: the address arithmetic and the
  * interpolation are lane-wise (SIMD on a CPU), the loads are one per lane and corner
- * (linear), two per lane (pair) or one wide load per lane (cubic).  Every layout hands
+ * (linear), two per lane (pair) or one wide load per lane (cubic); with GATHER=1 on x86
+ * (lanes.h) the same words by gathers, one per word of the packet (the pair entries and
+ * cubic cells only with GATHER_CELLS=1: a wide load per lane is faster on some CPUs,
+ * lscem.runtime.CPU_PARAMS).  Every layout hands
  * the same eight corners to the same interpolation, in the same order, so all three
  * give bit-identical images.
  *
@@ -157,8 +160,8 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
 #if defined(LAYOUT_CUBIC)
     uintL cell = cubic_cell_index(cvt_uintL(c.i), cvt_uintL(c.j), cvt_uintL(c.k),
                                   (uint)f->nbx, (uint)f->nby);
-#if LANES_GATHER
-    /* GATHER=1 (lanes.h): the cell's 32-bit words, word q of every lane in one gather
+#if LANES_GATHER && GATHER_CELLS
+    /* GATHER=1, GATHER_CELLS=1 (lanes.h): the cell's 32-bit words, word q of every lane in one gather
      * (index in 8-byte units, signed 32-bit: used where every cell's index fits, else the
      * per-lane loads; the test is uniform) */
     const int q8 = (int)(sizeof(voxel8_t) / 8);
@@ -207,8 +210,8 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
 #endif
     const uint sy = (uint)f->nx;
     uintL e = (cvt_uintL(c.k) * (uint)f->ny + cvt_uintL(c.j)) * sy + cvt_uintL(c.i);
-#if LANES_GATHER
-    /* GATHER=1 (lanes.h): the two rows' 32-bit words, word q of every lane in one gather:
+#if LANES_GATHER && GATHER_CELLS
+    /* GATHER=1, GATHER_CELLS=1 (lanes.h): the two rows' 32-bit words, word q of every lane in one gather:
      * uint8, one word per row (both entries); uint16, two (one entry each); float32, four
      * (one voxel each).  Index in entries, signed 32-bit: used where every entry's index
      * fits, else the per-lane reads (the test is uniform). */
