@@ -85,11 +85,13 @@ class Native:
     compiler_version: str
     cflags: list
     isa: str
+    omp_wait_policy: str = ""     #: OMP_WAIT_POLICY when libgomp loaded
 
     def describe(self) -> dict:
         return {"library": self.path, "compiler": self.compiler,
                 "compiler_version": self.compiler_version, "cflags": list(self.cflags),
-                "isa": self.isa, "cpu_avx2": "avx2" in cpu_flags(),
+                "isa": self.isa, "omp_wait_policy": self.omp_wait_policy,
+                "cpu_avx2": "avx2" in cpu_flags(),
                 "cpu_avx512f": "avx512f" in cpu_flags()}
 
     @staticmethod
@@ -139,6 +141,14 @@ class Native:
 _LOADED: dict[tuple, Native] = {}
 
 
+def _libgomp_loaded() -> bool:
+    """Whether this process has libgomp mapped already (then it has read its settings)."""
+    try:
+        return "libgomp" in Path("/proc/self/maps").read_text()
+    except OSError:
+        return False
+
+
 def load(extra_flags: tuple[str, ...] = ()) -> Native:
     """Compile (or reuse) and load the native baseline; raise NativeUnavailable."""
     cc = _compiler()
@@ -167,6 +177,13 @@ def load(extra_flags: tuple[str, ...] = ()) -> Native:
         if r.returncode != 0:
             raise NativeUnavailable(f"compiling the native baseline with {cc} failed:\n{r.stderr.strip()}")
         os.replace(tmp, so)
+    # libgomp's default lets its threads spin after every parallel region, taking a core
+    # from the OpenCL runtime's threads in the run that follows: alternated pairs measured
+    # lscem 5-10 % slower beside native than alone (linear MIP 35.6 vs 33.7 ms on a 2-core
+    # Zen 5), native unchanged.  Waiting passively keeps each side's time its own; a
+    # user's OMP_WAIT_POLICY wins.  libgomp reads it when it loads (recorded: describe()).
+    preloaded = _libgomp_loaded()
+    os.environ.setdefault("OMP_WAIT_POLICY", "passive")
     try:
         lib = ctypes.CDLL(str(so))
     except OSError as e:
@@ -178,6 +195,8 @@ def load(extra_flags: tuple[str, ...] = ()) -> Native:
                   ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
     lib.lscem_native_isa.restype = ctypes.c_char_p
     nat = Native(lib=lib, path=str(so), compiler=cc, compiler_version=ver, cflags=flags,
-                 isa=lib.lscem_native_isa().decode())
+                 isa=lib.lscem_native_isa().decode(),
+                 omp_wait_policy=("(libgomp loaded before: its own setting)" if preloaded
+                                  else os.environ["OMP_WAIT_POLICY"]))
     _LOADED[key] = nat
     return nat

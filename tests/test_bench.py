@@ -532,3 +532,25 @@ def test_value_tolerance_by_frame():
     assert lifecycle.value_tolerance((20, 600, 5)) == lifecycle.TOL_REL_WIDE
     assert lifecycle.value_tolerance((256, 256, 32), True) == lifecycle.TOL_REL_PERSPECTIVE
     assert lifecycle.TOL_REL < lifecycle.TOL_REL_PERSPECTIVE < lifecycle.TOL_REL_WIDE
+
+
+def test_native_openmp_threads_wait_passively():
+    """The native baseline's OpenMP threads do not spin after their region (libgomp's
+    default), where they would take a core from the OpenCL run alternated with them: a
+    fresh process that imports lscem and its bench and loads the baseline gets
+    OMP_WAIT_POLICY=passive before libgomp reads it, and a user's value wins."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import lscem, lscem.bench.suites\n"
+            "from lscem.bench.native import load, NativeUnavailable\n"
+            "try:\n    print('POLICY', load().describe()['omp_wait_policy'])\n"
+            "except NativeUnavailable as e:\n    print('UNAVAILABLE', e)\n")
+    for env, want in (({}, "passive"), ({"OMP_WAIT_POLICY": "active"}, "active")):
+        e = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"} | env
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             env=e, timeout=300).stdout
+        if "UNAVAILABLE" in out:
+            pytest.skip(out.strip())
+        assert f"POLICY {want}" in out, out

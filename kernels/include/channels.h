@@ -309,7 +309,7 @@ static inline sampleL fetch_cell_channels(VOLUME_ARG, cellL c, const frame_t* f)
         gatherL lo[8], hi[8];
         UNROLL
         for (int k = 0; k < 8; k++) {
-            uintL w = GATHER_U32(vol + 2 * h, b + off[k], 2 * CHANNELS);
+            uintL w = GATHER_U32(vol + off[k] * CHANNELS + 2 * h, b, 2 * CHANNELS);
             lo[k] = as_intL(w & 0xffffu);
             hi[k] = as_intL(w >> 16);
         }
@@ -321,7 +321,7 @@ static inline sampleL fetch_cell_channels(VOLUME_ARG, cellL c, const frame_t* f)
     /* GATHER=1: a corner's four uint8 channels in one 32-bit word per lane */
     UNROLL
     for (int k = 0; k < 8; k++) {
-        uintL w = GATHER_U32(vol, b + off[k], 4);
+        uintL w = GATHER_U32(vol + off[k] * 4, b, 4);
         g[0][k] = as_intL(w & 0xffu);
         g[1][k] = as_intL((w >> 8) & 0xffu);
         g[2][k] = as_intL((w >> 16) & 0xffu);
@@ -334,7 +334,7 @@ static inline sampleL fetch_cell_channels(VOLUME_ARG, cellL c, const frame_t* f)
     for (int k = 0; k < 8; k++) {
         UNROLL
         for (int ch = 0; ch < CHANNELS; ch++)
-            g[ch][k] = GATHER_F32(vol + ch, (b + off[k]) * CHANNELS);
+            g[ch][k] = GATHER_F32(vol + off[k] * CHANNELS + ch, b * CHANNELS);
     }
 #else
     UNROLL
