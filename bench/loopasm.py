@@ -150,8 +150,9 @@ def _tool(name: str, clang: str) -> str:
 def compile_kernel(march: str, lanes: int, mode: str = "mip", dtype: str = "uint16",
                    clang: str | None = None, **overrides) -> str:
     """Assembly of raycast_ndrange.cl for ``-march=march`` with lscem's build options for
-    ``mode`` and ``dtype`` (this device's preset, GATHER=1) and ``LANES=lanes``: clang to
-    LLVM bitcode, linked with the conversions (:func:`_conversions`), ``opt -O3``,
+    ``mode`` and ``dtype`` (this device's preset, GATHER=1, ON_SLICES=0) and
+    ``LANES=lanes``: clang to LLVM bitcode, linked with the conversions
+    (:func:`_conversions`), ``opt -O3``,
     ``llc -O3 -mcpu=march``, as PoCL links its kernel library before optimising."""
     import numpy as np
 
@@ -161,7 +162,9 @@ def compile_kernel(march: str, lanes: int, mode: str = "mip", dtype: str = "uint
     clang = clang or find_clang()
     if clang is None:
         raise FileNotFoundError("no clang on PATH (apt-get install clang, or clang-14)")
-    r = Renderer(LANES=lanes, GATHER=1, **overrides)
+    # ON_SLICES=0: the one loop of a frame whose samples are off slices (the oblique
+    # views this studies; the axis view's build adds the one-slice loop, sample.h)
+    r = Renderer(LANES=lanes, GATHER=1, **{"ON_SLICES": 0, **overrides})
     values = r.params_for(mode, np.dtype(dtype))
     defines = [o for o in r.rt.options(values) if o.startswith("-D")]
     front = [clang, "-x", "cl", "-cl-std=CL1.2", "-target", "x86_64-unknown-linux-gnu",

@@ -279,6 +279,11 @@ def build_suite(ctx: Context, cfg: SuiteConfig, features: dict) -> list[Item]:
                 add(RenderBench, variant="ndrange", layout="linear", mode=mode, shape=S,
                     size=W, overrides=ov, group="codegen",
                     series=" ".join(f"{k}={v}" for k, v in ov.items()) or "pocl preset")
+    # -- samples on slices (ON_SLICES, kernels/include/sample.h): the axis view's rows of
+    #    the matrix fetch one slice's four corners; these the eight of two slices
+    for mode in ("mip", "alpha"):
+        add(RenderBench, variant="ndrange", layout="linear", mode=mode, shape=S, size=W,
+            rotate=AXIS, overrides={"ON_SLICES": 0}, group="on-slices", series="ON_SLICES=0")
     # -- scaling: compute units
     for cu in (1, 2, 4):
         for layout in ("cubic", "linear"):

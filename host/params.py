@@ -216,6 +216,16 @@ PARAMS: dict[str, Param] = {
             lambda v: v in (0, 1), "0 or 1",
         ),
         Param(
+            "ON_SLICES", 1,
+            "NDRange builds of one integer-voxel channel, linear layout, parallel view, "
+            "no shading, skipping or COUNT_ACCESS, modes but alpha: a packet whose every "
+            "sample lies on a slice (the axis view) fetches that slice's four corners (1) "
+            "instead of the eight of two slices (0); the same image bit for bit. Frames "
+            "whose samples are not on slices build with 0 (one loop). FPGA builds have "
+            "the one fetch.",
+            lambda v: v in (0, 1), "0 or 1",
+        ),
+        Param(
             "INLINE_BUILTINS", 1,
             "Emulation builds: select, min, max, clamp, fmin, fmax, floor and ceil as "
             "compiler built-ins, one vector instruction each (kernels/include/builtins.h), "

@@ -704,6 +704,9 @@ class Renderer:
         channels = vol.n_channels if isinstance(vol, ChannelVolume) else None
         values = self.params_for(mode, vol.dtype, perspective=geom.perspective,
                                  shade=shading is not None, channels=channels or 1)
+        if values["ON_SLICES"] and self.binary is None and not geom.on_slices:
+            # no packet would take the one-slice fetch: the build without its loop
+            values = {**values, "ON_SLICES": 0}
         if values["MARCH"] == "fixed":
             limit = 1 << (30 - values["FIX_BITS"])
             if max(gshape) >= limit:

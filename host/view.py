@@ -209,6 +209,15 @@ class RayGeometry:
     n_eye: float = 0.0
 
     @property
+    def on_slices(self) -> bool:
+        """Whether every sample lies on a slice: parallel rays that all start at one whole
+        slice (no z in du, dv) and step by whole slices -- the axis view.  The kernels'
+        ON_SLICES fetch reads one slice there (kernels/include/sample.h)."""
+        if self.perspective or self.dstep[2] == 0 or self.du[2] != 0 or self.dv[2] != 0:
+            return False
+        return float(self.p00[2]).is_integer() and float(self.dstep[2]).is_integer()
+
+    @property
     def z_order(self) -> int:
         """+1 where every ray that enters the volume crosses the slices in increasing z
         (parallel: dstep_z > 0; perspective: the eye above slice 0), -1 in decreasing z

@@ -20,6 +20,10 @@
  * Work-groups are WG_X x WG_Y packets: neighbouring packets walk neighbouring cells,
  * which is what the caches want.
  *
+ * Samples on slices (the axis view; ON_SLICES=1, sample.h): a packet whose every
+ * sample lies on a slice runs the same loop with the one-slice fetch, four corners of
+ * the eight, the same image bit for bit.
+ *
  * Empty-space skipping (SKIP=1, skip.h): a lane whose block cannot change its result
  * (dynamic test: for MIP, block max <= the lane's current max) takes no sample; a packet
  * whose lanes all skip makes no fetch at all.  The image is unchanged.
@@ -30,7 +34,8 @@
  *
  * -D parameters read: VOXEL_TYPE_*, LAYOUT_*, BRICK, MODE_*, TF_SIZE, CHANNELS, LANES,
  * WG_X, WG_Y, PERSPECTIVE, SHADE,
- * COUNT_ACCESS, SKIP, SKIP_BLOCK, PARTIAL_PLANAR (and, checked but unused here, NUM_CU, CHANNEL_DEPTH).
+ * COUNT_ACCESS, SKIP, SKIP_BLOCK, PARTIAL_PLANAR, ON_SLICES (and, checked but unused here,
+ * NUM_CU, CHANNEL_DEPTH).
  *
  * Arguments:
  *   vol                     the volume buffer (sample.h: linear, pair or cubic layout)
@@ -92,17 +97,25 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
     const step_t d = PACKET_STEP(&f, pk, d0);
     const light3L L = packet_light(&f, d);
     intL n = march_first(&pk);          /* the lanes' first samples (march.h) */
-    for (int i = 0; i < pk.steps; i++) {                /* MARCH */
-        int live;
-        intL upd = march_takes(&pk, n, &s, &f, &live);
-        if (!live)
-            break;
-        sampleL v = march_fetch(vol, at, &f, keys, &s, upd, &fetched, L);
-        compc_step(&s, v, upd, n, f.dt, cps, tfp, &f);
-        COUNTED(tf_words += TF_WORDS_PER_STEP;)
-        march_advance(&at, d);
-        n += 1;
+#define MARCH_LOOP(FETCH)                                                             \
+    for (int i = 0; i < pk.steps; i++) {                                              \
+        int live;                                                                     \
+        intL upd = march_takes(&pk, n, &s, &f, &live);                                \
+        if (!live)                                                                    \
+            break;                                                                    \
+        sampleL v = FETCH;                                                            \
+        compc_step(&s, v, upd, n, f.dt, cps, tfp, &f);                                \
+        COUNTED(tf_words += TF_WORDS_PER_STEP;)                                       \
+        march_advance(&at, d);                                                        \
+        n += 1;                                                                       \
     }
+#if LSCEM_ON_SLICES
+    if (march_on_slices(&pk, d))        /* every sample on a slice: half the reads */
+        MARCH_LOOP(march_fetch_on_slices(vol, at, &f))
+    else
+#endif
+        MARCH_LOOP(march_fetch(vol, at, &f, keys, &s, upd, &fetched, L))
+#undef MARCH_LOOP
     const partialC r = packet_result(&s, &pk, &f, src, &q);
 #if PARTIAL_PLANAR
     partial_store_planar((__global float*)out + pk.pixel, f.width * f.height, r, q, pk.nvalid,

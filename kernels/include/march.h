@@ -26,6 +26,11 @@
  *                          q += dstep: additions only, the loop-carried value of MARCH;
  *                          integer additions in fixed point with MARCH=fixed (FIX_BITS
  *                          fractional bits), float additions with MARCH=float
+ *   march_on_slices(pk, d), march_fetch_on_slices(vol, q, f)
+ *                          ON_SLICES=1 (sample.h): whether every sample of the
+ *                          packet lies on a slice (the axis view), and its fetch there,
+ *                          four corners instead of eight; the NDRange loop then takes
+ *                          that fetch, the same values bit for bit
  *   march_takes(pk, n, s, f, &live)
  *                          lanes that composite global sample n: inside their own range
  *                          and not finished (nearest: first hit found; alpha: opacity
@@ -186,7 +191,6 @@ static inline sampleL march_fetch(VOLUME_ARG, mpos3L q, const frame_t* f,
 #endif
 }
 
-
 /* The step the march adds: the frame's (parallel, hoisted out of the loops) or the
  * packet's own (perspective). */
 #if PERSPECTIVE
@@ -211,6 +215,28 @@ static inline step_t packet_step_(const frame_t* f, const packet_t* pk)
 #else
 typedef mstep_t step_t;
 #define PACKET_STEP(f, pk, d0) (d0)
+#endif
+
+#if LSCEM_ON_SLICES
+/* Whether every sample of the packet lies on a slice: the step's z and every lane's
+ * first sample's z are whole slices, so z stays whole at every step (exact additions)
+ * and locate() gives fz = 0 or 1 -- the axis view's samples (dstep = (0, 0, +-1)).
+ * Then the NDRange loop fetches with fetch_cell_on_slice (sample.h): the same values
+ * from one slice's four corners, half the reads.  Uniform per packet, tested once. */
+static inline int march_on_slices(const packet_t* pk, step_t d)
+{
+#if defined(MARCH_FIXED)
+    const int frac = (1 << FIX_BITS) - 1;
+    return (d.z & frac) == 0 && !ANY((pk->z & frac) != 0);
+#else
+    return d.z == floor(d.z) && !ANY(pk->z != floor(pk->z));
+#endif
+}
+
+static inline floatL march_fetch_on_slices(VOLUME_ARG, mpos3L q, const frame_t* f)
+{
+    return fetch_cell_on_slice(vol, locate(q, f), f);
+}
 #endif
 
 /* The head light of a packet's rays: the frame's (parallel), or each ray's own, from

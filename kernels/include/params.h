@@ -119,6 +119,12 @@
 #error "GATHER_TF must be 0 or 1"
 #endif
 
+#ifndef ON_SLICES
+#error "ON_SLICES (0 or 1: one slice's corners for samples on slices, sample.h) is required"
+#elif ON_SLICES != 0 && ON_SLICES != 1
+#error "ON_SLICES must be 0 or 1"
+#endif
+
 #ifndef GATHER_CELLS
 #error "GATHER_CELLS (0 or 1: pair entries and cubic cells by gathers where GATHER=1) is required"
 #elif GATHER_CELLS != 0 && GATHER_CELLS != 1

@@ -82,6 +82,20 @@ typedef floatL gatherL;
 
 #define BRICK_CELLS (BRICK * BRICK * BRICK)
 
+/* The on-slice fetch (ON_SLICES=1: fetch_cell_on_slice, march_on_slices) where it
+ * applies: CPU and GPU builds of one integer-voxel channel in the linear layout, parallel
+ * projection, no shading, skipping or instrumented counts (those keep the one fetch the
+ * FPGA design has, whose access counts the FPGA model reads), and not alpha: its
+ * transfer-function loads bound its loop, and the second loop cost more than the reads
+ * saved (axis view, 512^2 of 64x512x512 on Zen 5: 34.4 vs 33.2 ms; MIP 13.1 vs 16.0). */
+#if ON_SLICES && defined(LAYOUT_LINEAR) && !defined(VOXEL_TYPE_FLOAT32) && CHANNELS == 1 && \
+    !SHADE && !SKIP && !PERSPECTIVE && !COUNT_ACCESS && !defined(MODE_ALPHA) && \
+    !defined(INTEL_FPGA) && !defined(XILINX_FPGA)
+#define LSCEM_ON_SLICES 1
+#else
+#define LSCEM_ON_SLICES 0
+#endif
+
 static inline floatL lerpL(floatL a, floatL b, floatL t) { return a * (1.0f - t) + b * t; }
 
 /* Address, in cells, of cell (i, j, k) of the cubic-bricked layout. */
@@ -147,6 +161,24 @@ static inline cellL locate(mpos3L q, const frame_t* f)
 #endif
     return c;
 }
+
+#if defined(LAYOUT_LINEAR) && PAIR_READS && !defined(VOXEL_TYPE_FLOAT32)
+/* PAIR_READS: two x-neighbours in one word, read through a type aligned like one voxel
+ * (fetch_cell says why); first voxel in the low bits on a little-endian device. */
+#if !defined(__ENDIAN_LITTLE__)
+#error "PAIR_READS=1 assumes a little-endian device; build with PAIR_READS=0"
+#endif
+#if defined(VOXEL_TYPE_UINT8)
+typedef ushort __attribute__((aligned(1))) pair_t;
+#define PAIR_MASK 0xffu
+#define PAIR_SHIFT 8u
+#else
+typedef uint __attribute__((aligned(2))) pair_t;
+#define PAIR_MASK 0xffffu
+#define PAIR_SHIFT 16u
+#endif
+#define PAIR_WORD(p) (*(__global const pair_t*)(p))
+#endif
 
 /* The samples in cells c (the cubic layout has f->nbx, f->nby bricks along x, y). */
 static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
@@ -259,17 +291,7 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
      * access, undefined behaviour in OpenCL C (Oclgrind reports it, tests/test_oclgrind.py).
      * On x86 it is one unaligned load either way.  vload2 says the same thing but PoCL 3.0
      * turns it into two narrow loads: 2.2-2.5x slower MIP on the 512^2 oblique bench. */
-#if !defined(__ENDIAN_LITTLE__)
-#error "PAIR_READS=1 assumes a little-endian device; build with PAIR_READS=0"
-#endif
-#if defined(VOXEL_TYPE_UINT8)
-    typedef ushort __attribute__((aligned(1))) pair_t;
-    const uint mask = 0xffu, shift = 8u;
-#else
-    typedef uint __attribute__((aligned(2))) pair_t;
-    const uint mask = 0xffffu, shift = 16u;
-#endif
-#define PAIR_WORD(p) (*(__global const pair_t*)(p))
+    const uint mask = PAIR_MASK, shift = PAIR_SHIFT;     /* pair_t, PAIR_WORD: above */
     const int sy = f->nx, sz = f->nx * f->ny;
     intL b = (c.k * f->ny + c.j) * f->nx + c.i;
     uintL w0, w1, w2, w3;
@@ -293,7 +315,6 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
         LU(w3, l) = PAIR_WORD(q + sz + sy);
     }
 #endif
-#undef PAIR_WORD
     g0 = as_intL(w0 & mask); g1 = as_intL(w0 >> shift);
     g2 = as_intL(w1 & mask); g3 = as_intL(w1 >> shift);
     g4 = as_intL(w2 & mask); g5 = as_intL(w2 >> shift);
@@ -323,6 +344,49 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
     floatL c2 = lerpL(cvt_floatL(g4), cvt_floatL(g5), c.fx), c3 = lerpL(cvt_floatL(g6), cvt_floatL(g7), c.fx);
     return lerpL(lerpL(c0, c1, c.fy), lerpL(c2, c3, c.fy), c.fz);
 }
+
+#if LSCEM_ON_SLICES
+/*
+ * The samples in cells c whose offset c.fz is 0 or 1 in every lane (the caller knows:
+ * march_on_slices, march.h): the bilinear sample of slice k + fz alone, four corners
+ * of the eight, half the reads.  The same value bit for bit: the trilinear result is
+ * lerp(A, B, fz) of the two slices' bilinear values A and B, and with fz = 0 or 1 the
+ * weights form a(1-t) + bt gives A or B exactly (finite, non-negative corners: integer
+ * voxel types only), from the same corners by the same operations.
+ */
+static inline floatL fetch_cell_on_slice(VOLUME_ARG, cellL c, const frame_t* f)
+{
+    gatherL g0, g1, g2, g3;
+    const int sy = f->nx;
+    const intL k = c.k + LSEL((intL)(0), (intL)(1), c.fz > 0.5f);
+    const intL b = (k * f->ny + c.j) * f->nx + c.i;
+#if PAIR_READS
+    uintL w0, w1;
+#if LANES_GATHER && defined(VOXEL_TYPE_UINT16)
+    w0 = GATHER_U32(vol, b, sizeof(voxel_t));
+    w1 = GATHER_U32(vol + sy, b, sizeof(voxel_t));
+#else
+    UNROLL
+    for (int l = 0; l < LANES; l++) {
+        __global const voxel_t* q = vol + LI(b, l);
+        LU(w0, l) = PAIR_WORD(q);
+        LU(w1, l) = PAIR_WORD(q + sy);
+    }
+#endif
+    g0 = as_intL(w0 & PAIR_MASK); g1 = as_intL(w0 >> PAIR_SHIFT);
+    g2 = as_intL(w1 & PAIR_MASK); g3 = as_intL(w1 >> PAIR_SHIFT);
+#else
+    UNROLL
+    for (int l = 0; l < LANES; l++) {
+        int o = LI(b, l);
+        LI(g0, l) = (int)vol[o];      LI(g1, l) = (int)vol[o + 1];
+        LI(g2, l) = (int)vol[o + sy]; LI(g3, l) = (int)vol[o + sy + 1];
+    }
+#endif
+    floatL c0 = lerpL(cvt_floatL(g0), cvt_floatL(g1), c.fx), c1 = lerpL(cvt_floatL(g2), cvt_floatL(g3), c.fx);
+    return lerpL(c0, c1, c.fy);
+}
+#endif
 
 static inline floatL fetch_sample(VOLUME_ARG, mpos3L q, const frame_t* f)
 {
