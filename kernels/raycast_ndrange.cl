@@ -110,7 +110,7 @@ void raycast(VOLUME_ARG, FRAME_ARG, __constant const float4* restrict tf,
         n += 1;                                                                       \
     }
 #if LSCEM_ON_SLICES
-    if (march_on_slices(&pk, d))        /* every sample on a slice: half the reads */
+    if (pk.steps > 0 && march_on_slices(&pk, d))   /* every sample on a slice: half the reads */
         MARCH_LOOP(march_fetch_on_slices(vol, at, &f))
     else
 #endif
