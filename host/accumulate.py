@@ -109,6 +109,12 @@ class AccumUpdate:
     #: minip; NaN: no sample); None for average and alpha
     depth: np.ndarray | None = None
 
+    def __getstate__(self):
+        """Pickled with its partial form made (a deferred one holds a closure)."""
+        state = dict(self.__dict__)
+        state["_partial"] = self.partial
+        return state
+
 
 class Accumulator:
     """Online compositor over a growing :class:`Volume`.

@@ -14,7 +14,7 @@ import pyopencl as cl
 import pytest
 
 import lscem
-from lscem.accumulate import Accumulator
+from lscem.accumulate import Accumulator, _Deferred
 from lscem.render import Renderer
 
 from conftest import smooth_volume, value_range
@@ -147,3 +147,10 @@ def test_an_updates_partial_is_its_own_after_later_updates(runtime):
         np.testing.assert_allclose(part[..., 0], full.partial[..., 0], rtol=1e-5)   # float march
         np.testing.assert_array_equal(ups[k].image, np.where(part[..., 1] > 0, part[..., 0], 0))
     assert not np.array_equal(ups[1].partial[..., 0], ups[3].partial[..., 0])
+    # pickled (a worker process, a saved result): with the partial form it made
+    import pickle
+
+    assert isinstance(ups[2].__dict__["_partial"], _Deferred)        # not read yet
+    fresh = pickle.loads(pickle.dumps(ups[2]))
+    np.testing.assert_array_equal(fresh.partial, ups[2].partial)
+    np.testing.assert_array_equal(fresh.image, ups[2].image)
