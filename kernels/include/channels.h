@@ -246,9 +246,7 @@ static inline partialC compc_over(partialC f, partialC b)
 /* A channel's eight corners (corner dz*4 + dy*2 + dx) interpolated as sample.h does. */
 static inline floatL channel_lerp(const gatherL* g, cellL c)
 {
-    floatL c0 = lerpL(cvt_floatL(g[0]), cvt_floatL(g[1]), c.fx), c1 = lerpL(cvt_floatL(g[2]), cvt_floatL(g[3]), c.fx);
-    floatL c2 = lerpL(cvt_floatL(g[4]), cvt_floatL(g[5]), c.fx), c3 = lerpL(cvt_floatL(g[6]), cvt_floatL(g[7]), c.fx);
-    return lerpL(lerpL(c0, c1, c.fy), lerpL(c2, c3, c.fy), c.fz);
+    return lerpL(slice_bilinear(g[0], g[1], g[2], g[3], c), slice_bilinear(g[4], g[5], g[6], g[7], c), c.fz);
 }
 
 #if CHANNELS == 2

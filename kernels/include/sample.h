@@ -164,7 +164,7 @@ static inline cellL locate(mpos3L q, const frame_t* f)
 
 #if defined(LAYOUT_LINEAR) && PAIR_READS && !defined(VOXEL_TYPE_FLOAT32)
 /* PAIR_READS: two x-neighbours in one word, read through a type aligned like one voxel
- * (fetch_cell says why); first voxel in the low bits on a little-endian device. */
+ * (slice_corners says why); first voxel in the low bits on a little-endian device. */
 #if !defined(__ENDIAN_LITTLE__)
 #error "PAIR_READS=1 assumes a little-endian device; build with PAIR_READS=0"
 #endif
@@ -178,6 +178,71 @@ typedef uint __attribute__((aligned(2))) pair_t;
 #define PAIR_SHIFT 16u
 #endif
 #define PAIR_WORD(p) (*(__global const pair_t*)(p))
+#endif
+
+/* The bilinear value of one slice's four corners (x, x+1 of rows j, j+1): the first two
+ * of the trilinear interpolation's three steps, which every fetch shares. */
+static inline floatL slice_bilinear(gatherL g0, gatherL g1, gatherL g2, gatherL g3, cellL c)
+{
+    floatL c0 = lerpL(cvt_floatL(g0), cvt_floatL(g1), c.fx), c1 = lerpL(cvt_floatL(g2), cvt_floatL(g3), c.fx);
+    return lerpL(c0, c1, c.fy);
+}
+
+#if defined(LAYOUT_LINEAR)
+/*
+ * Linear layout: the four corners g[0..3] (x, x+1 of rows j, j+1) of every lane's cell
+ * in the slice that starts at p, voxel offsets b within it; rows sy voxels apart.  The
+ * trilinear fetch takes two slices (p = vol and vol + nx*ny), the on-slice fetch one.
+ *
+ * PAIR_READS (CPU builds, integer voxels): the two x-neighbours of a row are adjacent,
+ * so one read of twice the voxel width gets both, packed (first voxel in the low bits on
+ * a little-endian device): two reads per slice instead of four, split lane-wise
+ * afterwards.  The pair starts at any x, so the wide word is read through a type
+ * aligned like one voxel (pair_t): a plain cast to uint/ushort would be a misaligned
+ * access, undefined behaviour in OpenCL C (Oclgrind reports it, tests/test_oclgrind.py).
+ * On x86 it is one unaligned load either way.  vload2 says the same thing but PoCL 3.0
+ * turns it into two narrow loads: 2.2-2.5x slower MIP on the 512^2 oblique bench.
+ *
+ * GATHER=1 (lanes.h): each row's pairs (uint16; uint8 pairs are 16 bits, a gather would
+ * read past them) or each corner (float32) of the packet in one gather.  The rows'
+ * offsets go into the gathers' scalar base addresses, not into the index vectors: three
+ * vector registers and adds fewer in the trilinear loop, which spilled two loop
+ * constants to the stack otherwise (MIP 35.4 vs 38.2 ms, 512^2 oblique, Zen 5).
+ */
+static inline void slice_corners(__global const voxel_t* p, intL b, int sy, gatherL* g)
+{
+#if PAIR_READS && !defined(VOXEL_TYPE_FLOAT32)
+    uintL w0, w1;
+#if LANES_GATHER && defined(VOXEL_TYPE_UINT16)
+    w0 = GATHER_U32(p, b, sizeof(voxel_t));
+    w1 = GATHER_U32(p + sy, b, sizeof(voxel_t));
+#else
+    UNROLL
+    for (int l = 0; l < LANES; l++) {
+        __global const voxel_t* q = p + LI(b, l);
+        LU(w0, l) = PAIR_WORD(q);
+        LU(w1, l) = PAIR_WORD(q + sy);
+    }
+#endif
+    g[0] = as_intL(w0 & PAIR_MASK); g[1] = as_intL(w0 >> PAIR_SHIFT);
+    g[2] = as_intL(w1 & PAIR_MASK); g[3] = as_intL(w1 >> PAIR_SHIFT);
+#elif LANES_GATHER && defined(VOXEL_TYPE_FLOAT32)
+    g[0] = GATHER_F32(p, b);      g[1] = GATHER_F32(p + 1, b);
+    g[2] = GATHER_F32(p + sy, b); g[3] = GATHER_F32(p + sy + 1, b);
+#else
+    UNROLL
+    for (int l = 0; l < LANES; l++) {
+        int o = LI(b, l);
+#if defined(VOXEL_TYPE_FLOAT32)
+        LF(g[0], l) = p[o];      LF(g[1], l) = p[o + 1];
+        LF(g[2], l) = p[o + sy]; LF(g[3], l) = p[o + sy + 1];
+#else
+        LI(g[0], l) = (int)p[o];      LI(g[1], l) = (int)p[o + 1];
+        LI(g[2], l) = (int)p[o + sy]; LI(g[3], l) = (int)p[o + sy + 1];
+#endif
+    }
+#endif
+}
 #endif
 
 /* The samples in cells c (the cubic layout has f->nbx, f->nby bricks along x, y). */
@@ -282,67 +347,18 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
     }
     }
 #undef PAIR_ROW
-#elif PAIR_READS && !defined(VOXEL_TYPE_FLOAT32)
-    /* PAIR_READS (CPU builds): the two x-neighbours of a row are adjacent, so one read
-     * of twice the voxel width gets both, packed (first voxel in the low bits on a
-     * little-endian device): four reads per sample instead of eight, split lane-wise
-     * afterwards.  The pair starts at any x, so the wide word is read through a type
-     * aligned like one voxel (pair_t): a plain cast to uint/ushort would be a misaligned
-     * access, undefined behaviour in OpenCL C (Oclgrind reports it, tests/test_oclgrind.py).
-     * On x86 it is one unaligned load either way.  vload2 says the same thing but PoCL 3.0
-     * turns it into two narrow loads: 2.2-2.5x slower MIP on the 512^2 oblique bench. */
-    const uint mask = PAIR_MASK, shift = PAIR_SHIFT;     /* pair_t, PAIR_WORD: above */
+#else
+    /* linear: slices k and k + 1 (slice_corners) */
     const int sy = f->nx, sz = f->nx * f->ny;
-    intL b = (c.k * f->ny + c.j) * f->nx + c.i;
-    uintL w0, w1, w2, w3;
-#if LANES_GATHER && defined(VOXEL_TYPE_UINT16)
-    /* GATHER=1 (lanes.h): each of the four pairs of the packet in one gather of 32-bit
-     * words, exactly the pair (uint8 pairs are 16 bits: a gather would read past them).
-     * The rows' offsets go into the gathers' scalar base addresses, not into the index
-     * vectors: three vector registers and adds fewer in the loop, which spilled two
-     * loop constants to the stack otherwise (MIP 35.4 vs 38.2 ms, 512^2 oblique, Zen 5) */
-    w0 = GATHER_U32(vol, b, sizeof(voxel_t));
-    w1 = GATHER_U32(vol + sy, b, sizeof(voxel_t));
-    w2 = GATHER_U32(vol + sz, b, sizeof(voxel_t));
-    w3 = GATHER_U32(vol + (sz + sy), b, sizeof(voxel_t));
-#else
-    UNROLL
-    for (int l = 0; l < LANES; l++) {
-        __global const voxel_t* q = vol + LI(b, l);
-        LU(w0, l) = PAIR_WORD(q);
-        LU(w1, l) = PAIR_WORD(q + sy);
-        LU(w2, l) = PAIR_WORD(q + sz);
-        LU(w3, l) = PAIR_WORD(q + sz + sy);
-    }
-#endif
-    g0 = as_intL(w0 & mask); g1 = as_intL(w0 >> shift);
-    g2 = as_intL(w1 & mask); g3 = as_intL(w1 >> shift);
-    g4 = as_intL(w2 & mask); g5 = as_intL(w2 >> shift);
-    g6 = as_intL(w3 & mask); g7 = as_intL(w3 >> shift);
-#else
-    const int sy = f->nx, sz = f->nx * f->ny;
-    intL b = (c.k * f->ny + c.j) * f->nx + c.i;
-#if LANES_GATHER && defined(VOXEL_TYPE_FLOAT32)
-    /* GATHER=1 (lanes.h): each corner of the packet in one gather */
-    g0 = GATHER_F32(vol, b);           g1 = GATHER_F32(vol + 1, b);
-    g2 = GATHER_F32(vol + sy, b);      g3 = GATHER_F32(vol + sy + 1, b);
-    g4 = GATHER_F32(vol + sz, b);      g5 = GATHER_F32(vol + sz + 1, b);
-    g6 = GATHER_F32(vol + sz + sy, b); g7 = GATHER_F32(vol + sz + sy + 1, b);
-#else
-    UNROLL
-    for (int l = 0; l < LANES; l++) {
-        int o = LI(b, l);
-        PUT(g0, vol[o]);           PUT(g1, vol[o + 1]);
-        PUT(g2, vol[o + sy]);      PUT(g3, vol[o + sy + 1]);
-        PUT(g4, vol[o + sz]);      PUT(g5, vol[o + sz + 1]);
-        PUT(g6, vol[o + sz + sy]); PUT(g7, vol[o + sz + sy + 1]);
-    }
-#endif
+    const intL b = (c.k * f->ny + c.j) * f->nx + c.i;
+    gatherL lo[4], hi[4];
+    slice_corners(vol, b, sy, lo);
+    slice_corners(vol + sz, b, sy, hi);
+    g0 = lo[0]; g1 = lo[1]; g2 = lo[2]; g3 = lo[3];
+    g4 = hi[0]; g5 = hi[1]; g6 = hi[2]; g7 = hi[3];
 #endif
 #undef PUT
-    floatL c0 = lerpL(cvt_floatL(g0), cvt_floatL(g1), c.fx), c1 = lerpL(cvt_floatL(g2), cvt_floatL(g3), c.fx);
-    floatL c2 = lerpL(cvt_floatL(g4), cvt_floatL(g5), c.fx), c3 = lerpL(cvt_floatL(g6), cvt_floatL(g7), c.fx);
-    return lerpL(lerpL(c0, c1, c.fy), lerpL(c2, c3, c.fy), c.fz);
+    return lerpL(slice_bilinear(g0, g1, g2, g3, c), slice_bilinear(g4, g5, g6, g7, c), c.fz);
 }
 
 #if LSCEM_ON_SLICES
@@ -356,35 +372,10 @@ static inline floatL fetch_cell(VOLUME_ARG, cellL c, const frame_t* f)
  */
 static inline floatL fetch_cell_on_slice(VOLUME_ARG, cellL c, const frame_t* f)
 {
-    gatherL g0, g1, g2, g3;
-    const int sy = f->nx;
     const intL k = c.k + LSEL((intL)(0), (intL)(1), c.fz > 0.5f);
-    const intL b = (k * f->ny + c.j) * f->nx + c.i;
-#if PAIR_READS
-    uintL w0, w1;
-#if LANES_GATHER && defined(VOXEL_TYPE_UINT16)
-    w0 = GATHER_U32(vol, b, sizeof(voxel_t));
-    w1 = GATHER_U32(vol + sy, b, sizeof(voxel_t));
-#else
-    UNROLL
-    for (int l = 0; l < LANES; l++) {
-        __global const voxel_t* q = vol + LI(b, l);
-        LU(w0, l) = PAIR_WORD(q);
-        LU(w1, l) = PAIR_WORD(q + sy);
-    }
-#endif
-    g0 = as_intL(w0 & PAIR_MASK); g1 = as_intL(w0 >> PAIR_SHIFT);
-    g2 = as_intL(w1 & PAIR_MASK); g3 = as_intL(w1 >> PAIR_SHIFT);
-#else
-    UNROLL
-    for (int l = 0; l < LANES; l++) {
-        int o = LI(b, l);
-        LI(g0, l) = (int)vol[o];      LI(g1, l) = (int)vol[o + 1];
-        LI(g2, l) = (int)vol[o + sy]; LI(g3, l) = (int)vol[o + sy + 1];
-    }
-#endif
-    floatL c0 = lerpL(cvt_floatL(g0), cvt_floatL(g1), c.fx), c1 = lerpL(cvt_floatL(g2), cvt_floatL(g3), c.fx);
-    return lerpL(c0, c1, c.fy);
+    gatherL g[4];
+    slice_corners(vol, (k * f->ny + c.j) * f->nx + c.i, f->nx, g);
+    return slice_bilinear(g[0], g[1], g[2], g[3], c);
 }
 #endif
 
