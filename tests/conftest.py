@@ -70,3 +70,16 @@ def smooth_volume(shape, dtype, seed=0):
 
 def value_range(dtype) -> float:
     return {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 4095.0}.get(np.dtype(dtype), 1.0)
+
+
+def mode_kw(mode, dtype) -> dict:
+    """Mode parameters for smooth_volume data of ``dtype``, for tests that compare two
+    builds of one render: nearest's threshold and alpha's ramp within the value range."""
+    rng = value_range(dtype)
+    if mode == "nearest":
+        return {"threshold": 0.55 * rng}
+    if mode == "alpha":
+        import lscem
+
+        return {"tf": lscem.TransferFunction.ramp(0.2 * rng, 0.9 * rng, opacity=0.3), "ert": 0.97}
+    return {}

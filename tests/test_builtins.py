@@ -13,16 +13,7 @@ import lscem
 from lscem.accumulate import Accumulator
 from lscem.render import Renderer
 
-from conftest import smooth_volume, value_range
-
-
-def _kw(mode, dtype):
-    rng = value_range(dtype)
-    if mode == "nearest":
-        return {"threshold": 0.55 * rng}
-    if mode == "alpha":
-        return {"tf": lscem.TransferFunction.ramp(0.2 * rng, 0.9 * rng, opacity=0.3), "ert": 0.97}
-    return {}
+from conftest import mode_kw, smooth_volume
 
 
 def _pair(runtime, **kw):
@@ -42,7 +33,7 @@ def test_images_are_bit_identical(runtime, variant, mode, dtype):
     stack = smooth_volume((17, 29, 27), dtype, seed=11)
     vol = lscem.Volume(stack, spacing=(1.5, 0.6, 0.6))
     view = lscem.View(rotate=(35, -25, 10), size=(29, 23), zoom=0.9)   # odd width
-    a, b = (r.render(vol, view, mode, **_kw(mode, dtype)) for r in _pair(runtime, variant=variant))
+    a, b = (r.render(vol, view, mode, **mode_kw(mode, dtype)) for r in _pair(runtime, variant=variant))
     np.testing.assert_array_equal(a.partial, b.partial)
     assert np.isfinite(a.image).any()
 
@@ -68,7 +59,7 @@ def test_features_are_bit_identical(runtime, case):
         build = {"layout": "cubic"}
     elif case == "lanes16":
         build, mode = {"LANES": 16}, "nearest"
-    kw.update(_kw(mode, np.uint16))
+    kw.update(mode_kw(mode, np.uint16))
     view = lscem.View(**view_kw)
     a, b = (r.render(vol, view, mode, **kw) for r in _pair(runtime, **build))
     np.testing.assert_array_equal(a.partial, b.partial)
@@ -82,7 +73,7 @@ def test_accumulation_is_bit_identical(runtime, rotate, mode):
     images = []
     for r in _pair(runtime):
         vol = lscem.Volume.growing(stack.shape[1:], stack.shape[0], stack.dtype, (1.5, 0.6, 0.6))
-        acc = Accumulator(r, vol, view, mode, **_kw(mode, np.uint16))
+        acc = Accumulator(r, vol, view, mode, **mode_kw(mode, np.uint16))
         seq = []
         for s in stack:
             vol.append(s)

@@ -19,16 +19,7 @@ import pytest
 import lscem
 from lscem.render import Renderer
 
-from conftest import smooth_volume, value_range
-
-
-def _kw(mode, dtype):
-    rng = value_range(dtype)
-    if mode == "nearest":
-        return {"threshold": 0.55 * rng}
-    if mode == "alpha":
-        return {"tf": lscem.TransferFunction.ramp(0.2 * rng, 0.9 * rng, opacity=0.3), "ert": 0.97}
-    return {}
+from conftest import mode_kw, smooth_volume
 
 
 _CACHE: dict = {}
@@ -60,7 +51,7 @@ def test_the_table_without_gathers_is_the_same_image(runtime):
     vol = lscem.Volume(stack, spacing=(1.4, 0.6, 0.6))
     view = lscem.View(rotate=(30, -20, 15), size=(37, 21), zoom=0.9)
     a, b = (Renderer(runtime=runtime, GATHER=1, GATHER_TF=t).render(
-        vol, view, "alpha", **_kw("alpha", np.uint16)) for t in (1, 0))
+        vol, view, "alpha", **mode_kw("alpha", np.uint16)) for t in (1, 0))
     np.testing.assert_array_equal(a.partial, b.partial)
 
 
@@ -74,7 +65,7 @@ def test_cells_without_gathers_are_the_same_image(runtime, layout, dtype):
     view = lscem.View(rotate=(25, 35, -10), size=(33, 19), zoom=0.9)
     for mode in ("mip", "alpha"):
         a, b = (Renderer(runtime=runtime, GATHER=1, GATHER_CELLS=g, layout=layout).render(
-            vol, view, mode, **_kw(mode, dtype)) for g in (1, 0))
+            vol, view, mode, **mode_kw(mode, dtype)) for g in (1, 0))
         np.testing.assert_array_equal(a.partial, b.partial)
         assert b.params["GATHER_CELLS"] == 0
 
@@ -100,7 +91,7 @@ def test_images_are_bit_identical(runtime, layout, dtype, mode):
     stack = smooth_volume((15, 27, 37), dtype, seed=5)
     vol = lscem.Volume(stack, spacing=(1.4, 0.6, 0.6))
     view = lscem.View(rotate=(30, -20, 15), size=(37, 21), zoom=0.9)   # odd width: idle lanes
-    a, b = (r.render(vol, view, mode, **_kw(mode, dtype)) for r in _renderers(runtime, layout))
+    a, b = (r.render(vol, view, mode, **mode_kw(mode, dtype)) for r in _renderers(runtime, layout))
     np.testing.assert_array_equal(a.partial, b.partial)
     assert np.isfinite(a.image).any() and np.ptp(a.image[np.isfinite(a.image)]) > 0
 
@@ -112,6 +103,6 @@ def test_with_skipping(runtime, layout):
     vol = lscem.Volume(stack, spacing=(1.4, 0.6, 0.6))
     view = lscem.View(rotate=(25, 35, 0), size=(40, 24))
     for mode in ("mip", "alpha"):
-        a, b = (r.render(vol, view, mode, **_kw(mode, np.uint16))
+        a, b = (r.render(vol, view, mode, **mode_kw(mode, np.uint16))
                 for r in _renderers(runtime, layout, skip=True))
         np.testing.assert_array_equal(a.partial, b.partial)

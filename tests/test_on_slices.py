@@ -17,18 +17,9 @@ import lscem
 from lscem.accumulate import Accumulator
 from lscem.render import Renderer
 
-from conftest import smooth_volume, value_range
+from conftest import mode_kw, smooth_volume
 
 MODES = ["mip", "minip", "average", "nearest", "alpha"]
-
-
-def _kw(mode, dtype):
-    rng = value_range(dtype)
-    if mode == "nearest":
-        return {"threshold": 0.55 * rng}
-    if mode == "alpha":
-        return {"tf": lscem.TransferFunction.ramp(0.2 * rng, 0.9 * rng, opacity=0.3), "ert": 0.97}
-    return {}
 
 
 def _pair(runtime, **build):
@@ -64,7 +55,7 @@ def test_axis_view_is_bit_identical(runtime, mode, dtype):
     stack = smooth_volume((13, 37, 41), dtype, seed=3)
     vol = lscem.Volume(stack, spacing=(2.0, 0.6, 0.6))
     view = lscem.View(size=(45, 33))                 # odd width: idle lanes in the last packet
-    a, b = (r.render(vol, view, mode, **_kw(mode, dtype)) for r in _pair(runtime))
+    a, b = (r.render(vol, view, mode, **mode_kw(mode, dtype)) for r in _pair(runtime))
     _same(a, b)
     assert np.isfinite(a.image).any() and a.image.max() > 0
 
@@ -77,7 +68,7 @@ def test_every_march_and_read_path(runtime, build):
     vol = lscem.Volume(stack, spacing=(1.5, 0.7, 0.7))
     view = lscem.View(size=(37, 27))
     for mode in ("mip", "alpha"):
-        a, b = (r.render(vol, view, mode, **_kw(mode, np.uint16)) for r in _pair(runtime, **build))
+        a, b = (r.render(vol, view, mode, **mode_kw(mode, np.uint16)) for r in _pair(runtime, **build))
         _same(a, b)
 
 
@@ -93,7 +84,7 @@ def test_other_views(runtime, view_kw):
     vol = lscem.Volume(stack, spacing=(2.5, 0.5, 0.5))
     view = lscem.View(size=(35, 29), **view_kw)
     for mode in ("mip", "nearest", "alpha"):
-        a, b = (r.render(vol, view, mode, **_kw(mode, np.uint16)) for r in _pair(runtime))
+        a, b = (r.render(vol, view, mode, **mode_kw(mode, np.uint16)) for r in _pair(runtime))
         _same(a, b)
 
 
@@ -109,7 +100,7 @@ def test_accumulation_on_slices(runtime, mode, rotate):
     ups = []
     for r in _pair(runtime):
         vol = lscem.Volume.growing(stack.shape[1:], stack.shape[0], stack.dtype, spacing)
-        acc = Accumulator(r, vol, view, mode, **_kw(mode, np.uint16))
+        acc = Accumulator(r, vol, view, mode, **mode_kw(mode, np.uint16))
         got = []
         for k in range(stack.shape[0]):
             vol.append(stack[k])
@@ -133,9 +124,9 @@ def test_the_kernel_falls_back_where_samples_are_off_slices(runtime, monkeypatch
     vol = lscem.Volume(stack, spacing=(2.5, 0.5, 0.5))
     view = lscem.View(size=(35, 29), **view_kw)
     b = {m: Renderer(runtime=runtime, layout="linear", ON_SLICES=0).render(
-        vol, view, m, **_kw(m, np.uint16)) for m in ("mip", "nearest")}
+        vol, view, m, **mode_kw(m, np.uint16)) for m in ("mip", "nearest")}
     monkeypatch.setattr(view_mod.RayGeometry, "on_slices", property(lambda self: True))
     for m in ("mip", "nearest"):
-        a = Renderer(runtime=runtime, layout="linear").render(vol, view, m, **_kw(m, np.uint16))
+        a = Renderer(runtime=runtime, layout="linear").render(vol, view, m, **mode_kw(m, np.uint16))
         assert a.params["ON_SLICES"] == 1
         _same(a, b[m])
